@@ -1,0 +1,113 @@
+"""The deployed agent: encoder + GRU memory + role-conditioned predictor, batch-first [B, N, ...]."""
+from __future__ import annotations
+
+import math
+import os
+
+import torch
+from torch import nn
+
+from agents.checkpoint import CheckpointError, load_deploy, load_state_strict, save_deploy
+from agents.config import ACTIVE_CHANNEL, AgentConfig
+from agents.encoder import LocalEncoder
+from agents.memory import MemoryCell
+from agents.predictor import CollectivePredictor
+
+
+def _uniform_(tensor: torch.Tensor, bound: float, generator: torch.Generator) -> None:
+    with torch.no_grad():
+        tensor.copy_(torch.rand(tensor.shape, generator=generator, dtype=tensor.dtype) * (2 * bound) - bound)
+
+
+def initialize_parameters_(module: nn.Module, generator: torch.Generator) -> None:
+    """Re-initialise every parameter of ``module`` from ``generator`` (PyTorch default ranges).
+
+    Linear: U(+-1/sqrt(fan_in)) for weight and bias; GRUCell: U(+-1/sqrt(hidden)); a free
+    parameter (role / horizon embedding): U(+-1/sqrt(width)). Traversal order is the module's
+    fixed registration order, so the same seed gives bitwise-identical parameters.
+    """
+    handled: set[int] = set()
+    for sub in module.modules():
+        if isinstance(sub, nn.Linear):
+            bound = 1.0 / math.sqrt(sub.in_features)
+            for param in sub.parameters(recurse=False):
+                _uniform_(param, bound, generator)
+                handled.add(id(param))
+        elif isinstance(sub, nn.GRUCell):
+            bound = 1.0 / math.sqrt(sub.hidden_size)
+            for param in sub.parameters(recurse=False):
+                _uniform_(param, bound, generator)
+                handled.add(id(param))
+    for param in module.parameters():
+        if id(param) not in handled:
+            _uniform_(param, 1.0 / math.sqrt(param.shape[-1]), generator)
+
+
+class Agent(nn.Module):
+    """Receiver-local CS-JEPA agent. Holds only deployed parameters (encoder, memory, predictor).
+
+    ``seed`` drives a private torch.Generator, so construction never touches the global RNG and
+    two agents built with the same config and seed are bitwise identical.
+    """
+
+    def __init__(self, cfg: AgentConfig | None = None, *, seed: int = 0) -> None:
+        super().__init__()
+        self.cfg = cfg if cfg is not None else AgentConfig()
+        self.encoder = LocalEncoder(self.cfg)
+        self.memory = MemoryCell(self.cfg)
+        self.predictor = CollectivePredictor(self.cfg)
+        generator = torch.Generator().manual_seed(int(seed))
+        initialize_parameters_(self, generator)
+
+    # ----- the one agent step -----
+    def encode(self, obs: torch.Tensor) -> torch.Tensor:
+        """obs[B,N,10] -> e[B,N,64] (any leading axes)."""
+        return self.encoder(obs)
+
+    def step(self, obs: torch.Tensor, neighbor_mean: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        """obs[B,N,10], neighbour mean[B,N,64], h[B,N,64] -> h'[B,N,64]; inactive robots get 0."""
+        active = obs[..., ACTIVE_CHANNEL] > 0.5  # [B, N]
+        return self.step_embedded(self.encode(obs), active, neighbor_mean, h)
+
+    def step_embedded(
+        self, e: torch.Tensor, active: torch.Tensor, neighbor_mean: torch.Tensor, h: torch.Tensor
+    ) -> torch.Tensor:
+        """Same as ``step`` from a precomputed embedding e[B,N,64] and active[B,N] (bool)."""
+        h_next = self.memory(e, neighbor_mean, h)  # [B, N, 64]
+        return h_next * active.unsqueeze(-1).to(h_next.dtype)  # inactive: neither sends nor keeps memory
+
+    def predict_collective(self, h: torch.Tensor) -> torch.Tensor:
+        """h[B,N,64] -> Z_hat[B,N,n_horizons,17,65] from the robot's own memory only."""
+        return self.predictor(h)
+
+    # ----- deployment checkpoint -----
+    def deployed_parameter_count(self) -> int:
+        """Number of deployed parameters (everything this module holds)."""
+        return sum(p.numel() for p in self.parameters())
+
+    def export(self, path: str | os.PathLike, meta: dict) -> None:
+        """Write the deployment checkpoint (deployed params only) atomically."""
+        save_deploy(path, self.cfg.to_dict(), self.state_dict(), meta)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "Agent":
+        """Strictly load a deployment checkpoint written by ``export``; errors -> CheckpointError."""
+        payload = load_deploy(path)
+        try:
+            cfg = AgentConfig.from_dict(payload["agent_config"])
+        except (TypeError, ValueError) as exc:
+            raise CheckpointError(f"{path} has an invalid agent_config: {exc}") from None
+        agent = cls(cfg)
+        load_state_strict(agent, payload["state_dict"], str(path))
+        agent.eval()
+        return agent
+
+    @staticmethod
+    def load_meta(path: str | os.PathLike) -> dict:
+        """The ``meta`` dict of a deployment checkpoint (validated like ``load``)."""
+        return load_deploy(path)["meta"]
+
+
+def init_shared_state(agent_cfg: AgentConfig, seed: int) -> dict[str, torch.Tensor]:
+    """Deployed-parameter initial state for a seed: identical for CS-JEPA and Future-Recon."""
+    return Agent(agent_cfg, seed=seed).state_dict()

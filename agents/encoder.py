@@ -1,0 +1,34 @@
+"""Local self-observation encoder o_t^i -> e_t^i (frozen in stage 1)."""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from agents.config import ENCODER_CHANNELS, AgentConfig
+
+
+class LocalEncoder(nn.Module):
+    """MLP from a robot's own observation to its 64-D embedding.
+
+    Only the first ``ENCODER_CHANNELS`` (= 7: position, velocity, task vector, active bit) channels
+    are read. The episode clock (7) and the action channels (8, 9) are sliced away before the first
+    layer, so they have no weights by construction and even NaN there cannot reach e.
+    Shape: 7 -> hidden -> hidden -> latent with GELU (25,792 parameters at paper widths).
+    """
+
+    def __init__(self, cfg: AgentConfig) -> None:
+        super().__init__()
+        self.obs_dim = cfg.obs_dim
+        self.net = nn.Sequential(
+            nn.Linear(ENCODER_CHANNELS, cfg.hidden),
+            nn.GELU(),
+            nn.Linear(cfg.hidden, cfg.hidden),
+            nn.GELU(),
+            nn.Linear(cfg.hidden, cfg.latent),
+        )
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """obs[..., obs_dim] -> e[..., latent]."""
+        if obs.shape[-1] != self.obs_dim:
+            raise ValueError(f"observation width {obs.shape[-1]} != obs_dim {self.obs_dim}")
+        return self.net(obs[..., :ENCODER_CHANNELS])  # [..., 64]

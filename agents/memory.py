@@ -1,0 +1,73 @@
+"""Masked neighbour mean and the GRU memory update (GRUCell semantics)."""
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from agents.config import AgentConfig
+
+
+def normalized_adjacency(adjacency: torch.Tensor) -> torch.Tensor:
+    """Row-normalise a boolean adjacency: A[..., i, j] / deg(i); rows without neighbours stay 0.
+
+    adjacency[..., N, N] (bool or 0/1) -> float32 [..., N, N]; row i averages the senders j of i.
+    """
+    adj = adjacency.to(torch.float32)  # [..., N, N]
+    degree = adj.sum(dim=-1, keepdim=True)  # [..., N, 1]
+    return adj / degree.clamp_min(1.0)  # [..., N, N]
+
+
+def neighbor_mean(h: torch.Tensor, adjacency: torch.Tensor) -> torch.Tensor:
+    """Mean of the neighbours' memories: h[B,N,64], adjacency[B,N,N] bool -> [B,N,64].
+
+    Zero for a robot without neighbours (the paper's masked mean). Row i of ``adjacency`` marks the
+    robots whose memory robot i receives.
+    """
+    if adjacency.shape[-1] != h.shape[-2] or adjacency.shape[-2] != h.shape[-2]:
+        raise ValueError(f"adjacency {tuple(adjacency.shape)} does not match memories {tuple(h.shape)}")
+    return torch.matmul(normalized_adjacency(adjacency).to(h.dtype), h)  # [B, N, 64]
+
+
+def gru_from_projections(gi: torch.Tensor, gh: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+    """GRUCell update from the input and hidden projections (gate order r, z, n as torch.nn.GRUCell).
+
+    gi = W_ih x + b_ih [..., 3H], gh = W_hh h + b_hh [..., 3H], h [..., H] -> h' [..., H].
+    Shared by the step path and the fused training unroll so both have identical semantics.
+    """
+    i_r, i_z, i_n = gi.chunk(3, dim=-1)  # 3 x [..., H]
+    h_r, h_z, h_n = gh.chunk(3, dim=-1)  # 3 x [..., H]
+    reset = torch.sigmoid(i_r + h_r)
+    update = torch.sigmoid(i_z + h_z)
+    candidate = torch.tanh(i_n + reset * h_n)
+    return candidate + update * (h - candidate)  # == (1 - z) n + z h
+
+
+class MemoryCell(nn.Module):
+    """GRU over the input [e, neighbour mean] with memory h (parameters laid out as torch GRUCell).
+
+    weight_ih is split by column: [:, :latent] multiplies e, [:, latent:] the neighbour mean, which
+    lets training project the (frozen) embeddings of all frames in one matmul.
+    """
+
+    def __init__(self, cfg: AgentConfig) -> None:
+        super().__init__()
+        self.latent = cfg.latent
+        self.cell = nn.GRUCell(cfg.latent + cfg.memory, cfg.memory)
+
+    def input_projection_e(self, e: torch.Tensor) -> torch.Tensor:
+        """e[..., latent] -> W_ih[:, :latent] e + b_ih  [..., 3H]."""
+        return F.linear(e, self.cell.weight_ih[:, : self.latent], self.cell.bias_ih)
+
+    def input_projection_mean(self, nbar: torch.Tensor) -> torch.Tensor:
+        """nbar[..., memory] -> W_ih[:, latent:] nbar  [..., 3H] (no bias)."""
+        return F.linear(nbar, self.cell.weight_ih[:, self.latent :])
+
+    def hidden_projection(self, h: torch.Tensor) -> torch.Tensor:
+        """h[..., memory] -> W_hh h + b_hh  [..., 3H]."""
+        return F.linear(h, self.cell.weight_hh, self.cell.bias_hh)
+
+    def forward(self, e: torch.Tensor, nbar: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        """One GRU step: e[...,64], nbar[...,64], h[...,64] -> h'[...,64]."""
+        gi = self.input_projection_e(e) + self.input_projection_mean(nbar)  # [..., 192]
+        return gru_from_projections(gi, self.hidden_projection(h), h)  # [..., 64]

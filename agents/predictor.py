@@ -1,0 +1,60 @@
+"""Role-conditioned recursive predictor h -> (Z_hat_{t+2}, Z_hat_{t+4}), 17 tokens x 65."""
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from agents.config import AgentConfig
+
+
+class CollectivePredictor(nn.Module):
+    """Forecasts every target token from the receiver's own memory h only.
+
+    First layer for token role k at horizon step s:
+        u = W_h h + b + role[k] + horizon[s] (+ W_z sg(z_{s-1,k}) for s > 0)
+    then GELU -> Linear(hidden, hidden) -> GELU -> Linear(hidden, hidden) -> GELU -> Linear(hidden, 65).
+    The role and horizon embeddings enter as additive biases, so W_h h is computed once per robot
+    and all 17 roles share one batched matmul per layer. The t+4 step reads the detached t+2 token
+    of the same role (stop-gradient through the first prediction).
+    60,481 parameters at paper widths.
+    """
+
+    def __init__(self, cfg: AgentConfig) -> None:
+        super().__init__()
+        self.n_tokens = cfg.n_tokens
+        self.token_dim = cfg.token_dim
+        self.n_horizons = cfg.n_horizons
+        self.in_memory = nn.Linear(cfg.memory, cfg.hidden)
+        self.role_embedding = nn.Parameter(torch.zeros(cfg.n_tokens, cfg.hidden))  # [17, 128]
+        self.horizon_embedding = nn.Parameter(torch.zeros(cfg.n_horizons, cfg.hidden))  # [2, 128]
+        self.in_previous = nn.Linear(cfg.token_dim, cfg.hidden, bias=False)
+        self.trunk = nn.Sequential(
+            nn.GELU(),
+            nn.Linear(cfg.hidden, cfg.hidden),
+            nn.GELU(),
+            nn.Linear(cfg.hidden, cfg.hidden),
+            nn.GELU(),
+            nn.Linear(cfg.hidden, cfg.token_dim),
+        )
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        """h[..., 64] -> Z_hat[..., n_horizons, 17, 65]."""
+        lead = h.shape[:-1]
+        base = self.in_memory(h.reshape(-1, h.shape[-1])).unsqueeze(-2)  # [M, 1, 128], once per robot
+        outputs: list[torch.Tensor] = []
+        previous: torch.Tensor | None = None
+        for step in range(self.n_horizons):
+            # Role + horizon bias is tiny ([17, 128]); adding it to the broadcast base is the only
+            # full-size add of the first layer.
+            pre = base + (self.role_embedding + self.horizon_embedding[step])  # [M, 17, 128]
+            if previous is not None:
+                # One GEMM that accumulates W_z sg(z_{t+2}) onto pre (beta = 1).
+                pre = torch.addmm(
+                    pre.reshape(-1, pre.shape[-1]), previous.detach().reshape(-1, self.token_dim),
+                    self.in_previous.weight.t(),
+                ).reshape(pre.shape)  # [M, 17, 128]
+            previous = self.trunk(pre)  # [M, 17, 65]
+            outputs.append(previous)
+        z = torch.stack(outputs, dim=-3)  # [M, H, 17, 65]
+        return z.reshape(*lead, self.n_horizons, self.n_tokens, self.token_dim)  # [..., H, 17, 65]

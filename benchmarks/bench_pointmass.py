@@ -1,0 +1,236 @@
+"""Benchmark of the batched point-mass simulator.
+
+Prints, in one run:
+1. robot-steps per second of the batched dynamics (``pointmass.advance``) and of a plain
+   per-robot Python loop of the same dynamics (written below), the loop's agreement with the
+   batched step, and the speed-up ratio (target >= 50x);
+2. the wall time of the paper split family through ``simulate`` (labels every frame included;
+   target < 60 s) and the regime spread over the generated splits;
+3. the wall time of ``swarm-data --preset paper --out <tmpdir>`` when that command works.
+
+Usage: python benchmarks/bench_pointmass.py [--quick] [--repeats R] [--seed S]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+from physics_server.collective import format_regime_spread, regime_spread
+from physics_server.flocking import (A_MAX, K_WALL, L_ARRIVE, L_COH, R_SEP, V_CRUISE, W_SEP_MAX,
+                                     WALL_MARGIN, FlockingGains)
+from physics_server.graphs import restrict_to_active, small_world_adjacency
+from physics_server.pointmass import PointMassConfig, advance, simulate
+from physics_server.units import V_MAX, V_REF
+
+# Paper split family (Table "Label-efficiency data family"): (split, graph, sizes, episodes).
+PAPER_SPLITS = [("train", "small_world", (10, 18), 120), ("model_selection", "small_world", (10, 18), 30),
+                ("id_test", "small_world", (10, 18), 30), ("ring", "ring", (10, 18), 30),
+                ("mutual_knn", "mutual_knn", (10, 18), 30), ("size_ood", "small_world", (36, 72, 108), 27)]
+TASKS = ("flocking", "formation", "coverage")
+
+
+def reference_step(pos, vel, q, act, act_next, adj, gains, impulse, dt, n_avoid):
+    """The dynamics of ``pointmass.advance`` as a plain per-robot Python loop (lists of floats).
+
+    pos, vel, q, impulse: [E][N][2] lists; act, act_next: [E][N] bools; adj: [E][N][N] bools;
+    gains: [E][5] (alignment, cohesion, separation, cruise, task).
+    """
+    new_pos, new_vel = [], []
+    for e in range(len(pos)):
+        k_al, k_co, k_se, k_cr, k_task = gains[e]
+        n = len(pos[e])
+        ep_pos, ep_vel = [], []
+        for i in range(n):
+            px, py = pos[e][i]
+            vx, vy = vel[e][i]
+            nbrs = [j for j in range(n) if adj[e][i][j]][:4]
+            sx = sy = cx = cy = 0.0
+            for j in nbrs:
+                sx += vel[e][j][0] - vx
+                sy += vel[e][j][1] - vy
+                cx += pos[e][j][0] - px
+                cy += pos[e][j][1] - py
+            cnt = max(len(nbrs), 1)
+            others = sorted((((pos[e][j][0] - px) ** 2 + (pos[e][j][1] - py) ** 2, j)
+                             for j in range(n) if j != i and act[e][i] and act[e][j]))
+            rx = ry = 0.0
+            for _, j in others[:min(n_avoid, n - 1)]:
+                dx, dy = pos[e][j][0] - px, pos[e][j][1] - py
+                d = max(math.hypot(dx, dy), 1e-9)
+                w = min(max(R_SEP / d - 1.0, 0.0), W_SEP_MAX)
+                rx -= w * dx / d
+                ry -= w * dy / d
+            speed = math.hypot(vx, vy)
+            hx, hy = (vx / speed, vy / speed) if speed > 1e-9 else (0.0, 0.0)
+            qx, qy = q[e][i]
+            qn = max(math.hypot(qx, qy), L_ARRIVE)
+            ax = (k_al * sx / cnt + k_co * cx / cnt / L_COH + k_se * rx
+                  + k_cr * (V_CRUISE - speed) * hx + k_task * (V_CRUISE * qx / qn - vx))
+            ay = (k_al * sy / cnt + k_co * cy / cnt / L_COH + k_se * ry
+                  + k_cr * (V_CRUISE - speed) * hy + k_task * (V_CRUISE * qy / qn - vy))
+            an = math.hypot(ax, ay)
+            if an > A_MAX:
+                ax, ay = ax * A_MAX / an, ay * A_MAX / an
+            for axis, p in enumerate((px, py)):
+                wall = K_WALL * (max(WALL_MARGIN - p, 0.0) - max(p - (1 - WALL_MARGIN), 0.0)) / WALL_MARGIN
+                if axis == 0:
+                    ax += wall
+                else:
+                    ay += wall
+            nvx = vx + dt * ax + impulse[e][i][0]
+            nvy = vy + dt * ay + impulse[e][i][1]
+            ns = math.hypot(nvx, nvy)
+            if ns > V_MAX:
+                nvx, nvy = nvx * V_MAX / ns, nvy * V_MAX / ns
+            if not (act[e][i] and act_next[e][i]):
+                nvx = nvy = 0.0
+            npx, npy = px + dt * V_REF * nvx, py + dt * V_REF * nvy
+            if not 0.0 <= npx <= 1.0:
+                nvx, npx = 0.0, min(max(npx, 0.0), 1.0)
+            if not 0.0 <= npy <= 1.0:
+                nvy, npy = 0.0, min(max(npy, 0.0), 1.0)
+            ep_pos.append([npx, npy])
+            ep_vel.append([nvx, nvy])
+        new_pos.append(ep_pos)
+        new_vel.append(ep_vel)
+    return new_pos, new_vel
+
+
+def bench_step(n_ep: int, n: int, steps: int, repeats: int, seed: int) -> None:
+    """Batched vs per-robot loop on the same small-world states, flocking task."""
+    rng = np.random.default_rng(seed)
+    pos0 = rng.uniform(0.3, 0.6, size=(n_ep, n, 2))
+    vel0 = rng.normal(0.0, 1.0, size=(n_ep, n, 2))
+    act = np.ones((n_ep, n), dtype=bool)
+    adj = restrict_to_active(np.stack([small_world_adjacency(n, rng) for _ in range(n_ep)]), act)
+    gains_arr = np.tile([0.9, 0.12, 1.8, 0.55, 0.3], (n_ep, 1))
+    gains = FlockingGains(*(gains_arr[:, k:k + 1] for k in range(5)))
+    q = np.broadcast_to([1.0, 0.0], pos0.shape).copy()
+    noise = rng.normal(0.0, 0.02, size=(steps, n_ep, n, 2))
+
+    def run_batched():
+        pos, vel = pos0, vel0
+        for t in range(steps):
+            pos, vel = advance(pos, vel, q, act, act, adj, gains, noise[t], 0.1, 4)
+        return pos, vel
+
+    def run_loop():
+        pos, vel = pos0.tolist(), vel0.tolist()
+        a, g, ql, ad = act.tolist(), gains_arr.tolist(), q.tolist(), adj.tolist()
+        for t in range(steps):
+            pos, vel = reference_step(pos, vel, ql, a, a, ad, g, noise[t].tolist(), 0.1, 4)
+        return np.array(pos), np.array(vel)
+
+    t_batched, t_loop = [], []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        pb, vb = run_batched()
+        t_batched.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        pl, vl = run_loop()
+        t_loop.append(time.perf_counter() - t0)
+    robot_steps = n_ep * n * steps
+    rate_b = robot_steps / float(np.median(t_batched))
+    rate_l = robot_steps / float(np.median(t_loop))
+    dev = max(np.abs(pb - pl).max(), np.abs(vb - vl).max())
+    # The simulator itself on one realistic call (20 episodes x 18 robots x 200 steps, labels too).
+    t_sim = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        simulate(PointMassConfig(), task="flocking", n_robots=n, graph="small_world",
+                 n_episodes=20, rng=np.random.default_rng(seed))
+        t_sim.append(time.perf_counter() - t0)
+    rate_s = 20 * n * PointMassConfig().steps / float(np.median(t_sim))
+    print(f"[dynamics] N={n}, median of {repeats}")
+    print(f"  per-robot Python loop (E={n_ep}, {steps} steps)  : {rate_l:12,.0f} robot-steps/s")
+    print(f"  batched advance() on the same states           : {rate_b:12,.0f} robot-steps/s "
+          f"({rate_b / rate_l:.1f}x)")
+    print(f"  simulate() E=20 x 200 steps, labels included   : {rate_s:12,.0f} robot-steps/s "
+          f"({rate_s / rate_l:.1f}x; target >= 50x)")
+    print(f"  max |advance - loop| after {steps} steps        : {dev:.2e} (same dynamics)")
+
+
+def bench_split_family(episode_scale: float, seed: int, repeats: int) -> None:
+    """Simulate the paper split family (labels included), print wall time and regime spread."""
+    cfg = PointMassConfig()
+    times, all_labels, robot_steps = [], [], 0
+    for rep in range(repeats):
+        rng = np.random.default_rng(seed)
+        per_split: dict[str, list[np.ndarray]] = {}
+        t0 = time.perf_counter()
+        for split, graph, sizes, total in PAPER_SPLITS:
+            combos = [(task, n) for task in TASKS for n in sizes]
+            count = max(1, int(round(total * episode_scale)))
+            per_combo = np.full(len(combos), count // len(combos))
+            per_combo[:count % len(combos)] += 1
+            for (task, n), e in zip(combos, per_combo):
+                if e == 0:
+                    continue
+                batch = simulate(cfg, task=task, n_robots=n, graph=graph, n_episodes=int(e), rng=rng)
+                per_split.setdefault(split, []).append(batch.labels)
+                if rep == 0:
+                    robot_steps += int(e) * n * cfg.steps
+        times.append(time.perf_counter() - t0)
+        all_labels = per_split
+    wall = float(np.median(times))
+    print(f"[split family] episode scale {episode_scale:g}, median of {repeats}: {wall:.2f} s "
+          f"for {robot_steps:,} robot-steps with labels ({robot_steps / wall:,.0f} robot-steps/s; "
+          f"target < 60 s at scale 1)")
+    for split in ("train", "size_ood", "mutual_knn"):
+        labels = np.concatenate(all_labels[split])
+        print(f"regime spread, split {split}:")
+        print(format_regime_spread(regime_spread(labels)))
+
+
+def bench_swarm_data(timeout_s: float) -> None:
+    """Wall time of `swarm-data --preset paper` if that command works."""
+    exe = shutil.which("swarm-data")
+    if exe is None:
+        print("[swarm-data] skipped: command not found")
+        return
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        try:
+            proc = subprocess.run([exe, "--preset", "paper", "--out", f"{tmp}/data"],
+                                  capture_output=True, text=True, timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            print(f"[swarm-data] skipped: exceeded {timeout_s:.0f} s")
+            return
+        wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        last = (proc.stderr.strip() or proc.stdout.strip()).splitlines()[-1:] or ["(no output)"]
+        print(f"[swarm-data] skipped: exit code {proc.returncode}: {last[0][:200]}")
+        return
+    print(f"[swarm-data] --preset paper: {wall:.2f} s wall (target < 60 s)")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="small sizes, one repeat, no swarm-data")
+    parser.add_argument("--repeats", type=int, default=None, help="timing repeats (median)")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    repeats = args.repeats or (1 if args.quick else 3)
+    if repeats < 1:
+        parser.error("--repeats must be >= 1")
+    if args.quick:
+        bench_step(n_ep=2, n=18, steps=10, repeats=repeats, seed=args.seed)
+        bench_split_family(episode_scale=0.1, seed=args.seed, repeats=repeats)
+        print("[swarm-data] skipped: --quick")
+    else:
+        bench_step(n_ep=20, n=18, steps=20, repeats=repeats, seed=args.seed)
+        bench_split_family(episode_scale=1.0, seed=args.seed, repeats=repeats)
+        bench_swarm_data(timeout_s=600)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,149 @@
+"""PyBullet world of cf2x drones: rotor forces, drag, and batched state reads.
+
+Each physics step costs, per drone, the two unavoidable state reads (pose, velocity) and exactly
+two force calls (one world-frame force at the centre of mass = total thrust + drag, one world-frame
+torque = rotor moments); everything between them is one numpy pass over all drones. Every PyBullet
+call names its ``physicsClientId``, so several worlds can live in one process.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet as p
+
+from physics_server.crazyflie import params as cf
+from physics_server.crazyflie.control import quat_to_matrix
+
+
+@dataclass
+class DroneStates:
+    """Kinematic state of all drones, world frame: pos/vel/ang_vel ``[N, 3]``, quat ``[N, 4]`` (x,y,z,w),
+    rotation ``[N, 3, 3]`` (body -> world, computed once per read for the forces and the controller)."""
+
+    pos: np.ndarray
+    quat: np.ndarray
+    vel: np.ndarray
+    ang_vel: np.ndarray
+    rotation: np.ndarray
+
+
+def rotor_wrench(rpm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Collective thrust ``[N]`` (N) and body-frame torque ``[N, 3]`` (N m) of rotor speeds ``[N, 4]`` (RPM)."""
+    rpm_sq = np.square(rpm)  # [N, 4]
+    forces = cf.KF * rpm_sq  # [N, 4], thrust per rotor along body z
+    torque = np.stack(
+        [
+            forces @ cf.ROTOR_XY[:, 1],  # roll: r_y * F
+            -(forces @ cf.ROTOR_XY[:, 0]),  # pitch: -r_x * F
+            (cf.KM * rpm_sq) @ cf.ROTOR_SPIN,  # yaw: rotor reaction torques
+        ],
+        axis=1,
+    )  # [N, 3]
+    return forces.sum(axis=1), torque
+
+
+def drag_force(rotation: np.ndarray, vel: np.ndarray, rpm: np.ndarray) -> np.ndarray:
+    """Linear rotor drag in the world frame ``[N, 3]``.
+
+    F_body = -DRAG_COEFF * (sum of rotor speeds in rad/s) * v_body (Foerster 2015): proportional to
+    the velocity, opposing it, and scaled by how fast the rotors spin.
+
+    Args:
+        rotation: body -> world rotation matrices ``[N, 3, 3]``.
+        vel: world velocity ``[N, 3]``.
+        rpm: rotor speeds ``[N, 4]``.
+    """
+    omega_sum = np.sum(rpm, axis=1) * (2.0 * np.pi / 60.0)  # [N], rad/s
+    vel_body = np.einsum("nji,nj->ni", rotation, vel)  # [N, 3], R^T v
+    force_body = -cf.DRAG_COEFF * omega_sum[:, None] * vel_body  # [N, 3]
+    return np.einsum("nij,nj->ni", rotation, force_body)  # [N, 3]
+
+
+class CrazyflieWorld:
+    """A PyBullet client holding a ground plane and ``n_drones`` cf2x bodies.
+
+    Args:
+        n_drones: number of drones.
+        physics_hz: physics rate (one ``stepSimulation`` per ``1 / physics_hz`` s).
+        gui: open a PyBullet window instead of the headless DIRECT client.
+        drag: apply rotor drag.
+    """
+
+    def __init__(self, n_drones: int, physics_hz: int, *, gui: bool = False, drag: bool = True) -> None:
+        if n_drones < 1:
+            raise ValueError(f"n_drones must be >= 1, got {n_drones}")
+        self.n_drones = n_drones
+        self.physics_hz = physics_hz
+        self.drag = drag
+        self.client = p.connect(p.GUI if gui else p.DIRECT)
+        if self.client < 0:
+            raise RuntimeError("could not connect to PyBullet")
+        self.drone_ids: list[int] = []
+        self.states = DroneStates(np.zeros((n_drones, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (n_drones, 1)),
+                                  np.zeros((n_drones, 3)), np.zeros((n_drones, 3)),
+                                  np.tile(np.eye(3), (n_drones, 1, 1)))
+
+    def reset(self, positions: np.ndarray) -> DroneStates:
+        """Rebuild the world from scratch with drones at rest at ``positions`` ``[N, 3]`` (m).
+
+        A full ``resetSimulation`` (rather than moving the old bodies) keeps PyBullet's internal
+        caches identical between episodes, which is what makes runs repeatable.
+        """
+        cid = self.client
+        p.resetSimulation(physicsClientId=cid)
+        p.setPhysicsEngineParameter(fixedTimeStep=1.0 / self.physics_hz, deterministicOverlappingPairs=1,
+                                    physicsClientId=cid)
+        p.setGravity(0.0, 0.0, -cf.GRAVITY, physicsClientId=cid)
+        plane_shape = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=cid)
+        p.createMultiBody(baseMass=0.0, baseCollisionShapeIndex=plane_shape, physicsClientId=cid)
+        self.drone_ids = []
+        for xyz in np.asarray(positions, dtype=float).tolist():
+            body = p.loadURDF(str(cf.URDF_PATH), xyz, [0.0, 0.0, 0.0, 1.0],
+                              flags=p.URDF_USE_INERTIA_FROM_FILE, physicsClientId=cid)
+            # Drag is modelled explicitly; PyBullet's default velocity damping would add a second one.
+            p.changeDynamics(body, -1, linearDamping=0.0, angularDamping=0.0, physicsClientId=cid)
+            self.drone_ids.append(body)
+        return self.read_states()
+
+    def read_states(self) -> DroneStates:
+        """Read pose and velocity of every drone (two PyBullet calls per drone) into ``self.states``."""
+        cid = self.client
+        # One flat row per drone and one np.array call per read kind keeps the per-drone overhead
+        # down to the two unavoidable PyBullet calls.
+        poses = np.array([xyz + quat for xyz, quat in
+                          (p.getBasePositionAndOrientation(b, physicsClientId=cid) for b in self.drone_ids)])  # [N, 7]
+        vels = np.array([lin + ang for lin, ang in
+                         (p.getBaseVelocity(b, physicsClientId=cid) for b in self.drone_ids)])  # [N, 6]
+        quat = poses[:, 3:]  # [N, 4]
+        self.states = DroneStates(pos=poses[:, :3], quat=quat, vel=vels[:, :3], ang_vel=vels[:, 3:],
+                                  rotation=quat_to_matrix(quat))
+        return self.states
+
+    def step(self, rpm: np.ndarray) -> DroneStates:
+        """Apply rotor speeds ``[N, 4]`` (RPM) for one physics step and return the new states."""
+        cid = self.client
+        s = self.states
+        rotation = s.rotation  # [N, 3, 3]
+        thrust, torque_body = rotor_wrench(rpm)
+        force = rotation[:, :, 2] * thrust[:, None]  # [N, 3], thrust along body z
+        if self.drag:
+            force += drag_force(rotation, s.vel, rpm)
+        torque = np.einsum("nij,nj->ni", rotation, torque_body)  # [N, 3], world frame
+        for body, f, pos, tau in zip(self.drone_ids, force.tolist(), s.pos.tolist(), torque.tolist()):
+            # At the centre of mass, so the force adds no moment of its own.
+            p.applyExternalForce(body, -1, f, pos, p.WORLD_FRAME, physicsClientId=cid)
+            p.applyExternalTorque(body, -1, tau, p.WORLD_FRAME, physicsClientId=cid)
+        p.stepSimulation(physicsClientId=cid)
+        return self.read_states()
+
+    def dynamics_info(self, drone: int = 0) -> tuple:
+        """PyBullet's ``getDynamicsInfo`` of one drone's base (mass, friction, local inertia, ...)."""
+        return p.getDynamicsInfo(self.drone_ids[drone], -1, physicsClientId=self.client)
+
+    def close(self) -> None:
+        """Disconnect the PyBullet client (idempotent)."""
+        if self.client >= 0:
+            p.disconnect(physicsClientId=self.client)
+            self.client = -1

@@ -1,0 +1,346 @@
+"""Batched 2-D point-mass swarm: episodes x robots, numpy, vectorised over both.
+
+Dynamics per model step (dt = 0.1 s), for every active robot, in the normalised frame:
+
+    a    = flocking_acceleration(neighbours from the communication graph, separation from the
+           n_avoid nearest sensed robots, task vector, episode gains) + wall containment
+    v'   = clip_norm(v + dt a + kick + process_noise * xi,  V_MAX),   xi ~ N(0, I)
+    p'   = p + dt V_REF v',   then clipped to [0, 1]^2 (the outward velocity component is zeroed)
+
+Inactive robots are frozen (v = 0), have no edges, are not sensed and are excluded from labels.
+Frame t of an episode stores the state before step t; labels[t] = collective_state(frame t).
+Randomised per episode (all from the caller's Generator): initial layout (flock / mill / split /
+scatter), gains (uniform in the configured ranges, or exactly nominal with nominal_gain_prob),
+task gain (task's range), targets, the small-world graph, robot dropouts (and rejoins) and
+velocity kicks to a random subset of robots.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+
+import numpy as np
+
+from physics_server.collective import collective_state
+from physics_server.flocking import (FlockingGains, arena_containment_acceleration,
+                                     flocking_acceleration)
+from physics_server.graphs import (KNN_K, MAX_DEGREE, get_graph, mutual_from_nearest,
+                                   neighbour_slots, restrict_to_active)
+from physics_server.observation import build_observation
+from physics_server.tasks import get_task
+from physics_server.units import DT, EPISODE_STEPS, V_MAX, V_REF
+
+LAYOUTS: tuple[str, ...] = ("flock", "mill", "split", "scatter")
+LAYOUT_GAIN_SCALES: dict[str, tuple[float, float, float, float, float]] = {
+    # multipliers of the drawn (alignment, cohesion, separation, cruise, task) gains
+    "flock": (1.0, 1.0, 1.0, 1.0, 1.0),
+    "mill": (0.05, 1.0, 1.0, 1.0, 0.05),    # self-propelled + attraction, ~no alignment -> mills
+    "split": (1.0, 0.3, 1.0, 1.0, 0.5),     # weak cohesion lets the two halves separate
+    "scatter": (1.0, 0.5, 1.0, 1.0, 1.0),   # spread-out start, weaker cohesion
+}
+"""Why: each layout is paired with gains that let its regime (flocking, milling, fragmenting,
+losing connectivity) develop; nominal-gain episodes keep the nominal law gains unscaled."""
+
+
+@dataclass(frozen=True)
+class PointMassConfig:
+    """Configuration of the point-mass world (paper defaults). Ranges are (low, high) uniform."""
+
+    steps: int = EPISODE_STEPS
+    dt: float = DT
+    process_noise: float = 0.02          # std of the velocity noise added per step
+    alignment_range: tuple[float, float] = (0.2, 1.6)
+    cohesion_range: tuple[float, float] = (0.02, 0.5)
+    separation_range: tuple[float, float] = (1.0, 2.6)
+    cruise_range: tuple[float, float] = (0.2, 0.9)
+    nominal_gain_prob: float = 0.2       # episodes that use exactly (0.9, 0.12, 1.8, 0.55)
+    layout_weights: tuple[float, float, float, float] = (0.3, 0.3, 0.2, 0.2)  # LAYOUTS order
+    initial_speed_range: tuple[float, float] = (0.5, 1.2)
+    layout_spacing: float = 0.07         # arena units between robots in a compact layout
+    dropout_episode_prob: float = 0.4    # episodes in which robots drop out
+    dropout_max_fraction: float = 0.3    # at most this fraction of robots drops out
+    rejoin_prob: float = 0.3             # a dropped robot comes back later with this probability
+    kick_episode_prob: float = 0.5       # episodes with velocity kicks
+    kick_max_count: int = 2              # kicks per kicked episode: 1..kick_max_count
+    kick_fraction_range: tuple[float, float] = (0.2, 0.6)  # fraction of robots kicked together
+    kick_speed_range: tuple[float, float] = (0.8, 2.0)     # kick magnitude, normalised speed
+    n_avoid: int = 4                     # nearest sensed robots used for separation
+
+    def __post_init__(self) -> None:
+        if self.steps < 1 or self.dt <= 0 or self.process_noise < 0:
+            raise ValueError("steps must be >= 1, dt > 0 and process_noise >= 0")
+        for name in ("alignment_range", "cohesion_range", "separation_range", "cruise_range",
+                     "initial_speed_range", "kick_fraction_range", "kick_speed_range"):
+            lo, hi = getattr(self, name)
+            if not 0 <= lo <= hi:
+                raise ValueError(f"{name} must satisfy 0 <= low <= high, got {(lo, hi)}")
+        for name in ("nominal_gain_prob", "dropout_episode_prob", "dropout_max_fraction",
+                     "rejoin_prob", "kick_episode_prob"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must lie in [0, 1], got {getattr(self, name)}")
+        if len(self.layout_weights) != len(LAYOUTS) or min(self.layout_weights) < 0 \
+                or sum(self.layout_weights) <= 0:
+            raise ValueError(f"layout_weights needs {len(LAYOUTS)} non-negative weights {LAYOUTS}")
+        if self.n_avoid < 0 or self.kick_max_count < 1:
+            raise ValueError("n_avoid must be >= 0 and kick_max_count >= 1")
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "PointMassConfig":
+        """Build from a mapping (lists become tuples); unknown keys are an error."""
+        known = {f.name: f for f in fields(cls)}
+        unknown = sorted(set(values) - set(known))
+        if unknown:
+            raise ValueError(f"unknown PointMassConfig key(s) {unknown}; known: {sorted(known)}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+
+    def to_dict(self) -> dict:
+        """Plain-dict form (round-trips through from_dict)."""
+        return asdict(self)
+
+
+@dataclass
+class EpisodeBatch:
+    """E episodes of T frames and N robots (fields and dtypes as in docs/contracts.md)."""
+
+    positions: np.ndarray     # [E, T, N, 2] float32
+    velocities: np.ndarray    # [E, T, N, 2] float32
+    task_vectors: np.ndarray  # [E, T, N, 2] float32 (0 for inactive robots)
+    active: np.ndarray        # [E, T, N] bool
+    adjacency: np.ndarray     # [E, T, N, N] bool
+    targets: np.ndarray       # [E, N, 2] float32 (NaN for flocking)
+    labels: np.ndarray        # [E, T, 10] float32
+    gains: np.ndarray         # [E, 4] float32 (alignment, cohesion, separation, cruise)
+
+    def observations(self) -> np.ndarray:
+        """Observations [E, T, N, 10] float32 (physics_server.observation)."""
+        return build_observation(self.positions, self.velocities, self.task_vectors, self.active)
+
+
+def pair_distances2(pos: np.ndarray, active: np.ndarray) -> np.ndarray:
+    """Squared distances [E, N, N] between active robots; inf for self pairs and inactive robots."""
+    n = active.shape[-1]
+    d2 = ((pos[:, None, :, 0] - pos[:, :, None, 0]) ** 2
+          + (pos[:, None, :, 1] - pos[:, :, None, 1]) ** 2)  # [E, N, N]
+    valid = active[:, :, None] & active[:, None, :] & ~np.eye(n, dtype=bool)  # [E, N, N]
+    return np.where(valid, d2, np.inf)
+
+
+def nearest_slots(dist2: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """Indices [E, N, M] and mask [E, N, M] of each robot's m nearest robots (any order).
+
+    dist2 from ``pair_distances2``; slots beyond the available robots have mask False.
+    """
+    m = min(m, dist2.shape[-1] - 1)
+    if m <= 0:
+        empty = np.zeros(dist2.shape[:-1] + (0,), dtype=np.int64)
+        return empty, empty.astype(bool)
+    idx = np.argpartition(dist2, m - 1, axis=-1)[..., :m]  # [E, N, M]
+    return idx, np.take_along_axis(dist2, idx, axis=-1) < np.inf
+
+
+def slot_acceleration(pos: np.ndarray, vel: np.ndarray, task_vec: np.ndarray,
+                      nbr_idx: np.ndarray, nbr_mask: np.ndarray, avoid_idx: np.ndarray,
+                      avoid_mask: np.ndarray, gains: FlockingGains) -> np.ndarray:
+    """Flocking law [E, N, 2] from neighbour slots [E, N, K] and separation slots [E, N, M]."""
+    n_ep, n = pos.shape[:2]
+    offset = (np.arange(n_ep) * n)[:, None, None]  # [E, 1, 1]; flat gathers are cheaper
+    flat_pos, flat_vel = pos.reshape(-1, 2), vel.reshape(-1, 2)  # [E*N, 2]
+    rel_pos = flat_pos[nbr_idx + offset] - pos[:, :, None, :]  # [E, N, K, 2]
+    rel_vel = flat_vel[nbr_idx + offset] - vel[:, :, None, :]  # [E, N, K, 2]
+    avoid_rel = flat_pos[avoid_idx + offset] - pos[:, :, None, :]  # [E, N, M, 2]
+    return flocking_acceleration(rel_pos, rel_vel, nbr_mask, vel, task_vec, gains,
+                                 avoid_rel_pos=avoid_rel, avoid_mask=avoid_mask)
+
+
+def swarm_acceleration(pos: np.ndarray, vel: np.ndarray, task_vec: np.ndarray,
+                       active: np.ndarray, adjacency: np.ndarray, gains: FlockingGains,
+                       n_avoid: int) -> np.ndarray:
+    """Flocking-law acceleration of every robot [E, N, 2] (without the wall term).
+
+    pos, vel, task_vec: [E, N, 2]; active: [E, N]; adjacency: [E, N, N] (active robots only);
+    gains broadcast to [E, N]. Neighbour tensors are gathered from the adjacency (K = MAX_DEGREE
+    slots); separation uses the n_avoid nearest active robots. A single robot calling
+    flocking_acceleration with its own neighbours and nearest robots gets the same row.
+    """
+    idx, mask = neighbour_slots(adjacency, MAX_DEGREE)  # [E, N, K]
+    avoid_idx, avoid_mask = nearest_slots(pair_distances2(pos, active), n_avoid)  # [E, N, M]
+    return slot_acceleration(pos, vel, task_vec, idx, mask, avoid_idx, avoid_mask, gains)
+
+
+def integrate(pos: np.ndarray, vel: np.ndarray, acc: np.ndarray, active: np.ndarray,
+              active_next: np.ndarray, impulse: np.ndarray,
+              dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Apply the law acceleration acc [E, N, 2] plus walls, impulse, limits: (pos', vel').
+
+    impulse [E, N, 2] is added to the velocity (kicks + process noise). Robots inactive now or
+    at the next frame stop (v' = 0); positions are clipped to the arena and the velocity of a
+    robot that hit a wall is zeroed.
+    """
+    vel = vel + dt * (acc + arena_containment_acceleration(pos)) + impulse  # [E, N, 2]
+    speed = np.sqrt((vel ** 2).sum(axis=-1, keepdims=True))  # [E, N, 1]
+    vel = vel * np.minimum(1.0, V_MAX / np.maximum(speed, 1e-9))
+    vel = np.where((active & active_next)[..., None], vel, 0.0)  # dropped robots stop
+    pos = pos + dt * V_REF * vel
+    outside = (pos < 0.0) | (pos > 1.0)  # [E, N, 2]
+    return np.clip(pos, 0.0, 1.0), np.where(outside, 0.0, vel)
+
+
+def advance(pos: np.ndarray, vel: np.ndarray, task_vec: np.ndarray, active: np.ndarray,
+            active_next: np.ndarray, adjacency: np.ndarray, gains: FlockingGains,
+            impulse: np.ndarray, dt: float, n_avoid: int) -> tuple[np.ndarray, np.ndarray]:
+    """One model step of every robot from an adjacency [E, N, N]: returns (pos', vel') [E, N, 2]."""
+    acc = swarm_acceleration(pos, vel, task_vec, active, adjacency, gains, n_avoid)  # [E, N, 2]
+    return integrate(pos, vel, acc, active, active_next, impulse, dt)
+
+
+def _initial_layout(layout: str, n: int, task: str, cfg: PointMassConfig,
+                    rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Initial positions and velocities [N, 2] of one episode."""
+    # Flocking cruises along +x, so it starts in the left part of the arena.
+    x_range = (0.15, 0.45) if task == "flocking" else (0.25, 0.75)
+    centre = np.array([rng.uniform(*x_range), rng.uniform(0.25, 0.75)])  # [2]
+    speed = rng.uniform(*cfg.initial_speed_range, size=n)  # [N]
+    radius = np.clip(cfg.layout_spacing * np.sqrt(n) * 0.6, 0.05, 0.3)
+    ang = rng.uniform(0.0, 2 * np.pi, size=n)  # [N]
+    if layout == "flock":
+        r = radius * np.sqrt(rng.uniform(size=n))  # [N]
+        pos = centre + r[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=-1)
+        heading = rng.uniform(0.0, 2 * np.pi) + rng.normal(0.0, 0.4, size=n)  # [N]
+    elif layout == "mill":
+        r = rng.uniform(0.6, 1.0, size=n) * max(radius * 1.5, 0.1)  # [N] annulus
+        pos = centre + r[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=-1)
+        heading = ang + rng.choice([-1.0, 1.0]) * np.pi / 2 + rng.normal(0.0, 0.2, size=n)
+    elif layout == "split":
+        axis_ang = rng.uniform(0.0, 2 * np.pi)
+        axis = np.array([np.cos(axis_ang), np.sin(axis_ang)])  # [2]
+        side = np.where(rng.uniform(size=n) < 0.5, -1.0, 1.0)  # [N]
+        r = 0.6 * radius * np.sqrt(rng.uniform(size=n))  # [N]
+        pos = (centre + side[:, None] * (0.6 * radius + 0.03) * axis
+               + r[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=-1))
+        spread = rng.uniform(0.0, 0.8)
+        heading = axis_ang + np.where(side > 0, 0.0, np.pi) + side * spread + rng.normal(0, 0.2, n)
+    elif layout == "scatter":
+        pos = rng.uniform(0.1, 0.9, size=(n, 2))
+        heading = ang
+    else:
+        raise ValueError(f"unknown layout {layout!r}; known: {', '.join(LAYOUTS)}")
+    vel = speed[:, None] * np.stack([np.cos(heading), np.sin(heading)], axis=-1)  # [N, 2]
+    return np.clip(pos, 0.02, 0.98), vel
+
+
+def _episode_gains(cfg: PointMassConfig, layouts: np.ndarray,
+                   rng: np.random.Generator) -> np.ndarray:
+    """Per-episode law gains [E, 4]: uniform in the ranges times the layout's scales, or exactly
+    nominal with nominal_gain_prob. layouts: [E] indices into LAYOUTS."""
+    n_ep = len(layouts)
+    ranges = np.array([cfg.alignment_range, cfg.cohesion_range, cfg.separation_range,
+                       cfg.cruise_range])  # [4, 2]
+    scales = np.array([LAYOUT_GAIN_SCALES[name][:4] for name in LAYOUTS])[layouts]  # [E, 4]
+    drawn = rng.uniform(ranges[:, 0], ranges[:, 1], size=(n_ep, 4)) * scales  # [E, 4]
+    nominal = FlockingGains().as_array()  # [4]
+    use_nominal = rng.uniform(size=n_ep) < cfg.nominal_gain_prob  # [E]
+    return np.where(use_nominal[:, None], nominal, drawn)
+
+
+def _dropout_schedule(cfg: PointMassConfig, n_ep: int, n: int, steps: int,
+                      rng: np.random.Generator) -> np.ndarray:
+    """Active flags [E, T, N]: some robots drop out at a random frame and may rejoin."""
+    active = np.ones((n_ep, steps, n), dtype=bool)
+    max_drop = int(np.floor(cfg.dropout_max_fraction * n))
+    frames = np.arange(steps)
+    for e in range(n_ep):
+        if max_drop < 1 or rng.uniform() >= cfg.dropout_episode_prob:
+            continue
+        who = rng.choice(n, size=int(rng.integers(1, max_drop + 1)), replace=False)  # [D]
+        start = rng.integers(steps // 20, max(steps - steps // 20, steps // 20 + 1), size=len(who))
+        back = np.where(rng.uniform(size=len(who)) < cfg.rejoin_prob,
+                        start + rng.integers(steps // 10, steps // 2 + 1, size=len(who)),
+                        steps)  # [D]
+        off = (frames[:, None] >= start[None, :]) & (frames[:, None] < back[None, :])  # [T, D]
+        active[e][:, who] &= ~off
+    return active
+
+
+def _kick_schedule(cfg: PointMassConfig, n_ep: int, n: int, steps: int,
+                   rng: np.random.Generator) -> np.ndarray:
+    """Velocity kicks [E, T, N, 2]: a random subset of robots pushed together in one direction."""
+    kicks = np.zeros((n_ep, steps, n, 2), dtype=np.float32)
+    for e in range(n_ep):
+        if rng.uniform() >= cfg.kick_episode_prob:
+            continue
+        for _ in range(int(rng.integers(1, cfg.kick_max_count + 1))):
+            t = int(rng.integers(steps // 10, max(steps - steps // 10, steps // 10 + 1)))
+            size = max(1, int(round(rng.uniform(*cfg.kick_fraction_range) * n)))
+            who = rng.choice(n, size=size, replace=False)
+            ang = rng.uniform(0.0, 2 * np.pi)
+            kicks[e, t, who] += rng.uniform(*cfg.kick_speed_range) * np.array([np.cos(ang), np.sin(ang)])
+    return kicks
+
+
+def simulate(cfg: PointMassConfig, *, task: str, n_robots: int, graph: str, n_episodes: int,
+             rng: np.random.Generator) -> EpisodeBatch:
+    """Simulate n_episodes episodes of n_robots robots; deterministic given ``rng``.
+
+    task: a name in physics_server.tasks; graph: a name in physics_server.graphs.
+    """
+    task_spec = get_task(task)
+    graph_kind = get_graph(graph)
+    if n_robots < 2 or n_episodes < 1:
+        raise ValueError(f"need n_robots >= 2 and n_episodes >= 1, got {n_robots}, {n_episodes}")
+    if not graph_kind.dynamic and graph == "small_world" and n_robots < 2 * (MAX_DEGREE // 2) + 1:
+        raise ValueError(f"small_world needs n_robots >= {MAX_DEGREE + 1}, got {n_robots}")
+    n_ep, n, steps = n_episodes, n_robots, cfg.steps
+
+    # --- per-episode randomisation (loops over episodes only, not over steps) ---
+    weights = np.asarray(cfg.layout_weights, dtype=np.float64)
+    layouts = rng.choice(len(LAYOUTS), size=n_ep, p=weights / weights.sum())  # [E]
+    pos = np.empty((n_ep, n, 2))
+    vel = np.empty((n_ep, n, 2))
+    targets = np.empty((n_ep, n, 2))
+    static_adj = np.zeros((n_ep, n, n), dtype=bool)
+    for e in range(n_ep):
+        pos[e], vel[e] = _initial_layout(LAYOUTS[layouts[e]], n, task, cfg, rng)
+        targets[e] = task_spec.assign_targets(pos[e], rng)
+        if not graph_kind.dynamic:
+            static_adj[e] = graph_kind.build(n, rng)
+    gains_arr = _episode_gains(cfg, layouts, rng)  # [E, 4]
+    task_scale = np.array([LAYOUT_GAIN_SCALES[name][4] for name in LAYOUTS])[layouts]  # [E]
+    task_gain = rng.uniform(*task_spec.task_gain_range, size=n_ep) * task_scale  # [E]
+    gains = FlockingGains(*(gains_arr[:, k:k + 1] for k in range(4)), task=task_gain[:, None])
+    active = _dropout_schedule(cfg, n_ep, n, steps, rng)  # [E, T, N]
+    kicks = _kick_schedule(cfg, n_ep, n, steps, rng)  # [E, T, N, 2]
+    noise = rng.normal(0.0, cfg.process_noise, size=(n_ep, steps, n, 2))  # [E, T, N, 2]
+
+    out_pos = np.empty((n_ep, steps, n, 2), dtype=np.float32)
+    out_vel = np.empty((n_ep, steps, n, 2), dtype=np.float32)
+    out_task = np.empty((n_ep, steps, n, 2), dtype=np.float32)
+    out_adj = np.empty((n_ep, steps, n, n), dtype=bool)
+    vel = np.where(active[:, 0, :, None], vel, 0.0)
+    ep = np.arange(n_ep)[:, None, None]  # [E, 1, 1]
+    if not graph_kind.dynamic:  # fixed graph: slots once, masked by the active set per step
+        static_idx, static_mask = neighbour_slots(static_adj, MAX_DEGREE)  # [E, N, K]
+    for t in range(steps):
+        act = active[:, t]  # [E, N]
+        dist2 = pair_distances2(pos, act)  # [E, N, N]
+        avoid_idx, avoid_mask = nearest_slots(dist2, cfg.n_avoid)  # [E, N, M]
+        if graph_kind.dynamic:  # mutual kNN from the same distances
+            knn_idx, knn_ok = ((avoid_idx, avoid_mask) if cfg.n_avoid == KNN_K
+                               else nearest_slots(dist2, KNN_K))  # [E, N, k]
+            adj, nbr_mask = mutual_from_nearest(knn_idx, knn_ok, n)  # [E, N, N], [E, N, k]
+            nbr_idx = knn_idx
+        else:
+            adj = restrict_to_active(static_adj, act)  # [E, N, N]
+            nbr_idx = static_idx
+            nbr_mask = static_mask & act[ep, static_idx] & act[..., None]  # [E, N, K]
+        q = np.where(act[..., None], task_spec.task_vectors(pos, targets), 0.0)  # [E, N, 2]
+        out_pos[:, t], out_vel[:, t], out_task[:, t], out_adj[:, t] = pos, vel, q, adj
+        acc = slot_acceleration(pos, vel, q, nbr_idx, nbr_mask, avoid_idx, avoid_mask, gains)
+        pos, vel = integrate(pos, vel, acc, act, active[:, min(t + 1, steps - 1)],
+                             kicks[:, t] + noise[:, t], cfg.dt)
+
+    labels = collective_state(out_pos, out_vel, active, out_task, task)  # [E, T, 10]
+    return EpisodeBatch(positions=out_pos, velocities=out_vel, task_vectors=out_task,
+                        active=active, adjacency=out_adj,
+                        targets=targets.astype(np.float32), labels=labels,
+                        gains=gains_arr.astype(np.float32))
+

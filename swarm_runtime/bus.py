@@ -1,0 +1,154 @@
+"""Zenoh plumbing: one router, every other process a client, all on tcp/127.0.0.1:PORT.
+
+Multicast scouting and gossip are off and endpoints explicit (peer mode does not scale past a few
+dozen processes). ``Keys`` builds every key of a run under ``csjepa/<run_id>/``. ``open_client``
+returns a session that the caller must close (``closing`` does it): a callback subscriber left
+open hangs the interpreter at exit. Never fork a process after opening a session in it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import socket
+import time
+
+import zenoh
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that is free right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def endpoint(port: int) -> str:
+    """The one Zenoh endpoint of a run."""
+    return f"tcp/127.0.0.1:{port}"
+
+
+def _base_config(mode: str) -> zenoh.Config:
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", json.dumps(mode))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    cfg.insert_json5("scouting/gossip/enabled", "false")
+    return cfg
+
+
+def router_config(port: int) -> zenoh.Config:
+    """Config of the run's router: listens on the run endpoint only."""
+    cfg = _base_config("router")
+    cfg.insert_json5("listen/endpoints", json.dumps([endpoint(port)]))
+    return cfg
+
+
+def client_config(port: int) -> zenoh.Config:
+    """Config of a client: connects to the run's router, listens nowhere."""
+    cfg = _base_config("client")
+    cfg.insert_json5("connect/endpoints", json.dumps([endpoint(port)]))
+    cfg.insert_json5("listen/endpoints", "[]")
+    # Fail fast if the router is not there (instead of retrying forever).
+    cfg.insert_json5("connect/timeout_ms", "5000")
+    cfg.insert_json5("connect/exit_on_failure", "true")
+    return cfg
+
+
+def open_client(port: int, retries: int = 50, wait_s: float = 0.1) -> zenoh.Session:
+    """Open a client session to the router on ``port``, retrying while the router starts."""
+    last: Exception | None = None
+    for _ in range(retries):
+        try:
+            return zenoh.open(client_config(port))
+        except zenoh.ZError as exc:  # router not listening yet
+            last = exc
+            time.sleep(wait_s)
+    raise ConnectionError(f"cannot reach the Zenoh router on {endpoint(port)}: {last}")
+
+
+@contextlib.contextmanager
+def closing(session: zenoh.Session):
+    """Close the session on exit whatever happens."""
+    try:
+        yield session
+    finally:
+        with contextlib.suppress(Exception):
+            session.close()
+
+
+class Keys:
+    """Key expressions of one run (DESIGN.md "Bus contract")."""
+
+    def __init__(self, run_id: str):
+        self.run_id = run_id
+        self.root = f"csjepa/{run_id}"
+
+    def state(self, robot: int | str) -> str:
+        """Server -> robot: own observation and sensed neighbours."""
+        return f"{self.root}/state/{robot}"
+
+    def mem(self, robot: int | str) -> str:
+        """Robot -> neighbours: its memory."""
+        return f"{self.root}/mem/{robot}"
+
+    def cmd(self, robot: int | str) -> str:
+        """Robot -> server: its command."""
+        return f"{self.root}/cmd/{robot}"
+
+    def pred(self, robot: int | str) -> str:
+        """Robot -> recorder: its collective prediction."""
+        return f"{self.root}/pred/{robot}"
+
+    def control(self) -> str:
+        """Server -> everyone: run-level control (episode start / end of run)."""
+        return f"{self.root}/control"
+
+    def progress(self) -> str:
+        """Server -> launcher: one small JSON per model step (progress line, liveness)."""
+        return f"{self.root}/progress"
+
+    def robot_alive(self, robot: int | str) -> str:
+        """Liveliness token of a robot."""
+        return f"{self.root}/alive/robot/{robot}"
+
+    def server_alive(self) -> str:
+        """Liveliness token of the server."""
+        return f"{self.root}/alive/server"
+
+    def recorder_alive(self) -> str:
+        """Liveliness token of the launcher's recorder (the server starts only once it exists)."""
+        return f"{self.root}/alive/recorder"
+
+    def all_robots_alive(self) -> str:
+        """Liveliness key expression matching every robot token."""
+        return f"{self.root}/alive/robot/*"
+
+
+def key_index(key: object) -> int | None:
+    """The trailing integer of a key (``.../mem/7`` -> 7), None if there is none."""
+    tail = str(key).rsplit("/", 1)[-1]
+    return int(tail) if tail.isdigit() else None
+
+
+def run_router(port: int) -> int:
+    """Process body of the run's router: serve until SIGINT / SIGTERM, then close."""
+    import signal
+    import threading
+
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    session = zenoh.open(router_config(port))
+    with closing(session):
+        while not stop.wait(0.2):
+            pass
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    if len(sys.argv) != 3 or sys.argv[1] != "--router" or not sys.argv[2].isdigit():
+        print("usage: python -m swarm_runtime.bus --router PORT", file=sys.stderr)
+        sys.exit(2)
+    sys.exit(run_router(int(sys.argv[2])))

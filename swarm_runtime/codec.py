@@ -1,0 +1,219 @@
+"""msgpack wire codec of the runtime: one encoder and one validating decoder per message kind.
+
+Every message is a msgpack array ``[SCHEMA_VERSION, kind, run_hash, sender, episode, step, ...]``.
+Float vectors travel as raw little-endian float32 bytes (the memory message carries 64 float32 =
+256 B plus a ~25 B header). ``decode_*`` never raises anything but ``MessageRejected`` whose
+``reason`` names the failed check; receivers count rejections by reason and carry on.
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass
+
+import msgpack
+import numpy as np
+
+SCHEMA_VERSION = 1
+MEMORY_DIM = 64
+OBS_DIM = 10
+Z_SHAPE = (2, 17, 65)
+Z_SIZE = 2 * 17 * 65
+
+# Largest accepted payload per kind, bytes (a 1 MB message is rejected before unpacking).
+MAX_BYTES = {"mem": 400, "cmd": 200, "state": 8192, "pred": 16384}
+
+REJECT_REASONS = ("oversized", "not_msgpack", "bad_schema", "wrong_kind", "other_run",
+                  "unknown_sender", "sender_mismatch", "bad_length", "non_finite", "bad_field")
+
+
+class MessageRejected(Exception):
+    """A message failed validation; ``reason`` is one of ``REJECT_REASONS``."""
+
+    def __init__(self, reason: str):
+        super().__init__(reason)
+        self.reason = reason
+
+
+def run_hash(run_id: str) -> int:
+    """32-bit short hash of a run id, carried in every message header."""
+    return zlib.crc32(run_id.encode("utf-8")) & 0xFFFFFFFF
+
+
+def _f32(values: np.ndarray, size: int) -> bytes:
+    arr = np.ascontiguousarray(values, dtype="<f4").reshape(-1)
+    if arr.size != size:
+        raise ValueError(f"expected {size} float32, got {arr.size}")
+    return arr.tobytes()
+
+
+def _floats(raw, size: int | None, what: str) -> np.ndarray:
+    """Raw float32 bytes -> finite float32 array; ``size`` None accepts any multiple of 4 bytes."""
+    if not isinstance(raw, (bytes, bytearray)):
+        raise MessageRejected("bad_field")
+    if (size is not None and len(raw) != 4 * size) or len(raw) % 4:
+        raise MessageRejected("bad_length")
+    arr = np.frombuffer(raw, dtype="<f4")
+    if not np.isfinite(arr).all():
+        raise MessageRejected("non_finite")
+    return arr
+
+
+def _unpack(payload: bytes, kind: str, expect_hash: int, n_robots: int) -> list:
+    """Common header checks; returns the unpacked array."""
+    if len(payload) > MAX_BYTES[kind]:
+        raise MessageRejected("oversized")
+    try:
+        msg = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except Exception:  # any msgpack failure: garbage bytes
+        raise MessageRejected("not_msgpack") from None
+    if not isinstance(msg, list) or len(msg) < 6 or msg[0] != SCHEMA_VERSION:
+        raise MessageRejected("bad_schema")
+    if msg[1] != kind:
+        raise MessageRejected("wrong_kind")
+    if msg[2] != expect_hash:
+        raise MessageRejected("other_run")
+    if not all(isinstance(v, int) and not isinstance(v, bool) for v in msg[3:6]):
+        raise MessageRejected("bad_field")
+    if not 0 <= msg[3] < n_robots:
+        raise MessageRejected("unknown_sender")
+    return msg
+
+
+@dataclass(frozen=True)
+class Memory:
+    """Memory message: robot ``sender``'s h after its model step ``step`` (h: [64] float32)."""
+
+    sender: int
+    episode: int
+    step: int
+    sent_ns: int
+    h: np.ndarray
+
+
+def encode_memory(rh: int, sender: int, episode: int, step: int, sent_ns: int, h: np.ndarray) -> bytes:
+    """Encode a memory message (~285 bytes on the wire)."""
+    return msgpack.packb([SCHEMA_VERSION, "mem", rh, sender, episode, step, sent_ns,
+                          _f32(h, MEMORY_DIM)], use_bin_type=True)
+
+
+def decode_memory(payload: bytes, rh: int, n_robots: int) -> Memory:
+    """Validate and decode a memory message; raises ``MessageRejected``."""
+    msg = _unpack(payload, "mem", rh, n_robots)
+    if len(msg) != 8 or not isinstance(msg[6], int):
+        raise MessageRejected("bad_field")
+    return Memory(msg[3], msg[4], msg[5], msg[6], _floats(msg[7], MEMORY_DIM, "h"))
+
+
+@dataclass(frozen=True)
+class Command:
+    """Robot -> server: acceleration command (normalised units / s) for control tick ``tick``."""
+
+    sender: int
+    episode: int
+    tick: int
+    acc: np.ndarray  # [2]
+    model_step_fired: bool
+
+
+def encode_command(rh: int, sender: int, episode: int, tick: int, acc: np.ndarray,
+                   model_step_fired: bool) -> bytes:
+    """Encode a command message."""
+    return msgpack.packb([SCHEMA_VERSION, "cmd", rh, sender, episode, tick, _f32(acc, 2),
+                          bool(model_step_fired)], use_bin_type=True)
+
+
+def decode_command(payload: bytes, rh: int, n_robots: int) -> Command:
+    """Validate and decode a command message; raises ``MessageRejected``."""
+    msg = _unpack(payload, "cmd", rh, n_robots)
+    if len(msg) != 8 or not isinstance(msg[7], bool):
+        raise MessageRejected("bad_field")
+    return Command(msg[3], msg[4], msg[5], _floats(msg[6], 2, "acc"), msg[7])
+
+
+@dataclass(frozen=True)
+class State:
+    """Server -> robot ``sender`` (the addressee): what it senses at control tick ``tick``.
+
+    obs: [10] own observation; neighbors: ids of current communication neighbours; rel_pos /
+    rel_vel: [K, 2] their locally sensed offsets; avoid_rel_pos: [M, 2] physically sensed nearby
+    robots (separation); listen: ids whose memories the robot should subscribe to (neighbours and
+    likely future neighbours); final: the episode (or run) ends after this tick.
+    """
+
+    sender: int
+    episode: int
+    tick: int
+    obs: np.ndarray
+    neighbors: tuple[int, ...]
+    rel_pos: np.ndarray
+    rel_vel: np.ndarray
+    avoid_rel_pos: np.ndarray
+    listen: tuple[int, ...]
+    final: bool
+
+
+def encode_state(rh: int, robot: int, episode: int, tick: int, obs: np.ndarray, neighbors,
+                 rel_pos: np.ndarray, rel_vel: np.ndarray, avoid_rel_pos: np.ndarray, listen,
+                 final: bool) -> bytes:
+    """Encode a state message."""
+    k = len(neighbors)
+    return msgpack.packb([SCHEMA_VERSION, "state", rh, robot, episode, tick, _f32(obs, OBS_DIM),
+                          [int(j) for j in neighbors], _f32(rel_pos, 2 * k), _f32(rel_vel, 2 * k),
+                          _f32(avoid_rel_pos, np.size(avoid_rel_pos)), [int(j) for j in listen],
+                          bool(final)], use_bin_type=True)
+
+
+def _ids(value, n_robots: int) -> tuple[int, ...]:
+    if not isinstance(value, list) or not all(isinstance(j, int) and 0 <= j < n_robots for j in value):
+        raise MessageRejected("bad_field")
+    return tuple(value)
+
+
+def decode_state(payload: bytes, rh: int, n_robots: int) -> State:
+    """Validate and decode a state message; raises ``MessageRejected``."""
+    msg = _unpack(payload, "state", rh, n_robots)
+    if len(msg) != 13 or not isinstance(msg[12], bool):
+        raise MessageRejected("bad_field")
+    nbrs = _ids(msg[7], n_robots)
+    k = len(nbrs)
+    return State(msg[3], msg[4], msg[5], _floats(msg[6], OBS_DIM, "obs"), nbrs,
+                 _floats(msg[8], 2 * k, "rel_pos").reshape(k, 2),
+                 _floats(msg[9], 2 * k, "rel_vel").reshape(k, 2),
+                 _floats(msg[10], None, "avoid").reshape(-1, 2), _ids(msg[11], n_robots), msg[12])
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """Robot -> recorder: Z_hat [2, 17, 65] after model step ``step``, with the inputs it used.
+
+    obs: [10] the observation stepped; used: ids whose memories entered the neighbour mean;
+    adjacency: ids of the neighbours the server reported at this step; h: [64] new memory.
+    """
+
+    sender: int
+    episode: int
+    step: int
+    z_hat: np.ndarray
+    obs: np.ndarray
+    neighbors: tuple[int, ...]
+    used: tuple[int, ...]
+    h: np.ndarray
+
+
+def encode_prediction(rh: int, sender: int, episode: int, step: int, z_hat: np.ndarray,
+                      obs: np.ndarray, neighbors, used, h: np.ndarray) -> bytes:
+    """Encode a prediction message (~9 kB)."""
+    return msgpack.packb([SCHEMA_VERSION, "pred", rh, sender, episode, step, _f32(z_hat, Z_SIZE),
+                          _f32(obs, OBS_DIM), [int(j) for j in neighbors], [int(j) for j in used],
+                          _f32(h, MEMORY_DIM)], use_bin_type=True)
+
+
+def decode_prediction(payload: bytes, rh: int, n_robots: int) -> Prediction:
+    """Validate and decode a prediction message; raises ``MessageRejected``."""
+    msg = _unpack(payload, "pred", rh, n_robots)
+    if len(msg) != 11:
+        raise MessageRejected("bad_field")
+    return Prediction(msg[3], msg[4], msg[5], _floats(msg[6], Z_SIZE, "z").reshape(Z_SHAPE),
+                      _floats(msg[7], OBS_DIM, "obs"), _ids(msg[8], n_robots), _ids(msg[9], n_robots),
+                      _floats(msg[10], MEMORY_DIM, "h"))

@@ -1,0 +1,150 @@
+"""Typed configuration of the distributed runtime (`swarm-run`).
+
+Two dataclasses: ``FaultConfig`` (the message fault model, presets ``clean | loss | delay |
+combined``, every parameter overridable) and ``RunConfig`` (everything a run needs). Both are
+frozen, round-trip through plain dicts (the resolved config is written into the run record) and
+reject unknown keys.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, replace
+
+FAULT_PRESETS = ("clean", "loss", "delay", "combined")
+CLOCKS = ("lockstep", "realtime")
+CONTROLLERS = ("nominal",)
+
+
+@dataclass(frozen=True)
+class FaultConfig:
+    """Message faults applied at the receiver, per directed link (DESIGN.md "Clocks and faults").
+
+    loss_prob: Bernoulli drop probability per message (used when ``burst`` is False).
+    burst: use Gilbert-Elliott bursty loss instead of Bernoulli loss.
+    ge_p_good_bad / ge_p_bad_good: per-step transition probabilities good->bad, bad->good.
+    ge_loss_good / ge_loss_bad: drop probability in the good / bad state.
+    delay_steps: fixed delay in model steps added to every message.
+    jitter_prob: probability that a message gets one extra step of delay (may reorder).
+    async_updates: each robot fires its model step on its own phase (a control tick inside the
+        model step, drawn per robot and episode) and skips a step with ``skip_prob``.
+    skip_prob: probability that a robot skips its model step (async only).
+    """
+
+    loss_prob: float = 0.0
+    burst: bool = False
+    ge_p_good_bad: float = 0.05
+    ge_p_bad_good: float = 0.3
+    ge_loss_good: float = 0.02
+    ge_loss_bad: float = 0.7
+    delay_steps: int = 0
+    jitter_prob: float = 0.0
+    async_updates: bool = False
+    skip_prob: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("loss_prob", "ge_p_good_bad", "ge_p_bad_good", "ge_loss_good", "ge_loss_bad",
+                     "jitter_prob", "skip_prob"):
+            value = getattr(self, name)
+            if not 0.0 <= float(value) <= 1.0:
+                raise ValueError(f"fault parameter {name}={value} must lie in [0, 1]")
+        if int(self.delay_steps) < 0 or int(self.delay_steps) > 50:
+            raise ValueError(f"fault parameter delay_steps={self.delay_steps} must lie in [0, 50]")
+
+    @property
+    def max_delay(self) -> int:
+        """Largest delay (steps) any message can get."""
+        return int(self.delay_steps) + (1 if self.jitter_prob > 0 else 0)
+
+    @classmethod
+    def preset(cls, name: str) -> "FaultConfig":
+        """The named preset: clean, loss (20 % Bernoulli), delay (1 step + jitter), combined."""
+        if name == "clean":
+            return cls()
+        if name == "loss":
+            return cls(loss_prob=0.2)
+        if name == "delay":
+            return cls(delay_steps=1, jitter_prob=0.5)
+        if name == "combined":
+            return cls(loss_prob=0.2, delay_steps=1, jitter_prob=0.5, async_updates=True,
+                       skip_prob=0.05)
+        raise ValueError(f"unknown fault preset {name!r}; choose one of {', '.join(FAULT_PRESETS)}")
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "FaultConfig":
+        """Build from a mapping; unknown keys are an error."""
+        return cls(**_checked(cls, values))
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything one `swarm-run` needs; defaults are the paper's closed-loop settings.
+
+    steps: model steps per episode (0.1 s each); ticks_per_step: control ticks per model step
+    (240 Hz physics, 40 Hz control -> 4); step_deadline_s: lockstep wait for a robot's command
+    or a receiver's expected memories; startup_timeout_s: how long the server waits for robots;
+    absent: robot ids the launcher deliberately never starts (fault injection: a robot that never
+    comes up is reported, not waited for).
+    """
+
+    robots: int = 16
+    faults: str = "combined"
+    fault: FaultConfig = field(default_factory=lambda: FaultConfig.preset("combined"))
+    controller: str = "nominal"
+    clock: str = "lockstep"
+    episodes: int = 1
+    steps: int = 200
+    seed: int = 0
+    task: str = "flocking"
+    graph: str = "small_world"
+    gui: bool = False
+    agent: str | None = None
+    port: int = 0
+    run_id: str = ""
+    ticks_per_step: int = 4
+    step_deadline_s: float = 2.0
+    startup_timeout_s: float = 30.0
+    absent: tuple[int, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not 2 <= self.robots <= 512:
+            raise ValueError(f"--robots {self.robots} must lie in [2, 512]")
+        if self.faults not in FAULT_PRESETS:
+            raise ValueError(f"unknown fault preset {self.faults!r}; choose one of {', '.join(FAULT_PRESETS)}")
+        if self.clock not in CLOCKS:
+            raise ValueError(f"unknown clock {self.clock!r}; choose one of {', '.join(CLOCKS)}")
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"unknown controller {self.controller!r}; choose one of {', '.join(CONTROLLERS)}")
+        if self.episodes < 1 or self.steps < 1:
+            raise ValueError("--episodes and --steps must be >= 1")
+        if not 1 <= self.ticks_per_step <= 24:
+            raise ValueError("ticks_per_step must lie in [1, 24]")
+        object.__setattr__(self, "absent", tuple(int(i) for i in self.absent))
+        if any(not 0 <= i < self.robots for i in self.absent):
+            raise ValueError(f"--absent {list(self.absent)}: robot ids must lie in [0, {self.robots})")
+        if not 0 <= self.port <= 65535:
+            raise ValueError(f"--port {self.port} is not a TCP port")
+
+    def to_dict(self) -> dict:
+        """Plain, JSON-ready dict (the resolved config of the run record)."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "RunConfig":
+        """Inverse of ``to_dict``; unknown keys are an error."""
+        values = _checked(cls, values)
+        if isinstance(values.get("fault"), dict):
+            values["fault"] = FaultConfig.from_dict(values["fault"])
+        return cls(**values)
+
+    def with_(self, **changes) -> "RunConfig":
+        """A copy with some fields changed (validated again)."""
+        return replace(self, **changes)
+
+
+def _checked(cls, values: dict) -> dict:
+    """Copy of ``values`` after checking that every key is a field of dataclass ``cls``."""
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} key(s) {unknown}")
+    return dict(values)

@@ -1,0 +1,315 @@
+"""`swarm-run`: start the router, the server and N robot processes, run, stop everything.
+
+Start-up order matters for memory and correctness:
+1. this process imports torch + agents and builds (or loads) the agent, exports it to the run folder;
+2. the router and the server are started as separate (exec'ed) processes;
+3. N robots are forked from this process BEFORE it opens any Zenoh session (fork shares the
+   torch pages copy-on-write: ~4 MB per robot instead of ~150 MB); each child opens its own session;
+4. only then does this process open its session: progress, the prediction recorder, liveliness.
+Shutdown: wait for the server to finish, then SIGINT -> SIGTERM -> SIGKILL by PID for every child
+(also on Ctrl-C), then summarize the run record.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import multiprocessing
+import os
+import secrets
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import fields
+from pathlib import Path
+
+import msgpack
+
+from swarm_runtime.config import CLOCKS, CONTROLLERS, FAULT_PRESETS, FaultConfig, RunConfig
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, exit 2
+        print(f"swarm-run: error: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The `swarm-run` command line."""
+    p = _Parser(prog="swarm-run", description="Run a CS-JEPA swarm on the Zenoh bus.")
+    p.add_argument("--robots", type=int, default=16)
+    p.add_argument("--faults", choices=FAULT_PRESETS, default="combined")
+    p.add_argument("--controller", choices=CONTROLLERS, default="nominal")
+    p.add_argument("--clock", choices=CLOCKS, default="lockstep")
+    p.add_argument("--episodes", type=int, default=1)
+    p.add_argument("--steps", type=int, default=200, help="model steps per episode (0.1 s each)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=None, help="run folder (default runs/<run id>)")
+    p.add_argument("--gui", action="store_true")
+    p.add_argument("--agent", type=Path, default=None, help="deploy checkpoint (default: random init from --seed)")
+    p.add_argument("--port", type=int, default=0, help="router port (default: a free one)")
+    p.add_argument("--task", default="flocking")
+    p.add_argument("--graph", default="small_world")
+    p.add_argument("--deadline", type=float, default=2.0, help="lockstep wait per tick, seconds")
+    p.add_argument("--startup-timeout", type=float, default=30.0)
+    p.add_argument("--absent", type=int, nargs="*", default=[],
+                   help="fault injection: robot ids that are never started")
+    g = p.add_argument_group("fault parameters (override the preset)")
+    for f in fields(FaultConfig):
+        flag = "--" + f.name.replace("_", "-")
+        if f.type in (bool, "bool"):
+            g.add_argument(flag, dest=f"fault_{f.name}", action=argparse.BooleanOptionalAction, default=None)
+        else:
+            g.add_argument(flag, dest=f"fault_{f.name}", type=int if f.type in (int, "int") else float, default=None)
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> RunConfig:
+    """Resolve the command line into a RunConfig (ValueError on a bad combination)."""
+    overrides = {f.name: getattr(args, f"fault_{f.name}") for f in fields(FaultConfig)
+                 if getattr(args, f"fault_{f.name}") is not None}
+    fault = FaultConfig.from_dict({**vars(FaultConfig.preset(args.faults)), **overrides})
+    run_id = f"{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(3)}"
+    return RunConfig(robots=args.robots, faults=args.faults, fault=fault, controller=args.controller,
+                     clock=args.clock, episodes=args.episodes, steps=args.steps, seed=args.seed,
+                     task=args.task, graph=args.graph, gui=args.gui,
+                     agent=str(args.agent) if args.agent else None, port=args.port, run_id=run_id,
+                     step_deadline_s=args.deadline, startup_timeout_s=args.startup_timeout,
+                     absent=tuple(args.absent))
+
+
+def _port_open(port: int) -> bool:
+    with socket.socket() as s:
+        s.settimeout(0.2)
+        return s.connect_ex(("127.0.0.1", port)) == 0
+
+
+def stop_processes(procs: list, grace_s: float = 3.0) -> None:
+    """SIGINT, then SIGTERM, then SIGKILL each still-running child by PID, waiting between steps."""
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
+        running = [p for p in procs if _running(p)]
+        if not running:
+            return
+        for p in running:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(p.pid, sig)
+        deadline = time.monotonic() + grace_s
+        while time.monotonic() < deadline and any(_running(p) for p in running):
+            time.sleep(0.05)
+    for p in procs:
+        _running(p)
+
+
+def _running(p) -> bool:
+    """Whether a Popen / multiprocessing.Process child still runs (reaps it if not)."""
+    if isinstance(p, subprocess.Popen):
+        return p.poll() is None
+    if p.is_alive():
+        return True
+    p.join(0)
+    return False
+
+
+def total_pss(pids: list[int]) -> dict:
+    """Summed proportional set size (psutil memory_full_info().pss) of the given processes, bytes."""
+    import psutil
+
+    total, counted = 0, 0
+    for pid in pids:
+        with contextlib.suppress(psutil.Error):
+            total += psutil.Process(pid).memory_full_info().pss
+            counted += 1
+    return {"bytes": total, "processes": counted}
+
+
+class Launcher:
+    """One `swarm-run` invocation."""
+
+    def __init__(self, cfg: RunConfig, run_dir: Path, quiet: bool = False):
+        self.cfg, self.run_dir, self.quiet = cfg, run_dir, quiet
+        self.procs: list = []
+        self.pred_lock = threading.Lock()
+        self.progress: dict = {}
+        self.measure_memory = os.environ.get("SWARM_RUN_MEASURE_PSS") == "1"
+
+    def _prepare_agent(self):
+        import torch
+
+        from agents.agent import Agent
+        from agents.config import AgentConfig
+
+        torch.set_num_threads(1)
+        path = self.run_dir / "agent.pt"
+        if self.cfg.agent:
+            agent = Agent.load(self.cfg.agent)
+            agent.export(path, {"source": str(self.cfg.agent)})
+        else:
+            agent = Agent(AgentConfig(), seed=self.cfg.seed)
+            agent.export(path, {"source": "random-init", "seed": self.cfg.seed})
+        agent.eval()
+        return Agent.load(path)  # every robot steps exactly the exported weights
+
+    def run(self) -> int:
+        """Start, run, stop; returns the exit code."""
+        from swarm_runtime.robot import run_robot
+
+        cfg, run_dir = self.cfg, self.run_dir
+        agent = self._prepare_agent()
+        env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+        router = subprocess.Popen([sys.executable, "-m", "swarm_runtime.bus", "--router", str(cfg.port)], env=env)
+        self.procs.append(router)
+        deadline = time.monotonic() + 10.0
+        while not _port_open(cfg.port):
+            if router.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"the Zenoh router did not start on port {cfg.port}")
+            time.sleep(0.05)
+        server = subprocess.Popen([sys.executable, "-m", "swarm_runtime.server_node", str(run_dir), str(cfg.port)],
+                                  env=env)
+        self.procs.append(server)
+        t_fork = time.monotonic()
+        ctx = multiprocessing.get_context("fork")
+        robots = []
+        for i in range(cfg.robots):
+            if i in cfg.absent:
+                continue
+            proc = ctx.Process(target=run_robot, args=(i, cfg, cfg.port, agent, str(run_dir)), name=f"robot-{i}")
+            proc.start()
+            robots.append(proc)
+        self.procs.extend(robots)
+        (run_dir / "pids.json").write_text(json.dumps({"launcher": os.getpid(), "router": router.pid,
+                                                       "server": server.pid, "robots": {p.name.split("-")[1]: p.pid for p in robots}}))
+        fork_s = time.monotonic() - t_fork
+        self._monitor(server, router, t_fork, fork_s)
+        for p in robots:  # robots leave on the server's stop (or its disappearance)
+            p.join(max(0.1, 6.0 - (time.monotonic() - self._server_done)))
+        return 0 if server.returncode == 0 else 1
+
+    def _monitor(self, server: subprocess.Popen, router: subprocess.Popen, t_fork: float, fork_s: float) -> None:
+        from swarm_runtime.bus import Keys, closing, open_client
+
+        keys = Keys(self.cfg.run_id)
+        stream = open(self.run_dir / "predictions.msgpack", "ab")
+
+        def on_pred(sample) -> None:
+            raw = sample.payload.to_bytes()
+            with self.pred_lock:
+                stream.write(msgpack.packb(raw, use_bin_type=True))
+
+        def on_progress(sample) -> None:
+            with contextlib.suppress(ValueError):
+                self.progress = json.loads(sample.payload.to_bytes())
+
+        expected = self.cfg.robots - len(self.cfg.absent)
+        seen: set[str] = set()
+        launch = {"fork_s": fork_s, "all_alive_s": None}
+
+        def on_alive(sample) -> None:
+            seen.add(str(sample.key_expr))
+            if len(seen) == expected and launch["all_alive_s"] is None:
+                launch["all_alive_s"] = time.monotonic() - t_fork
+
+        session = open_client(self.cfg.port)
+        with closing(session):
+            subs = [session.declare_subscriber(keys.pred("*"), on_pred),
+                    session.declare_subscriber(keys.progress(), on_progress),
+                    session.liveliness().declare_subscriber(keys.all_robots_alive(), on_alive, history=True)]
+            token = session.liveliness().declare_token(keys.recorder_alive())
+            last = 0.0
+            while server.poll() is None:
+                time.sleep(0.1)
+                if router.poll() is not None:  # the bus is gone: the server cannot finish
+                    with contextlib.suppress(ProcessLookupError):
+                        os.kill(server.pid, signal.SIGINT)
+                    server.wait(5.0)
+                    break
+                if launch["all_alive_s"] is not None and "pss" not in launch and self.measure_memory:
+                    launch["pss"] = total_pss([p.pid for p in self.procs] + [os.getpid()])
+                if not self.quiet and time.monotonic() - last > 1.0:
+                    self._print_progress()
+                    last = time.monotonic()
+            (self.run_dir / "launch.json").write_text(json.dumps(launch))
+            self._server_done = time.monotonic()
+            time.sleep(0.3)  # the last predictions in flight
+            token.undeclare()
+            for s in subs:
+                s.undeclare()
+        with self.pred_lock:
+            stream.close()
+        if not self.quiet:
+            print(file=sys.stderr)
+
+    def _print_progress(self) -> None:
+        p = self.progress
+        if p.get("kind") == "step":
+            line = (f"episode {p['episode'] + 1}/{self.cfg.episodes}  step {p['step']}/{self.cfg.steps}  "
+                    f"utility {p['utility']:+.3f}  alive {p['alive']}/{self.cfg.robots}  "
+                    f"speed {p['step'] * 0.1 / max(p['wall_s'], 1e-9):.2f}x")
+        elif p.get("kind") == "wait":
+            line = f"waiting for robots: {p['alive']}/{self.cfg.robots} alive"
+        else:
+            line = "starting"
+        print("\r" + line.ljust(90), end="", file=sys.stderr, flush=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`swarm-run` entry point."""
+    args = build_parser().parse_args(argv)
+    try:
+        cfg = config_from_args(args)
+        if args.agent is not None and not args.agent.is_file():
+            raise ValueError(f"--agent {args.agent}: no such file")
+    except ValueError as exc:
+        print(f"swarm-run: error: {exc}", file=sys.stderr)
+        return 2
+    if cfg.port == 0:
+        from swarm_runtime.bus import free_port
+
+        cfg = cfg.with_(port=free_port())
+    elif _port_open(cfg.port):
+        print(f"swarm-run: error: port {cfg.port} is already in use", file=sys.stderr)
+        return 2
+    run_dir = args.out if args.out is not None else Path("runs") / cfg.run_id
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if (run_dir / "config.json").exists():
+        print(f"swarm-run: error: {run_dir} already holds a run record", file=sys.stderr)
+        return 2
+    (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM cleans up like Ctrl-C
+    launcher = Launcher(cfg, run_dir, quiet=args.quiet)
+    code = 1
+    try:
+        code = launcher.run()
+    except KeyboardInterrupt:
+        print("\nswarm-run: interrupted, stopping every process", file=sys.stderr)
+        code = 130
+    except Exception as exc:  # a failure of the run itself: one line, then clean up
+        print(f"swarm-run: error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        code = 1
+    finally:
+        stop_processes(launcher.procs)
+    return _finish(run_dir, code)
+
+
+def _finish(run_dir: Path, code: int) -> int:
+    """Summarize the record (also a partial one), print and write summary.json."""
+    from swarm_runtime.record import load_record
+    from swarm_runtime.stats import format_summary, summarize
+
+    try:
+        summary = summarize(load_record(run_dir))
+    except (ValueError, OSError) as exc:
+        print(f"swarm-run: error: cannot summarize {run_dir}: {exc}", file=sys.stderr)
+        return code or 1
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=1))
+    print(format_summary(summary))
+    print(f"run record: {run_dir}")
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

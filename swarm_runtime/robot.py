@@ -1,0 +1,334 @@
+"""One robot process: sense (state/<me>), remember (mem/*), predict (pred/<me>), act (cmd/<me>).
+
+``run_robot`` is the body of a process forked by the launcher after it built the agent and
+before any Zenoh session existed; it opens its own client session, declares its liveliness token
+and then reacts to the server's state messages:
+
+- on every control tick: the nominal flocking law on the locally sensed neighbour offsets ->
+  acceleration command;
+- on the tick of its model step (phase from the fault model): the mean of the newest memory held
+  from each current live neighbour (fault filtered at this receiver; zero if none), one agent step
+  (batch 1, h carried continuously from 0 at episode start), publish the memory and the prediction.
+
+In lockstep the robot first waits (up to the step deadline) until it holds every memory the fault
+model says is delivered by now, so runs are repeatable. It exits when the server says stop, when the
+server's liveliness token goes away, or when the server has been silent for ``SILENCE_S``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+
+from swarm_runtime import codec
+from swarm_runtime.bus import Keys, closing, key_index, open_client
+from swarm_runtime.config import RunConfig
+from swarm_runtime.faults import FaultModel
+from swarm_runtime.inbox import MemoryInbox
+
+SILENCE_S = 4.0
+"""A robot that hears nothing from the server this long (after first contact) exits."""
+
+
+class _Stop(Exception):
+    """Leave the robot loop."""
+
+
+class RobotNode:
+    """State of one robot process across episodes (see module docstring)."""
+
+    def __init__(self, me: int, cfg: RunConfig, port: int, agent, out_dir: Path):
+        import torch
+
+        self.torch = torch
+        self.me, self.cfg, self.port, self.agent = me, cfg, port, agent
+        self.out_dir = out_dir
+        self.keys = Keys(cfg.run_id)
+        self.rh = codec.run_hash(cfg.run_id)
+        self.events: queue.Queue = queue.Queue()
+        self.alive: set[int] = set(range(cfg.robots))
+        self.subscribers: dict[int, object] = {}
+        self.rejected: dict[str, int] = {}
+        self.pending: list[codec.Memory] = []  # memories of a future episode, replayed at its start
+        self.episode = -1
+        self.inbox: MemoryInbox | None = None
+        self.faults: FaultModel | None = None
+        self.h = torch.zeros(1, 1, 64)  # [B=1, N=1, 64]
+        self.sent = 0
+        self.link_totals: dict[int, dict] = {}
+        self.latencies_us: list[int] = []
+        self.wait_timeouts = 0
+        self.model_steps = 0
+        self.skipped = 0
+        self.last_server = time.monotonic()
+        self.heard_server = False
+        self.server_seen = False
+
+    # ----- callbacks (Zenoh threads): hand everything to the main thread -----
+    def _on_state(self, sample) -> None:
+        self.events.put(("state", sample.payload.to_bytes(), 0))
+
+    def _on_mem(self, sample) -> None:
+        self.events.put(("mem", sample.payload.to_bytes(), key_index(sample.key_expr)))
+
+    def _on_control(self, sample) -> None:
+        self.events.put(("control", sample.payload.to_bytes(), 0))
+
+    def _on_robot_alive(self, sample) -> None:
+        self.events.put(("robot_alive", str(sample.kind), key_index(sample.key_expr)))
+
+    def _on_server_alive(self, sample) -> None:
+        self.events.put(("server_alive", str(sample.kind), 0))
+
+    def _reject(self, reason: str) -> None:
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+
+    # ----- main loop -----
+    def run(self) -> None:
+        """Open the session, declare everything, serve until stopped; always close the session."""
+        session = open_client(self.port)
+        with closing(session):
+            self.session = session
+            self.pub_mem = session.declare_publisher(self.keys.mem(self.me))
+            self.pub_cmd = session.declare_publisher(self.keys.cmd(self.me))
+            self.pub_pred = session.declare_publisher(self.keys.pred(self.me))
+            decls = [
+                session.declare_subscriber(self.keys.state(self.me), self._on_state),
+                session.declare_subscriber(self.keys.control(), self._on_control),
+                session.liveliness().declare_subscriber(self.keys.all_robots_alive(), self._on_robot_alive),
+                session.liveliness().declare_subscriber(self.keys.server_alive(), self._on_server_alive,
+                                                        history=True),
+            ]
+            self._warm_up()
+            token = session.liveliness().declare_token(self.keys.robot_alive(self.me))
+            try:
+                self._loop()
+            except _Stop:
+                pass
+            finally:
+                self._write_stats()
+                token.undeclare()
+                for d in decls + list(self.subscribers.values()):
+                    d.undeclare()
+
+    def _warm_up(self) -> None:
+        """One throw-away agent step and control call: first calls are slow (lazy init, page faults)."""
+        with self.torch.inference_mode():
+            h = self.agent.step(self.torch.zeros(1, 1, codec.OBS_DIM), self.torch.zeros(1, 1, 64), self.h)
+            self.agent.predict_collective(h)
+        empty = np.zeros((0, 2), dtype=np.float32)
+        self._control(codec.State(self.me, 0, 0, np.ones(codec.OBS_DIM, dtype=np.float32), (), empty, empty,
+                                  empty, (), False))
+
+    def _loop(self) -> None:
+        startup_deadline = time.monotonic() + self.cfg.startup_timeout_s + 10.0
+        while True:
+            try:
+                kind, payload, extra = self.events.get(timeout=0.5)
+            except queue.Empty:
+                kind = None
+            now = time.monotonic()
+            if self.heard_server and now - self.last_server > SILENCE_S:
+                raise _Stop
+            if not self.heard_server and now > startup_deadline:
+                raise _Stop
+            if kind is not None:
+                self._handle(kind, payload, extra)
+
+    def _handle(self, kind: str, payload, extra) -> None:
+        if kind == "state":
+            self._on_state_msg(payload)
+        elif kind == "mem":
+            self._on_mem_msg(payload, extra)
+        elif kind == "control":
+            self.last_server, self.heard_server = time.monotonic(), True
+            try:
+                ctl = json.loads(payload)
+            except ValueError:
+                self._reject("not_msgpack")
+                return
+            if isinstance(ctl, dict) and ctl.get("run") == self.cfg.run_id and ctl.get("kind") == "stop":
+                raise _Stop
+        elif kind == "robot_alive" and extra is not None:
+            if payload.endswith("DELETE"):
+                self.alive.discard(extra)
+            else:
+                self.alive.add(extra)
+        elif kind == "server_alive":
+            if payload.endswith("DELETE"):
+                if self.server_seen:
+                    raise _Stop
+            else:
+                self.server_seen = True
+
+    def _on_mem_msg(self, payload: bytes, key_sender: int | None) -> None:
+        try:
+            msg = codec.decode_memory(payload, self.rh, self.cfg.robots)
+        except codec.MessageRejected as exc:
+            self._reject(exc.reason)
+            return
+        if key_sender != msg.sender:
+            self._reject("sender_mismatch")
+            return
+        if msg.sender == self.me:
+            return
+        if msg.episode > self.episode:
+            self.pending.append(msg)
+        elif msg.episode == self.episode and self.inbox is not None:
+            self._offer(msg)
+
+    def _offer(self, msg: codec.Memory) -> None:
+        latency_us = max(0, (time.time_ns() - msg.sent_ns) // 1000)
+        self.inbox.offer(msg.sender, msg.step, msg.h, latency_us, self._current_step)
+
+    def _start_episode(self, episode: int) -> None:
+        self._close_episode()
+        self.episode = episode
+        self.faults = FaultModel(self.cfg.fault, self.cfg.seed, episode, self.cfg.steps, self.cfg.ticks_per_step)
+        self.inbox = MemoryInbox(self.me, self.faults)
+        self.h = self.torch.zeros(1, 1, 64)  # [1, 1, 64]: GRU restarts from zero
+        self._current_step = 0
+        for j in self.subscribers:
+            self.inbox.subscribed_after[j] = -1  # subscribed before this episode started
+        pending, self.pending = self.pending, []
+        for msg in pending:
+            if msg.episode == episode:
+                self._offer(msg)
+            elif msg.episode > episode:
+                self.pending.append(msg)
+
+    def _close_episode(self) -> None:
+        if self.inbox is None:
+            return
+        for j, st in self.inbox.stats.items():
+            tot = self.link_totals.setdefault(j, {k: 0 for k in vars(st)})
+            for k, v in vars(st).items():
+                tot[k] += v
+        self.latencies_us.extend(self.inbox.latencies_us)
+        self.inbox = None
+
+    def _subscribe(self, listen, tick: int) -> None:
+        """Subscribe to new memory senders. One made on the pre-episode tick (-1) is in place before
+        anyone sends (the server starts tick 0 after every robot answered tick -1); one made later,
+        at model step s, ignores messages of steps <= s (they may or may not have raced in)."""
+        after = -1 if tick < 0 else tick // self.cfg.ticks_per_step
+        for j in listen:
+            if j != self.me and j not in self.subscribers:
+                self.subscribers[j] = self.session.declare_subscriber(self.keys.mem(j), self._on_mem)
+                self.inbox.subscribed_after[j] = after
+
+    def _on_state_msg(self, payload: bytes) -> None:
+        try:
+            st = codec.decode_state(payload, self.rh, self.cfg.robots)
+        except codec.MessageRejected as exc:
+            self._reject(exc.reason)
+            return
+        if st.sender != self.me:
+            self._reject("sender_mismatch")
+            return
+        self.last_server, self.heard_server = time.monotonic(), True
+        if st.episode != self.episode:
+            self._start_episode(st.episode)
+        self._subscribe(st.listen, st.tick)
+        if st.tick < 0:  # pre-episode tick: subscriptions only, then acknowledge
+            self.pub_cmd.put(codec.encode_command(self.rh, self.me, st.episode, st.tick,
+                                                  np.zeros(2, dtype=np.float32), False))
+            return
+        step, sub_tick = divmod(st.tick, self.cfg.ticks_per_step)
+        self._current_step = step
+        fires = sub_tick == self.faults.phase(self.me) and step < self.cfg.steps
+        skip = fires and self.faults.skips(self.me, step)
+        # The nominal controller does not read the agent, so the command goes out first and the
+        # server's physics overlaps this robot's model step (pipelining; results are unchanged).
+        acc = self._control(st)
+        self.pub_cmd.put(codec.encode_command(self.rh, self.me, st.episode, st.tick, acc, fires and not skip))
+        if skip:
+            self.skipped += 1
+        elif fires:
+            self._model_step(st, step)
+
+    def _model_step(self, st: codec.State, step: int) -> None:
+        torch = self.torch
+        if self.cfg.clock == "lockstep":
+            self._wait_for_expected(st.neighbors, step)
+        nbar, used = self.inbox.neighbor_mean(st.neighbors, self.alive, step)  # [64]
+        with torch.inference_mode():
+            obs = torch.from_numpy(st.obs.copy()).view(1, 1, -1)  # [1, 1, 10]
+            nb = torch.from_numpy(nbar).view(1, 1, -1)  # [1, 1, 64]
+            self.h = self.agent.step(obs, nb, self.h)  # [1, 1, 64]
+            z_hat = self.agent.predict_collective(self.h)  # [1, 1, 2, 17, 65]
+        h_np = self.h.view(-1).numpy()  # [64]
+        self.model_steps += 1
+        if st.obs[6] > 0.5:  # an inactive robot neither sends nor keeps memory
+            self.pub_mem.put(codec.encode_memory(self.rh, self.me, st.episode, step, time.time_ns(), h_np))
+            self.sent += 1
+        self.pub_pred.put(codec.encode_prediction(self.rh, self.me, st.episode, step, z_hat.numpy(),
+                                                  st.obs, st.neighbors, used, h_np))
+
+    def _wait_for_expected(self, neighbors, step: int) -> None:
+        """Lockstep: process memories until every expected one is held or the deadline passes."""
+        deadline = time.monotonic() + self.cfg.step_deadline_s
+        deferred = []
+        while self.inbox.missing(neighbors, self.alive, step):
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                self.wait_timeouts += 1
+                break
+            try:
+                kind, payload, extra = self.events.get(timeout=remaining)
+            except queue.Empty:
+                continue
+            if kind == "state":
+                deferred.append((kind, payload, extra))  # handled after this step
+            else:
+                self._handle(kind, payload, extra)
+        for item in deferred:
+            self.events.put(item)
+
+    def _control(self, st: codec.State) -> np.ndarray:
+        """Nominal flocking law on the locally sensed neighbours -> acceleration [2]."""
+        from physics_server.flocking import flocking_acceleration
+
+        if st.obs[6] < 0.5:
+            return np.zeros(2, dtype=np.float32)
+        k = len(st.neighbors)
+        m = len(st.avoid_rel_pos)
+        acc = flocking_acceleration(st.rel_pos, st.rel_vel, np.ones(k, dtype=bool), st.obs[2:4], st.obs[4:6],
+                                    avoid_rel_pos=st.avoid_rel_pos if m else None,
+                                    avoid_mask=np.ones(m, dtype=bool) if m else None)
+        return np.asarray(acc, dtype=np.float32)  # [2]
+
+    def _write_stats(self) -> None:
+        self._close_episode()
+        lat = np.asarray(self.latencies_us, dtype=np.int64)
+        stats = {
+            "robot": self.me, "pid": os.getpid(), "sent": self.sent, "model_steps": self.model_steps,
+            "skipped": self.skipped, "wait_timeouts": self.wait_timeouts, "rejected": self.rejected,
+            "links": {str(j): v for j, v in sorted(self.link_totals.items())},
+            "latency_us": lat.tolist()[-5000:],
+        }
+        path = self.out_dir / "robots" / f"{self.me}.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(stats))
+        os.replace(tmp, path)
+
+
+def run_robot(me: int, cfg: RunConfig, port: int, agent, out_dir: str) -> None:
+    """Process body of robot ``me`` (called in a freshly forked child)."""
+    import torch
+
+    torch.set_num_threads(1)
+    os.environ["OMP_NUM_THREADS"] = "1"
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    try:
+        RobotNode(me, cfg, port, agent, Path(out_dir)).run()
+    except (KeyboardInterrupt, ConnectionError):
+        pass

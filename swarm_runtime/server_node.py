@@ -1,0 +1,285 @@
+"""The physics-server process on the bus: drives ``physics_server.server.SwarmEngine``.
+
+Per control tick it publishes ``state/<robot>`` (own observation, current neighbours, their
+locally sensed offsets, nearby robots for separation, memories to listen to) and collects
+``cmd/<robot>``. ``lockstep``: the tick advances when every live robot answered or the step
+deadline passed (sim time exact, runs repeatable). ``realtime``: ticks are paced to the wall
+clock at ``control_hz``; a command that misses its tick is late and the previous one is kept.
+A robot whose liveliness token disappears (or that never started) is deactivated in the world.
+The episode record is saved every ``SAVE_EVERY`` model steps, so a partial record stays valid.
+
+Run as ``python -m swarm_runtime.server_node RUN_DIR PORT`` (the launcher does it).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import signal
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from swarm_runtime import codec
+from swarm_runtime.bus import Keys, closing, key_index, open_client
+from swarm_runtime.config import RunConfig
+
+SAVE_EVERY = 10
+AVOID_RADIUS = 0.12
+"""Physically sensed range for separation, arena units (2 x the separation radius)."""
+REALTIME_MARGIN_S = 0.002
+
+
+class ServerNode:
+    """One server process (see module docstring)."""
+
+    def __init__(self, cfg: RunConfig, port: int, run_dir: Path):
+        self.cfg, self.port, self.run_dir = cfg, port, run_dir
+        self.keys = Keys(cfg.run_id)
+        self.rh = codec.run_hash(cfg.run_id)
+        self.events: queue.Queue = queue.Queue()
+        self.alive: set[int] = set()
+        self.ever_alive: set[int] = set()
+        self.deaths: dict[int, dict] = {}
+        self.rejected: dict[str, int] = {}
+        self.late_commands = 0
+        self.missing_commands = 0
+        self.expected_commands = 0
+        self.tick_overruns = 0
+        self.ticks = 0
+        self.episodes_done: list[int] = []
+        self.recorder_up = False
+        self.aborted = ""
+        self.wait_s = 0.0  # time spent collecting commands
+        self.physics_s = 0.0  # time spent in the engine (apply + advance)
+        self.tick_waits: list[float] = []
+
+    def _on_cmd(self, sample) -> None:
+        self.events.put(("cmd", sample.payload.to_bytes(), key_index(sample.key_expr)))
+
+    def _on_recorder(self, sample) -> None:
+        self.recorder_up = not str(sample.kind).endswith("DELETE")
+
+    def _on_alive(self, sample) -> None:
+        self.events.put(("alive", str(sample.kind), key_index(sample.key_expr)))
+
+    def _drain(self, timeout: float, tick: int, episode: int, commands: dict) -> None:
+        """Handle one event (waiting up to ``timeout``); commands for ``tick`` go to ``commands``."""
+        try:
+            kind, payload, who = self.events.get(timeout=max(timeout, 0.0))
+        except queue.Empty:
+            return
+        if kind == "alive":
+            if who is None:
+                return
+            if payload.endswith("DELETE"):
+                if who in self.alive:
+                    self.alive.discard(who)
+                    self.deaths[who] = {"episode": episode, "tick": tick}
+            elif who not in self.deaths:
+                self.alive.add(who)
+                self.ever_alive.add(who)
+            return
+        try:
+            cmd = codec.decode_command(payload, self.rh, self.cfg.robots)
+        except codec.MessageRejected as exc:
+            self.rejected[exc.reason] = self.rejected.get(exc.reason, 0) + 1
+            return
+        if who != cmd.sender:
+            self.rejected["sender_mismatch"] = self.rejected.get("sender_mismatch", 0) + 1
+        elif cmd.episode == episode and cmd.tick == tick:
+            commands[cmd.sender] = cmd.acc
+        elif cmd.episode == episode and cmd.tick < tick:
+            self.late_commands += 1
+
+    def run(self) -> None:
+        """Wait for the robots, run every episode, say stop; always close the session."""
+        from physics_server.graphs import get_graph
+        from physics_server.server import EngineConfig, SwarmEngine
+
+        cfg = self.cfg
+        engine_cfg = EngineConfig(n_robots=cfg.robots, task=cfg.task, graph=cfg.graph, seed=cfg.seed,
+                                  control_hz=int(round(cfg.ticks_per_step / 0.1)), gui=cfg.gui)
+        self.dynamic_graph = get_graph(cfg.graph).dynamic
+        session = open_client(self.port)
+        with closing(session), SwarmEngine(engine_cfg) as engine:
+            self.session = session
+            self.pub_state = [session.declare_publisher(self.keys.state(i)) for i in range(cfg.robots)]
+            self.pub_progress = session.declare_publisher(self.keys.progress())
+            subs = [session.declare_subscriber(self.keys.cmd("*"), self._on_cmd),
+                    session.liveliness().declare_subscriber(self.keys.all_robots_alive(), self._on_alive,
+                                                            history=True),
+                    session.liveliness().declare_subscriber(self.keys.recorder_alive(), self._on_recorder,
+                                                            history=True)]
+            token = session.liveliness().declare_token(self.keys.server_alive())
+            stats = {}
+            try:
+                startup_s = self._wait_for_robots()
+                t_run = time.monotonic()
+                sim_s = 0.0
+                for episode in range(cfg.episodes):
+                    sim_s += self._episode(engine, episode)
+                    if self.aborted:
+                        break
+                    self.episodes_done.append(episode)
+                wall = time.monotonic() - t_run
+                stats = {"startup_s": startup_s, "wall_s": wall, "sim_s": sim_s,
+                         "real_time_factor": sim_s / wall if wall > 0 else None}
+            finally:
+                self._control({"kind": "stop"})
+                self._write_stats(stats)
+                token.undeclare()
+                for s in subs:
+                    s.undeclare()
+
+    def _control(self, body: dict) -> None:
+        body = dict(body, run=self.cfg.run_id)
+        self.session.put(self.keys.control(), json.dumps(body))
+
+    def _wait_for_robots(self) -> float:
+        t0 = time.monotonic()
+        deadline = t0 + self.cfg.startup_timeout_s
+        last_beat = 0.0
+        while ((len(self.alive) < self.cfg.robots or not self.recorder_up)
+               and time.monotonic() < deadline):
+            if time.monotonic() - last_beat > 0.5:
+                self._control({"kind": "wait"})
+                self.pub_progress.put(json.dumps({"kind": "wait", "alive": len(self.alive)}))
+                last_beat = time.monotonic()
+            self._drain(0.05, -1, -1, {})
+        return time.monotonic() - t0
+
+    def _episode(self, engine, episode: int) -> float:
+        """Run one episode; returns its simulated seconds."""
+        cfg = self.cfg
+        engine.reset(episode)
+        for i in range(cfg.robots):
+            if i not in self.alive:
+                engine.deactivate(i)
+        self._pre_episode_tick(engine, episode)
+        ep_dir = self.run_dir / "episodes"
+        ep_dir.mkdir(parents=True, exist_ok=True)
+        period = 0.1 / cfg.ticks_per_step
+        n_ticks = cfg.steps * cfg.ticks_per_step
+        t_start = time.monotonic()
+        for tick in range(n_ticks):
+            if not self.alive:  # nobody left to serve (all died, or the router went away)
+                self.aborted = f"no live robots at episode {episode}, tick {tick}"
+                self._save(engine, ep_dir / f"episode_{episode:03d}.npz")
+                return tick * period
+            view = engine.observe()
+            self._publish_states(view, episode, tick, final=tick == n_ticks - 1)
+            commands: dict[int, np.ndarray] = {}
+            t_wait = time.monotonic()
+            if cfg.clock == "lockstep":
+                deadline = time.monotonic() + cfg.step_deadline_s
+                while not self.alive <= set(commands) and time.monotonic() < deadline:
+                    self._drain(deadline - time.monotonic(), tick, episode, commands)
+            else:
+                apply_at = t_start + (tick + 1) * period - REALTIME_MARGIN_S
+                while time.monotonic() < apply_at:
+                    self._drain(apply_at - time.monotonic(), tick, episode, commands)
+                    if self.alive <= set(commands):
+                        break
+            while not self.events.empty():  # liveliness changes and stragglers of this tick
+                self._drain(0.0, tick, episode, commands)
+            t_phys = time.monotonic()
+            self.wait_s += t_phys - t_wait
+            self.tick_waits.append(t_phys - t_wait)
+            live = sorted(self.alive)
+            self.expected_commands += len(live)
+            self.missing_commands += sum(1 for i in live if i not in commands)
+            for i in range(cfg.robots):
+                if i not in self.alive and engine.active[i]:
+                    engine.deactivate(i)
+            engine.apply({i: commands.get(i) for i in range(cfg.robots)})
+            engine.advance_control_tick()
+            self.physics_s += time.monotonic() - t_phys
+            self.ticks += 1
+            if cfg.clock == "realtime":
+                if time.monotonic() > t_start + (tick + 1) * period:
+                    self.tick_overruns += 1
+                else:
+                    time.sleep(max(0.0, t_start + (tick + 1) * period - time.monotonic()))
+            if (tick + 1) % cfg.ticks_per_step == 0:
+                step = (tick + 1) // cfg.ticks_per_step
+                q, u = engine.collective()
+                self.pub_progress.put(json.dumps({"kind": "step", "episode": episode, "step": step,
+                                                  "utility": u, "alive": len(self.alive),
+                                                  "wall_s": time.monotonic() - t_start}))
+                if step % SAVE_EVERY == 0 or step == cfg.steps:
+                    self._save(engine, ep_dir / f"episode_{episode:03d}.npz")
+        return n_ticks * period
+
+    def _pre_episode_tick(self, engine, episode: int) -> None:
+        """Tick -1: every robot learns whom to listen to and answers once subscribed, so no memory
+        of step 0 can be sent before its receivers subscribed."""
+        self._publish_states(engine.observe(), episode, -1, final=False)
+        commands: dict[int, np.ndarray] = {}
+        deadline = time.monotonic() + max(self.cfg.step_deadline_s, 5.0)
+        while not self.alive <= set(commands) and time.monotonic() < deadline:
+            self._drain(deadline - time.monotonic(), -1, episode, commands)
+
+    def _publish_states(self, view, episode: int, tick: int, final: bool) -> None:
+        pos = view.obs[:, 0:2]  # [N, 2]
+        active = view.active  # [N]
+        adjacency = view.adjacency  # [N, N] bool
+        listen = adjacency  # [N, N]
+        if self.dynamic_graph:  # neighbours may change: also listen to likely future ones (2 hops)
+            listen = listen | ((adjacency.astype(np.int32) @ adjacency.astype(np.int32)) > 0)
+        diff = pos[None, :, :] - pos[:, None, :]  # [N, N, 2]: j minus i
+        near = (np.linalg.norm(diff, axis=-1) < AVOID_RADIUS) & active[None, :] & active[:, None]  # [N, N]
+        np.fill_diagonal(near, False)
+        for i in range(self.cfg.robots):
+            if i not in self.alive:
+                continue
+            nbrs = view.neighbors[i]
+            payload = codec.encode_state(self.rh, i, episode, tick, view.obs[i], nbrs.tolist(),
+                                         view.rel_pos[i], view.rel_vel[i], diff[i][near[i]].astype(np.float32),
+                                         np.flatnonzero(listen[i]).tolist(), final)
+            self.pub_state[i].put(payload)
+
+    def _save(self, engine, path: Path) -> None:
+        tmp = path.with_name(path.stem + ".tmp.npz")
+        engine.record.save(tmp)
+        os.replace(tmp, path)
+
+    def _write_stats(self, extra: dict) -> None:
+        never = sorted(set(range(self.cfg.robots)) - self.ever_alive)
+        stats = dict(extra, aborted=self.aborted, ticks=self.ticks, episodes_done=self.episodes_done,
+                     late_commands=self.late_commands, missing_commands=self.missing_commands,
+                     expected_commands=self.expected_commands, wait_s=self.wait_s,
+                     physics_s=self.physics_s,
+                     tick_wait_ms={f"p{q}": float(np.percentile(self.tick_waits, q)) * 1e3 if self.tick_waits else None
+                                   for q in (50, 90, 99, 100)},
+                     slow_ticks=[(i, round(w * 1e3, 1)) for i, w in enumerate(self.tick_waits) if w > 0.1][:20],
+                     tick_overruns=self.tick_overruns,
+                     rejected=self.rejected, deaths={str(k): v for k, v in self.deaths.items()},
+                     never_started=never)
+        path = self.run_dir / "server.json"
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(stats, indent=1))
+        os.replace(tmp, path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the server process: ``RUN_DIR PORT``."""
+    argv = sys.argv[1:] if argv is None else argv
+    if len(argv) != 2:
+        print("usage: python -m swarm_runtime.server_node RUN_DIR PORT", file=sys.stderr)
+        return 2
+    run_dir = Path(argv[0])
+    cfg = RunConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
+    signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    try:
+        ServerNode(cfg, int(argv[1]), run_dir).run()
+    except (KeyboardInterrupt, ConnectionError):
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,124 @@
+"""Run summary: per-episode closed-loop scores, message counts, latency and prediction agreement."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from physics_server.collective import QUANTITY_NAMES
+from swarm_runtime import codec
+from swarm_runtime.record import RunRecord
+
+_Q = {name: i for i, name in enumerate(QUANTITY_NAMES)}
+
+
+def memory_wire_bytes() -> int:
+    """Wire size of one memory message (header + 256 B of float32)."""
+    return len(codec.encode_memory(0xFFFFFFFF, 107, 0, 199, 1_700_000_000_000_000_000,
+                                   np.zeros(codec.MEMORY_DIM, dtype=np.float32)))
+
+
+def prediction_dispersion(z_hat: np.ndarray, mask: np.ndarray) -> float:
+    """Mean squared distance of the robots' Z_hat(t+4) to their centroid, per element.
+
+    z_hat: [T, N, 2, 17, 65] (NaN rows allowed where mask is False); mask: [T, N] bool.
+    Averaged over the steps with at least two predicting robots; NaN if there are none.
+    """
+    z = z_hat[:, :, -1].reshape(z_hat.shape[0], z_hat.shape[1], -1)  # [T, N, 1105]: t+4 horizon
+    values = []
+    for t in range(z.shape[0]):
+        rows = z[t, mask[t]]  # [n_t, 1105]
+        if len(rows) >= 2:
+            values.append(float(((rows - rows.mean(axis=0)) ** 2).mean()))
+    return float(np.mean(values)) if values else float("nan")
+
+
+def summarize(rec: RunRecord) -> dict:
+    """The summary dict the launcher prints and writes to summary.json."""
+    cfg = rec.config
+    episodes = []
+    for e, ep in enumerate(rec.episodes):
+        q = ep["quantities"]  # [T+1, 10]
+        active = ep["active"]  # [T+1, N]
+        episodes.append({
+            "episode": e, "frames": int(q.shape[0]),
+            "utility": float(np.mean(ep["utility"])),
+            "task_score": float(np.mean(q[:, _Q["task_score"]])),
+            "connectivity": float(np.mean(q[:, _Q["connectivity"]])),
+            "collision_fraction": float(np.mean(q[:, _Q["collision_fraction"]])),
+            "collision_frames": int(np.sum(q[:, _Q["collision_fraction"]] > 0)),
+            "inactive_robots_at_end": np.flatnonzero(~active[-1]).tolist(),
+            "prediction_dispersion": prediction_dispersion(rec.z_hat[e], rec.predicted[e]),
+        })
+    totals = {k: 0 for k in ("received", "delivered", "dropped", "late", "used", "ignored")}
+    sent = 0
+    rejected: dict[str, int] = {}
+    latencies = []
+    wait_timeouts = 0
+    model_steps = 0
+    for st in rec.robots.values():
+        sent += st.get("sent", 0)
+        model_steps += st.get("model_steps", 0)
+        wait_timeouts += st.get("wait_timeouts", 0)
+        for link in st.get("links", {}).values():
+            for k in totals:
+                totals[k] += link.get(k, 0)
+        for reason, count in st.get("rejected", {}).items():
+            rejected[reason] = rejected.get(reason, 0) + count
+        latencies.extend(st.get("latency_us", []))
+    for reason, count in rec.server.get("rejected", {}).items():
+        rejected[reason] = rejected.get(reason, 0) + count
+    wire = memory_wire_bytes()
+    lat = np.asarray(latencies, dtype=np.float64) / 1000.0  # ms
+    srv = rec.server
+    expected = srv.get("expected_commands", 0)
+    silent = sorted(set(range(cfg.robots)) - set(rec.robots))
+    summary = {
+        "run_id": cfg.run_id, "robots": cfg.robots, "faults": cfg.faults, "clock": cfg.clock,
+        "episodes_completed": len(srv.get("episodes_done", [])), "episodes": episodes,
+        "messages": dict(totals, sent=sent, rejected=sum(rejected.values()), rejected_by_reason=rejected,
+                         predictions_rejected=rec.pred_rejected),
+        "memory_wire_bytes": wire,
+        "payload_bytes_per_edge_per_step": wire * sent / model_steps if model_steps else 0.0,
+        "memory_latency_ms": {"p50": float(np.percentile(lat, 50)) if lat.size else None,
+                              "p99": float(np.percentile(lat, 99)) if lat.size else None,
+                              "samples": int(lat.size)},
+        "lockstep_wait_timeouts": wait_timeouts,
+        "real_time_factor": srv.get("real_time_factor"),
+        "wall_s": srv.get("wall_s"), "startup_s": srv.get("startup_s"),
+        "late_command_share": srv.get("missing_commands", 0) / expected if expected else None,
+        "tick_overruns": srv.get("tick_overruns"),
+        "dead_robots": srv.get("deaths", {}), "never_started": srv.get("never_started", []),
+        "robots_without_stats": silent,
+    }
+    return summary
+
+
+def format_summary(s: dict) -> str:
+    """Human-readable multi-line summary."""
+    lines = [f"run {s['run_id']}: {s['robots']} robots, faults={s['faults']}, clock={s['clock']}, "
+             f"{s['episodes_completed']} episode(s) completed"]
+    for ep in s["episodes"]:
+        lines.append(f"  episode {ep['episode']}: utility {ep['utility']:+.3f}  task {ep['task_score']:.3f}  "
+                     f"connectivity {ep['connectivity']:.3f}  collisions {ep['collision_fraction']:.3f} "
+                     f"({ep['collision_frames']} frames)  prediction dispersion {ep['prediction_dispersion']:.3g}"
+                     + (f"  inactive at end {ep['inactive_robots_at_end']}" if ep["inactive_robots_at_end"] else ""))
+    m = s["messages"]
+    lines.append(f"  memory messages: sent {m['sent']}, received {m['received']}, delivered {m['delivered']}, "
+                 f"dropped {m['dropped']}, late {m['late']}, rejected {m['rejected']} {m['rejected_by_reason'] or ''}")
+    lat = s["memory_latency_ms"]
+    if lat["p50"] is not None:
+        lines.append(f"  memory latency p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms; "
+                     f"{s['memory_wire_bytes']} B per memory message, "
+                     f"{s['payload_bytes_per_edge_per_step']:.0f} B per edge per step")
+    if s["clock"] == "realtime":
+        share = s["late_command_share"]
+        lines.append(f"  real-time factor {s['real_time_factor'] or 0:.3f}, late commands "
+                     f"{100 * (share or 0):.2f} %, server tick overruns {s['tick_overruns']}")
+    else:
+        rtf = s["real_time_factor"]
+        lines.append(f"  lockstep speed {rtf or 0:.2f}x real time, wait timeouts {s['lockstep_wait_timeouts']}")
+    if s["dead_robots"]:
+        lines.append(f"  robots that died (inactive from then on): {s['dead_robots']}")
+    if s["never_started"]:
+        lines.append(f"  robots that never started: {s['never_started']}")
+    return "\n".join(lines)

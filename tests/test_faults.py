@@ -1,0 +1,76 @@
+"""Fault model: pure functions of (seed, episode, link, step), presets, receiver inbox semantics."""
+
+import numpy as np
+import pytest
+
+from swarm_runtime.config import FaultConfig, RunConfig
+from swarm_runtime.faults import FaultModel, gilbert_elliott_losses
+from swarm_runtime.inbox import MemoryInbox
+
+
+def test_decisions_are_pure_and_order_independent():
+    cfg = FaultConfig.preset("combined")
+    a = FaultModel(cfg, 7, 2, 200, 4)
+    b = FaultModel(cfg, 7, 2, 200, 4)
+    # query b in a different order: same answers
+    fwd = [(a.delivered(0, 1, s), a.release(0, 1, s)) for s in range(200)]
+    _ = [b.delivered(3, 2, s) for s in range(200)]
+    back = [(b.delivered(0, 1, s), b.release(0, 1, s)) for s in reversed(range(200))][::-1]
+    assert fwd == back
+    other_episode = FaultModel(cfg, 7, 3, 200, 4)
+    assert [other_episode.delivered(0, 1, s) for s in range(200)] != [x for x, _ in fwd]
+
+
+def test_presets_rates():
+    loss = FaultModel(FaultConfig.preset("loss"), 0, 0, 2000, 4)
+    rate = 1 - np.mean([loss.delivered(1, 2, s) for s in range(2000)])
+    assert 0.16 < rate < 0.24
+    clean = FaultModel(FaultConfig.preset("clean"), 0, 0, 50, 4)
+    assert all(clean.delivered(0, 1, s) and clean.release(0, 1, s) == s + 1 for s in range(50))
+    delay = FaultModel(FaultConfig.preset("delay"), 0, 0, 500, 4)
+    extra = np.array([delay.release(0, 1, s) - s for s in range(500)])
+    assert set(extra.tolist()) == {2, 3}
+    with pytest.raises(ValueError):
+        FaultConfig.preset("nope")
+    with pytest.raises(ValueError):
+        FaultConfig(loss_prob=1.5)
+    with pytest.raises(ValueError):
+        RunConfig.from_dict({"robots": 4, "bogus": 1})
+
+
+def test_async_phase_orders_release():
+    cfg = FaultConfig(async_updates=True)
+    fm = FaultModel(cfg, 1, 0, 10, 4)
+    phases = [fm.phase(i) for i in range(32)]
+    assert len(set(phases)) > 1
+    i, j = next((i, j) for i in range(32) for j in range(32) if phases[i] < phases[j])
+    assert fm.release(i, j, 5) == 5  # i fired earlier inside the same model period
+    assert fm.release(j, i, 5) == 6
+
+
+def test_gilbert_elliott_is_bursty():
+    cfg = FaultConfig(burst=True, ge_p_good_bad=0.05, ge_p_bad_good=0.2, ge_loss_good=0.0, ge_loss_bad=1.0)
+    lost = gilbert_elliott_losses(cfg, np.random.default_rng(0), 20000)
+    rate = lost.mean()
+    assert 0.15 < rate < 0.25  # stationary bad share 0.05 / 0.25 = 0.2
+    p_loss_after_loss = lost[1:][lost[:-1]].mean()
+    assert p_loss_after_loss > 0.6  # bursts, unlike Bernoulli(0.2)
+
+
+def test_inbox_keeps_newest_released_and_counts():
+    fm = FaultModel(FaultConfig(delay_steps=1), 0, 0, 20, 4)  # release = s + 2
+    box = MemoryInbox(0, fm)
+    h = lambda v: np.full(64, v, dtype=np.float32)
+    box.offer(1, 4, h(4), 10, current_step=5)
+    box.offer(1, 3, h(3), 10, current_step=5)  # reordered arrival
+    mean, used = box.neighbor_mean([1, 2], {0, 1, 2}, current_step=5)
+    assert used == [1] and mean[0] == 3.0  # step 4 not released before step 6
+    mean, _ = box.neighbor_mean([1], {1}, current_step=6)
+    assert mean[0] == 4.0
+    assert box.missing([1], {1}, 6) == []  # holds robot 1's step 4, the newest released by step 6
+    assert box.missing([2], {2}, 6) == [(2, 4)]  # the model says robot 2's step 4 is due too
+    assert box.missing([2], set(), 6) == []  # dead neighbours are not waited for
+    zero, used = box.neighbor_mean([2], {2}, 6)
+    assert used == [] and not zero.any()
+    box.offer(1, 2, h(2), 10, current_step=9)
+    assert box.stats[1].late == 1 and box.stats[1].delivered == 3

@@ -1,0 +1,185 @@
+"""Atomic checkpoint files, RNG capture/restore, and resume compatibility checks.
+
+A training run writes its resume state after every completed epoch with :func:`atomic_save`
+(temporary file in the same folder, fsync, ``os.replace``), so a SIGKILL at any moment leaves
+either the previous or the new complete file, never a torn one. The resume state carries the
+resolved config and the dataset manifest sha256; :func:`check_resume_compatible` refuses to
+continue when either differs.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import random
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+KILL_ENV = "SWARM_TRAIN_KILL_AT"  # "EPOCH:BATCH" -> the process SIGKILLs itself (resume tests)
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint is missing, corrupt, or incompatible (one-line message)."""
+
+
+def atomic_save(obj: Any, path: str | os.PathLike) -> None:
+    """``torch.save`` to ``path`` atomically (same-folder temp file, fsync, rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            torch.save(obj, handle)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    _fsync_dir(path.parent)
+
+
+def atomic_write_text(text: str, path: str | os.PathLike) -> None:
+    """Write a text file atomically (used for RUN/config.json and RUN/log.jsonl)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as handle:
+            handle.write(text)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    _fsync_dir(path.parent)
+
+
+def _fsync_dir(folder: Path) -> None:
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def load_checkpoint(path: str | os.PathLike, expected_kind: str | tuple[str, ...]) -> dict[str, Any]:
+    """Load a training checkpoint dict and check its ``kind``; one-line ``CheckpointError`` else."""
+    path = Path(path)
+    kinds = (expected_kind,) if isinstance(expected_kind, str) else tuple(expected_kind)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint not found: {path}")
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # torch raises many types for a corrupt file
+        raise CheckpointError(f"cannot read checkpoint {path}: {type(exc).__name__}") from None
+    if not isinstance(data, dict) or data.get("kind") not in kinds:
+        found = data.get("kind") if isinstance(data, dict) else type(data).__name__
+        raise CheckpointError(f"{path} is not a {'/'.join(kinds)} checkpoint (kind={found!r})")
+    return data
+
+
+def capture_rng_state() -> dict[str, Any]:
+    """Torch, numpy (legacy global) and python RNG states, for bitwise resume."""
+    return {
+        "torch": torch.get_rng_state(),
+        "numpy": np.random.get_state(),
+        "python": random.getstate(),
+    }
+
+
+def restore_rng_state(state: dict[str, Any]) -> None:
+    """Inverse of :func:`capture_rng_state`."""
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """Hex sha256 of a file's bytes (identifies the stage-0 checkpoint a stage-1 run used)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for chunk in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def check_resume_compatible(
+    state: dict[str, Any], config: dict[str, Any], manifest_sha256: str, path: str | os.PathLike
+) -> None:
+    """Refuse (one line) to continue a run with another dataset or config."""
+    if state.get("dataset_manifest_sha256") != manifest_sha256:
+        raise CheckpointError(
+            f"{path} was trained on dataset {str(state.get('dataset_manifest_sha256'))[:12]}..., "
+            f"not {manifest_sha256[:12]}...; use a new --out"
+        )
+    saved = state.get("config")
+    if json.dumps(saved, sort_keys=True) != json.dumps(config, sort_keys=True):
+        changed = sorted(
+            k for k in set(saved or {}) | set(config) if (saved or {}).get(k) != config.get(k)
+        )
+        raise CheckpointError(
+            f"{path} was trained with a different config (differs in: {', '.join(changed)}); use a new --out"
+        )
+
+
+def kill_point() -> tuple[int, int] | None:
+    """Parse ``SWARM_TRAIN_KILL_AT=EPOCH:BATCH`` (test hook for SIGKILL mid-epoch), else None."""
+    raw = os.environ.get(KILL_ENV)
+    if not raw:
+        return None
+    epoch, _, batch = raw.partition(":")
+    return int(epoch), int(batch or 0)
+
+
+def maybe_kill(kill_at: tuple[int, int] | None, epoch: int, batch: int) -> None:
+    """SIGKILL this process once ``batch`` batches of ``epoch`` are done (no cleanup at all)."""
+    if kill_at is not None and kill_at == (epoch, batch):
+        import signal
+
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+def epoch_bar(total: int, description: str, enabled: bool):
+    """tqdm progress bar over an epoch's batches on stderr (shows the running loss)."""
+    import sys
+
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=description, unit="batch", file=sys.stderr, disable=not enabled,
+                dynamic_ncols=True, leave=False)
+
+
+def write_log(path: str | os.PathLike, records: list[dict[str, Any]]) -> None:
+    """Rewrite a JSONL log from the records of completed epochs (drops a killed epoch's line)."""
+    atomic_write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in records), path)
+
+
+__all__ = [
+    "KILL_ENV",
+    "epoch_bar",
+    "write_log",
+    "CheckpointError",
+    "atomic_save",
+    "atomic_write_text",
+    "load_checkpoint",
+    "capture_rng_state",
+    "restore_rng_state",
+    "file_sha256",
+    "check_resume_compatible",
+    "kill_point",
+    "maybe_kill",
+]

@@ -1,0 +1,277 @@
+"""``swarm-eval``: label-efficiency evaluation of paired stage-1 runs.
+
+    swarm-eval --data DIR --runs RUN [RUN ...] --out OUT [--preset paper|smoke] [--stride S]
+               [--set KEY=VALUE ...] [--no-cache] [--no-progress]
+
+Method and seed come from each ``RUN/config.json``; runs are paired by seed.  Writes
+``OUT/results.json`` (everything), ``OUT/table.md`` (paper Table III layout) and three PNG figures;
+per-run probe scores are cached in ``OUT/cache/<run>.npz`` keyed by the run's ``deploy.pt`` sha256,
+the dataset manifest sha256 and the score-relevant eval config.  Refusals (unknown or corrupt run,
+dataset mismatch, pair without a shared stage-0 encoder) are one line and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from training.eval.pipeline import (
+    EvalConfig,
+    EvalConfigError,
+    ScoredRun,
+    cache_key,
+    load_scores,
+    make_draws,
+    pair_runs,
+    preset,
+    save_scores,
+    score_run,
+    summarise_runs,
+)
+from training.eval.reports import write_reports
+
+# Where a run records the stage-0 checkpoint it was trained from (sha256 of RUN's --stage0 file).
+STAGE0_KEYS = ("stage0_sha256", "stage0_checkpoint_sha256")
+MANIFEST_KEY = "dataset_manifest_sha256"
+
+
+class UsageError(Exception):
+    """A user error: printed as one line, exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, exit 2 (argparse prints usage otherwise)
+        raise UsageError(f"swarm-eval: error: {message}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``swarm-eval`` argument parser."""
+    p = _Parser(prog="swarm-eval", description="label-efficiency evaluation of paired stage-1 runs")
+    p.add_argument("--data", required=True, help="dataset folder (swarm-data --out)")
+    p.add_argument("--runs", required=True, nargs="+", help="stage-1 run folders of both methods")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--preset", choices=("paper", "smoke"), default="paper", help="eval preset (default paper)")
+    p.add_argument("--stride", type=int, help="evaluate every S-th window (default: preset's)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override an eval config field (repeatable; lists comma-separated)")
+    p.add_argument("--no-cache", action="store_true", help="recompute every run even if cached")
+    p.add_argument("--no-progress", action="store_true", help="no progress lines on stderr")
+    return p
+
+
+def resolve_config(args: argparse.Namespace) -> EvalConfig:
+    """Preset, then ``--stride``, then ``--set`` overrides (typed by the field's default)."""
+    data = preset(args.preset).to_dict()
+    if args.stride is not None:
+        data["window_stride"] = args.stride
+    for item in args.overrides:
+        key, sep, raw = item.partition("=")
+        key = key.strip()
+        if not sep or key not in data:
+            raise EvalConfigError(f"--set expects KEY=VALUE with a known key, got {item!r} "
+                                  f"(known: {', '.join(sorted(data))})")
+        default = data[key]
+        try:
+            if isinstance(default, list):
+                kind = type(default[0]) if default else str
+                data[key] = [kind(part) for part in raw.split(",") if part.strip()]
+            else:
+                data[key] = type(default)(raw)
+        except ValueError:
+            raise EvalConfigError(f"--set {key}: cannot parse {raw!r}") from None
+    return EvalConfig.from_dict(data)
+
+
+@dataclass
+class RunRecord:
+    """What evaluation needs to know about one stage-1 run folder."""
+
+    run_id: str
+    path: Path
+    method: str
+    seed: int
+    deploy_sha256: str
+    manifest_sha256: str | None
+    stage0_sha256: str | None
+
+
+def _find(record: dict[str, Any], keys: Sequence[str]) -> Any:
+    """First of ``keys`` at the top level or under a nested ``config`` / ``meta`` mapping."""
+    for scope in (record, record.get("config"), record.get("meta")):
+        if isinstance(scope, dict):
+            for key in keys:
+                if scope.get(key) is not None:
+                    return scope[key]
+    return None
+
+
+def read_run(path: Path) -> RunRecord:
+    """Read ``RUN/config.json`` and hash ``RUN/deploy.pt``; ``UsageError`` if unusable."""
+    from training.checkpointing import file_sha256
+
+    if not path.is_dir():
+        raise UsageError(f"swarm-eval: error: run {path} is not a folder")
+    config_path, deploy_path = path / "config.json", path / "deploy.pt"
+    for needed in (config_path, deploy_path):
+        if not needed.is_file():
+            raise UsageError(f"swarm-eval: error: run {path} has no {needed.name} (not a finished stage-1 run)")
+    try:
+        record = json.loads(config_path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise UsageError(f"swarm-eval: error: {config_path} is not valid JSON ({exc})") from None
+    if not isinstance(record, dict):
+        raise UsageError(f"swarm-eval: error: {config_path} is not a JSON object")
+    method, seed = _find(record, ("method",)), _find(record, ("seed",))
+    if not isinstance(method, str) or not isinstance(seed, int):
+        raise UsageError(f"swarm-eval: error: {config_path} records no stage-1 method and seed")
+    return RunRecord(run_id=path.resolve().name, path=path, method=method, seed=seed,
+                     deploy_sha256=file_sha256(deploy_path),
+                     manifest_sha256=_find(record, (MANIFEST_KEY,)),
+                     stage0_sha256=_find(record, STAGE0_KEYS))
+
+
+def load_agent(record: RunRecord):
+    """The run's deployed agent; a wrong or corrupt checkpoint is a one-line ``UsageError``."""
+    from agents import Agent
+
+    try:
+        agent = Agent.load(record.path / "deploy.pt")
+    except Exception as exc:  # Agent.load raises its own one-line errors; any failure is a bad file
+        line = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise UsageError(f"swarm-eval: error: cannot load {record.path / 'deploy.pt'}: {line}") from None
+    return agent
+
+
+def check_runs(records: Sequence[RunRecord], manifest_sha256: str) -> None:
+    """Refuse duplicate ids, dataset mismatches, and pairs that do not share a stage-0 encoder."""
+    ids = [r.run_id for r in records]
+    if len(set(ids)) != len(ids):
+        raise UsageError(f"swarm-eval: error: run folder names must be distinct, got {ids}")
+    for r in records:
+        if r.manifest_sha256 is None:
+            raise UsageError(f"swarm-eval: error: run {r.path} records no {MANIFEST_KEY}")
+        if r.manifest_sha256 != manifest_sha256:
+            raise UsageError(f"swarm-eval: error: run {r.path} was trained on dataset {r.manifest_sha256[:12]}..., "
+                             f"not this dataset ({manifest_sha256[:12]}...)")
+        if r.stage0_sha256 is None:
+            raise UsageError(f"swarm-eval: error: run {r.path} records no stage-0 checkpoint sha256 "
+                             f"({' / '.join(STAGE0_KEYS)})")
+    stub = [ScoredRun(r.run_id, r.method, r.seed, scores=None) for r in records]  # type: ignore[arg-type]
+    by_id = {r.run_id: r for r in records}
+    try:
+        pairs = pair_runs(stub)
+    except EvalConfigError as exc:
+        raise UsageError(f"swarm-eval: error: {exc}") from None
+    for seed, ref, cand in pairs:
+        a, b = by_id[ref.run_id], by_id[cand.run_id]
+        if a.stage0_sha256 != b.stage0_sha256:
+            raise UsageError(f"swarm-eval: error: seed {seed}: {a.run_id} and {b.run_id} use different stage-0 "
+                             f"encoders ({a.stage0_sha256[:12]}... vs {b.stage0_sha256[:12]}...)")
+
+
+class DatasetSource:
+    """``PredictionSource`` of one agent over an opened dataset (episodes loaded one at a time)."""
+
+    def __init__(self, dataset: Any, agent: Any, stride: int):
+        self.dataset, self.agent, self.stride = dataset, agent, stride
+        self._splits: dict[str, Any] = {}
+
+    def _split(self, name: str) -> Any:
+        if name not in self._splits:
+            if name not in self.dataset.splits:
+                raise UsageError(f"swarm-eval: error: dataset has no split {name!r}")
+            self._splits[name] = self.dataset.split(name)
+        return self._splits[name]
+
+    def episodes(self, split: str) -> Sequence[Any]:
+        return self._split(split).episodes
+
+    def predict(self, split: str, position: int) -> Any:
+        from training.predict import predict_episode
+
+        return predict_episode(self.agent, self._split(split).load(position), stride=self.stride)
+
+
+def run(argv: Sequence[str] | None) -> int:
+    """Parse ``argv`` and evaluate (raises ``UsageError`` / ``EvalConfigError`` on user error)."""
+    args = build_parser().parse_args(argv)
+    cfg = resolve_config(args)
+    from physics_server.collective import QUANTITY_NAMES, QUANTITY_SCALES
+    from training.data import open_dataset
+
+    try:
+        dataset = open_dataset(args.data)
+    except Exception as exc:  # the reader raises one-line errors for a missing or malformed dataset
+        line = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise UsageError(f"swarm-eval: error: cannot open dataset {args.data}: {line}") from None
+    manifest_sha = dataset.manifest_sha256
+    records = [read_run(Path(p)) for p in args.runs]
+    check_runs(records, manifest_sha)
+    out = Path(args.out)
+    scales = np.asarray(QUANTITY_SCALES, dtype=np.float64)  # [10]
+    say = (lambda msg: None) if args.no_progress else (lambda msg: print(f"[swarm-eval] {msg}", file=sys.stderr))
+    scored, run_meta = [], {}
+    for i, rec in enumerate(records):
+        key = cache_key(rec.deploy_sha256, manifest_sha, cfg)
+        cache_path = out / "cache" / f"{rec.run_id}.npz"
+        scores = None if args.no_cache else load_scores(cache_path, key, cfg.families)
+        cached = scores is not None
+        start = time.perf_counter()
+        if scores is None:
+            say(f"run {i + 1}/{len(records)} {rec.run_id} ({rec.method}, seed {rec.seed}): predicting and probing")
+            source = DatasetSource(dataset, load_agent(rec), cfg.window_stride)
+            try:
+                scores = score_run(source, cfg, scales)
+            except (EvalConfigError, ValueError) as exc:
+                raise UsageError(f"swarm-eval: error: run {rec.run_id}: {exc}") from None
+            save_scores(cache_path, key, scores)
+        say(f"run {i + 1}/{len(records)} {rec.run_id}: {'cached' if cached else 'scored'} "
+            f"in {time.perf_counter() - start:.1f} s")
+        scored.append(ScoredRun(rec.run_id, rec.method, rec.seed, scores))
+        run_meta[rec.run_id] = {"method": rec.method, "seed": rec.seed, "path": str(rec.path.resolve()),
+                                "deploy_sha256": rec.deploy_sha256, "stage0_sha256": rec.stage0_sha256,
+                                "cache_key": key, "from_cache": cached}
+    draws = make_draws(DatasetSource(dataset, None, cfg.window_stride), cfg)
+    results = {
+        "config": cfg.to_dict(),
+        "dataset": str(Path(args.data).resolve()),
+        "dataset_manifest_sha256": manifest_sha,
+        "quantity_names": list(QUANTITY_NAMES),
+        "quantity_scales": scales.tolist(),
+        "draws": [{"draw": d.draw, "subsets": {str(k): list(v) for k, v in d.subsets.items()}} for d in draws],
+        "runs": run_meta,
+        **summarise_runs(scored, cfg),
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = out / "results.json.tmp"
+    tmp.write_text(json.dumps(results, indent=1, allow_nan=True))
+    tmp.replace(out / "results.json")
+    written = write_reports(results, out)
+    say(f"wrote {out / 'results.json'} and {', '.join(p.name for p in written)}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Console entry point: ``swarm-eval`` (returns the exit code)."""
+    try:
+        return run(argv)
+    except (UsageError, EvalConfigError) as exc:
+        message = str(exc).splitlines()[0] if str(exc) else "swarm-eval: error"
+        if not message.startswith("swarm-eval"):
+            message = f"swarm-eval: error: {message}"
+        print(message, file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("swarm-eval: interrupted (rerun the same command; finished runs are cached)", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,160 @@
+"""``swarm-experiment``: the whole label-efficiency replication, resumable.
+
+    swarm-experiment label-efficiency --seeds K --preset paper|smoke --out ROOT
+                     [--seed-offset S] [--stage0-seed S0] [--data-seed D] [--no-progress]
+
+Runs data -> stage 0 -> stage 1 (CS-JEPA and Future-Recon per seed) -> evaluation by calling the
+other CLIs' ``main(argv)``.  Layout: ``ROOT/data``, ``ROOT/stage0``, ``ROOT/runs/<method>-seed<S>``,
+``ROOT/eval``.  A rerun skips every finished artefact (dataset with a manifest, ``stage0.pt``, run
+folders with ``deploy.pt`` + ``config.json``, an evaluation whose runs are unchanged); unfinished
+training steps are re-invoked and resume from their own ``last.pt``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Callable, Sequence
+
+from training.config import METHODS
+
+PROG = "swarm-experiment"
+
+
+class UsageError(Exception):
+    """A user error or a failed step: printed as one line, exit code 2 (or the step's code)."""
+
+    def __init__(self, message: str, code: int = 2):
+        super().__init__(message)
+        self.code = code
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:
+        raise UsageError(f"{PROG}: error: {message}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``swarm-experiment`` argument parser."""
+    p = _Parser(prog=PROG, description="end-to-end experiments")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    le = sub.add_parser("label-efficiency", help="data -> stage 0 -> stage 1 (both methods) -> eval")
+    le.add_argument("--seeds", type=int, required=True, help="number of stage-1 outer seeds K")
+    le.add_argument("--seed-offset", type=int, default=0, help="first stage-1 seed (seeds offset..offset+K-1)")
+    le.add_argument("--preset", choices=("paper", "smoke"), default="paper", help="preset of every step")
+    le.add_argument("--out", required=True, help="experiment root folder")
+    le.add_argument("--stage0-seed", type=int, default=0, help="seed of the shared stage-0 encoder")
+    le.add_argument("--data-seed", type=int, default=0, help="dataset base seed")
+    le.add_argument("--no-progress", action="store_true", help="no progress bars from the steps")
+    return p
+
+
+def run_dir(root: Path, method: str, seed: int) -> Path:
+    """``ROOT/runs/<method>-seed<S>``."""
+    return root / "runs" / f"{method}-seed{seed}"
+
+
+def _run_finished(path: Path) -> bool:
+    return (path / "deploy.pt").is_file() and (path / "config.json").is_file()
+
+
+def _eval_up_to_date(eval_dir: Path, runs: Sequence[Path]) -> bool:
+    """True when ``results.json`` covers exactly these runs with their current ``deploy.pt``."""
+    from training.checkpointing import file_sha256
+
+    try:
+        results = json.loads((eval_dir / "results.json").read_text())
+        recorded = {meta["path"]: meta["deploy_sha256"] for meta in results["runs"].values()}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return False
+    current = {str(p.resolve()): file_sha256(p / "deploy.pt") for p in runs}
+    return recorded == current and all((eval_dir / name).is_file() for name in ("table.md",))
+
+
+def label_efficiency(args: argparse.Namespace, say: Callable[[str], None]) -> int:
+    """Run (or resume) the label-efficiency experiment; returns 0 or the failing step's exit code."""
+    from training import cli_data, cli_eval, cli_train
+
+    if args.seeds < 1:
+        raise UsageError(f"{PROG}: error: --seeds must be >= 1, got {args.seeds}")
+    if args.seed_offset < 0:
+        raise UsageError(f"{PROG}: error: --seed-offset must be >= 0, got {args.seed_offset}")
+    root = Path(args.out)
+    data, stage0_dir, eval_dir = root / "data", root / "stage0", root / "eval"
+    seeds = list(range(args.seed_offset, args.seed_offset + args.seeds))
+    quiet = ["--no-progress"] if args.no_progress else []
+    steps: list[tuple[str, bool, Callable[[], int]]] = [
+        ("dataset", (data / "manifest.json").is_file(),
+         lambda: cli_data.main(["--preset", args.preset, "--out", str(data), "--seed", str(args.data_seed),
+                                *(["--force"] if data.exists() else []), *quiet])),
+        ("stage 0", (stage0_dir / "stage0.pt").is_file(),
+         lambda: cli_train.main(["stage0", "--preset", args.preset, "--data", str(data), "--out",
+                                 str(stage0_dir), "--seed", str(args.stage0_seed), *quiet])),
+    ]
+    for seed in seeds:
+        for method in METHODS:
+            out = run_dir(root, method, seed)
+            steps.append((f"stage 1 {method} seed {seed}", _run_finished(out),
+                          lambda out=out, method=method, seed=seed: cli_train.main(
+                              ["stage1", "--preset", args.preset, "--data", str(data), "--stage0",
+                               str(stage0_dir / "stage0.pt"), "--method", method, "--seed", str(seed),
+                               "--out", str(out), *quiet])))
+    runs = [run_dir(root, m, s) for s in seeds for m in METHODS]
+    timings = []
+    total = len(steps) + 1
+    for i, (name, done, action) in enumerate(steps, start=1):
+        if done:
+            say(f"[{i}/{total}] {name}: done earlier, skipped")
+            continue
+        say(f"[{i}/{total}] {name}: running")
+        start = time.perf_counter()
+        code = action()
+        elapsed = time.perf_counter() - start
+        if code != 0:
+            raise UsageError(f"{PROG}: error: step '{name}' failed with exit code {code} "
+                             f"(fix it and rerun; finished steps are kept)", code=code)
+        timings.append({"step": name, "seconds": round(elapsed, 2)})
+        say(f"[{i}/{total}] {name}: finished in {elapsed:.1f} s")
+    if _eval_up_to_date(eval_dir, runs):
+        say(f"[{total}/{total}] evaluation: up to date, skipped")
+    else:
+        say(f"[{total}/{total}] evaluation: running")
+        start = time.perf_counter()
+        code = cli_eval.main(["--data", str(data), "--runs", *map(str, runs), "--out", str(eval_dir),
+                              "--preset", args.preset, *quiet])
+        if code != 0:
+            raise UsageError(f"{PROG}: error: step 'evaluation' failed with exit code {code}", code=code)
+        timings.append({"step": "evaluation", "seconds": round(time.perf_counter() - start, 2)})
+        say(f"[{total}/{total}] evaluation: finished in {timings[-1]['seconds']:.1f} s")
+    log = root / "timings.jsonl"
+    with log.open("a") as handle:  # one line per executed step, across resumed invocations
+        for row in timings:
+            handle.write(json.dumps(row) + "\n")
+    say(f"results: {eval_dir / 'results.json'}, table: {eval_dir / 'table.md'}")
+    return 0
+
+
+def run(argv: Sequence[str] | None) -> int:
+    """Parse ``argv`` and run the chosen experiment."""
+    args = build_parser().parse_args(argv)
+    say = lambda msg: print(f"[{PROG}] {msg}", file=sys.stderr, flush=True)  # noqa: E731
+    return label_efficiency(args, say)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Console entry point: ``swarm-experiment`` (returns the exit code)."""
+    try:
+        return run(argv)
+    except UsageError as exc:
+        print(str(exc).splitlines()[0], file=sys.stderr)
+        return exc.code
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted (rerun the same command to resume)", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

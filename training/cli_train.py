@@ -1,0 +1,135 @@
+"""``swarm-train``: stage-0 pretraining, stage-1 CS-JEPA / Future-Recon training, ``describe``.
+
+Usage::
+
+    swarm-train stage0 --preset paper|smoke --data DIR --out RUN [--seed S] [--set KEY=VALUE ...]
+    swarm-train stage1 --preset paper|smoke --data DIR --stage0 RUN/stage0.pt \\
+                       --method cs-jepa|future-recon --seed S --out RUN [--set KEY=VALUE ...]
+    swarm-train describe
+
+Every config field can be overridden with ``--set`` (e.g. ``--set epochs=3 --set lr=1e-3``).
+User errors (bad flag, unknown key, missing/incompatible checkpoint or dataset) print one line
+and exit 2. Running a finished run again is a no-op that says so; an interrupted run resumes
+from its last completed epoch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import NoReturn, Sequence
+
+from training.config import METHODS, PRESETS, ConfigError, preset
+
+
+class UsageError(Exception):
+    """A user error reported as one line with exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports errors as one line (no usage block) and exits 2."""
+
+    def error(self, message: str) -> NoReturn:
+        raise UsageError(f"{self.prog}: error: {message}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``swarm-train`` argument parser (subcommands stage0, stage1, describe)."""
+    parser = _Parser(prog="swarm-train", description="Train CS-JEPA / Future-Recon swarm agents.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    def common(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--preset", choices=PRESETS, default="paper", help="config preset (default paper)")
+        p.add_argument("--data", required=True, help="dataset folder written by swarm-data")
+        p.add_argument("--out", required=True, help="run folder (created; resumed if it holds a run)")
+        p.add_argument(
+            "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+            help="override a config field (repeatable)",
+        )
+        p.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
+
+    p0 = sub.add_parser("stage0", help="mean-target JEPA pretraining of the local encoder")
+    common(p0)
+    p0.add_argument("--seed", type=int, default=None, help="training seed (default: preset's)")
+
+    p1 = sub.add_parser("stage1", help="CS-JEPA or Future-Recon on the frozen stage-0 encoder")
+    common(p1)
+    p1.add_argument("--stage0", required=True, help="stage-0 checkpoint (RUN/stage0.pt)")
+    p1.add_argument("--method", required=True, choices=METHODS)
+    p1.add_argument("--seed", type=int, required=True, help="outer training seed")
+
+    sub.add_parser("describe", help="print parameter counts of both methods")
+    return parser
+
+
+def _resolve_config(args: argparse.Namespace, stage: str):
+    cfg = preset(args.preset, stage)
+    flags: dict[str, object] = {}
+    if getattr(args, "seed", None) is not None:
+        flags["seed"] = args.seed
+    if stage == "stage1":
+        flags["method"] = args.method
+    cfg = cfg.replace(**flags)
+    # --set wins over flags only for keys the flags do not pin; a clash is a user error.
+    pinned = [a.partition("=")[0].strip() for a in args.overrides if a.partition("=")[0].strip() in flags]
+    if pinned:
+        raise ConfigError(f"--set {pinned[0]}=... conflicts with the --{pinned[0]} flag")
+    return cfg.with_overrides(args.overrides)
+
+
+def _open_dataset(path: str):
+    from training.data import DatasetError, open_dataset
+
+    try:
+        return open_dataset(path)
+    except DatasetError as exc:
+        raise UsageError(f"swarm-train: error: {exc}") from None
+
+
+def run(argv: Sequence[str] | None) -> int:
+    """Parse ``argv`` and run the subcommand (raises UsageError / ConfigError on user error)."""
+    args = build_parser().parse_args(argv)
+    if args.command == "describe":
+        from training.describe import describe_text
+
+        print(describe_text())
+        return 0
+    from agents import CheckpointError as DeployCheckpointError
+    from training.checkpointing import CheckpointError
+
+    try:
+        if args.command == "stage0":
+            from training.stage0 import train_stage0
+
+            cfg = _resolve_config(args, "stage0")
+            result = train_stage0(cfg, _open_dataset(args.data), args.out, progress=not args.no_progress)
+        else:
+            from training.stage1 import train_stage1
+
+            cfg = _resolve_config(args, "stage1")
+            result = train_stage1(
+                cfg, _open_dataset(args.data), args.stage0, args.out, progress=not args.no_progress
+            )
+    except (ConfigError, CheckpointError, DeployCheckpointError) as exc:
+        raise UsageError(f"swarm-train: error: {exc}") from None
+    print(result.summary)
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Console entry point: ``swarm-train`` (returns the exit code)."""
+    try:
+        return run(argv)
+    except (UsageError, ConfigError) as exc:
+        message = str(exc).splitlines()[0] if str(exc) else "swarm-train: error"
+        if not message.startswith("swarm-train"):
+            message = f"swarm-train: error: {message}"
+        print(message, file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("swarm-train: interrupted (rerun the same command to resume)", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,260 @@
+"""Typed training configurations for stage 0 and stage 1, with the paper and smoke presets.
+
+Every field has the paper's default (``Stage1Config``) or our documented reading of it
+(``Stage0Config``; the paper does not give a stage-0 schedule, so the paper preset is sized to
+train in a few minutes on a laptop CPU). ``from_dict`` is strict: an unknown key or a value of
+the wrong type is a ``ConfigError`` with a one-line message, which the CLI turns into exit 2.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, fields
+from typing import Any, ClassVar, Union, get_args, get_origin, get_type_hints
+
+METHODS = ("cs-jepa", "future-recon")
+PRESETS = ("paper", "smoke")
+
+
+class ConfigError(ValueError):
+    """A configuration value or key is invalid (message is one line, fit for a CLI)."""
+
+
+@dataclass(frozen=True)
+class _Base:
+    """Shared strict (de)serialisation for the config dataclasses."""
+
+    stage: ClassVar[str] = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-compatible dict (tuples become lists)."""
+        out: dict[str, Any] = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            out[f.name] = list(value) if isinstance(value, tuple) else value
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "_Base":
+        """Build from a dict; unknown keys or wrongly typed values raise ``ConfigError``."""
+        if not isinstance(data, dict):
+            raise ConfigError(f"{cls.stage} config must be a mapping, got {type(data).__name__}")
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ConfigError(
+                f"unknown {cls.stage} config key(s): {', '.join(unknown)} "
+                f"(known: {', '.join(sorted(known))})"
+            )
+        hints = get_type_hints(cls)
+        values = {name: _coerce(cls.stage, name, hints[name], value) for name, value in data.items()}
+        cfg = cls(**values)
+        cfg.validate()
+        return cfg
+
+    def replace(self, **changes: Any) -> "_Base":
+        """Copy with changed fields, validated like ``from_dict``."""
+        merged = self.to_dict()
+        merged.update(changes)
+        return type(self).from_dict(merged)
+
+    def with_overrides(self, assignments: list[str]) -> "_Base":
+        """Apply CLI ``key=value`` strings (values parsed by the field's type)."""
+        hints = get_type_hints(type(self))
+        changes: dict[str, Any] = {}
+        for item in assignments:
+            key, sep, raw = item.partition("=")
+            key = key.strip()
+            if not sep or not key:
+                raise ConfigError(f"--set expects key=value, got {item!r}")
+            if key not in hints or key.startswith("_"):
+                known = ", ".join(sorted(f.name for f in fields(self)))
+                raise ConfigError(f"unknown {self.stage} config key: {key} (known: {known})")
+            changes[key] = _parse_text(self.stage, key, hints[key], raw.strip())
+        return self.replace(**changes)
+
+    def validate(self) -> None:
+        """Check value ranges shared by both stages."""
+        if self.epochs < 1:
+            raise ConfigError(f"epochs must be >= 1, got {self.epochs}")
+        if self.batch_size < 1:
+            raise ConfigError(f"batch_size must be >= 1, got {self.batch_size}")
+        if self.lr <= 0:
+            raise ConfigError(f"lr must be > 0, got {self.lr}")
+        if self.grad_clip <= 0:
+            raise ConfigError(f"grad_clip must be > 0, got {self.grad_clip}")
+        if self.context < 2:
+            raise ConfigError(f"context must be >= 2 frames, got {self.context}")
+        if not self.horizons or any(h < 1 for h in self.horizons) or list(self.horizons) != sorted(
+            set(self.horizons)
+        ):
+            raise ConfigError(f"horizons must be increasing positive integers, got {self.horizons}")
+        if self.max_train_episodes < 0 or self.max_selection_episodes < 0:
+            raise ConfigError("max_*_episodes must be >= 0 (0 = all)")
+
+
+@dataclass(frozen=True)
+class Stage0Config(_Base):
+    """Stage 0: mean-target JEPA pretraining of the local encoder (unlabelled train split).
+
+    The online encoder + GRU backbone predicts, for t+h, the active-set mean of the EMA target
+    encoder's embeddings. Collapse guards: stop-gradient EMA target (I-JEPA), a VICReg-style
+    variance hinge on the online embeddings (``variance_weight``) and a logged collapse metric.
+    """
+
+    stage: ClassVar[str] = "stage0"
+    seed: int = 0
+    epochs: int = 4  # paper does not fix it; 4 passes fit a few laptop minutes (docs/training.md)
+    batch_size: int = 256  # windows per batch
+    lr: float = 5e-4
+    weight_decay: float = 1e-6  # Adam L2 (coupled), constant in stage 0
+    grad_clip: float = 1.0
+    ema_start: float = 0.996  # target momentum, cosine-annealed to ema_end over all steps
+    ema_end: float = 1.0
+    variance_weight: float = 1.0  # weight of the std hinge that guards against collapse
+    variance_floor: float = 1.0  # hinge target for the per-dimension embedding std
+    context: int = 16  # frames per window
+    horizons: tuple[int, ...] = (2, 4)
+    max_train_episodes: int = 0  # 0 = all episodes of the train split
+    max_selection_episodes: int = 0
+
+    def validate(self) -> None:
+        super().validate()
+        if not 0.0 <= self.ema_start <= self.ema_end <= 1.0:
+            raise ConfigError("need 0 <= ema_start <= ema_end <= 1")
+        if self.variance_weight < 0 or self.variance_floor <= 0:
+            raise ConfigError("variance_weight must be >= 0 and variance_floor > 0")
+
+
+@dataclass(frozen=True)
+class Stage1Config(_Base):
+    """Stage 1: CS-JEPA or Future-Recon on top of the frozen stage-0 encoders (paper schedule)."""
+
+    stage: ClassVar[str] = "stage1"
+    method: str = "cs-jepa"
+    seed: int = 0
+    epochs: int = 50
+    batch_size: int = 256  # windows per batch
+    lr: float = 5e-4
+    weight_decay_start: float = 1e-7  # cosine over epochs, Adam L2 (coupled) weight decay
+    weight_decay_end: float = 1e-6
+    grad_clip: float = 1.0
+    anchor_weight: float = 2.0  # lambda for L_anchor, same for both methods
+    agreement_weight: float = 0.0  # the paper fixes it to zero; any other value is rejected
+    context: int = 16
+    horizons: tuple[int, ...] = (2, 4)
+    max_train_episodes: int = 0  # 0 = all episodes of the split
+    max_selection_episodes: int = 0
+
+    def validate(self) -> None:
+        super().validate()
+        if self.method not in METHODS:
+            raise ConfigError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
+        if self.weight_decay_start < 0 or self.weight_decay_end < 0:
+            raise ConfigError("weight decay must be >= 0")
+        if self.anchor_weight < 0:
+            raise ConfigError(f"anchor_weight must be >= 0, got {self.anchor_weight}")
+        if self.agreement_weight != 0.0:
+            raise ConfigError("agreement_weight is fixed to 0 (no consensus loss, see the paper)")
+
+    def weight_decay_at(self, epoch: int) -> float:
+        """Cosine schedule over epochs: ``weight_decay_start`` at epoch 0 -> ``_end`` at the last."""
+        if self.epochs == 1:
+            return self.weight_decay_start
+        progress = epoch / (self.epochs - 1)  # 0 .. 1
+        cos = 0.5 * (1.0 + math.cos(math.pi * progress))  # 1 -> 0
+        return self.weight_decay_end + (self.weight_decay_start - self.weight_decay_end) * cos
+
+
+StageConfig = Union[Stage0Config, Stage1Config]
+
+# Smoke: the smoke dataset (12 train episodes of 40 frames) in a few seconds per run.
+_SMOKE_COMMON = dict(batch_size=64)
+
+
+def preset(name: str, stage: str) -> StageConfig:
+    """The ``paper`` or ``smoke`` preset for ``stage`` ("stage0" or "stage1")."""
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r} (choose from {', '.join(PRESETS)})")
+    if stage == "stage0":
+        if name == "paper":
+            return Stage0Config()
+        return Stage0Config(epochs=2, **_SMOKE_COMMON)
+    if stage == "stage1":
+        if name == "paper":
+            return Stage1Config()
+        return Stage1Config(epochs=3, lr=2e-3, **_SMOKE_COMMON)
+    raise ConfigError(f"unknown stage {stage!r}")
+
+
+def config_from_dict(data: dict[str, Any]) -> StageConfig:
+    """Rebuild a config saved by ``config_to_dict`` (dispatching on its ``stage`` key)."""
+    data = dict(data)
+    stage = data.pop("stage", None)
+    if stage == "stage0":
+        return Stage0Config.from_dict(data)
+    if stage == "stage1":
+        return Stage1Config.from_dict(data)
+    raise ConfigError(f"config has unknown stage {stage!r}")
+
+
+def config_to_dict(cfg: StageConfig) -> dict[str, Any]:
+    """Dict with a ``stage`` tag, for checkpoints and RUN/config.json."""
+    return {"stage": cfg.stage, **cfg.to_dict()}
+
+
+def config_json(cfg: StageConfig) -> str:
+    """Canonical JSON (sorted keys) used to compare configs on resume."""
+    return json.dumps(config_to_dict(cfg), sort_keys=True)
+
+
+def _coerce(stage: str, name: str, hint: Any, value: Any) -> Any:
+    """Type-check a value from a dict (JSON lists become tuples; ints are accepted as floats)."""
+    if get_origin(hint) is tuple:
+        (item_type, _) = get_args(hint)
+        if not isinstance(value, (list, tuple)) or not all(
+            isinstance(v, item_type) and not isinstance(v, bool) for v in value
+        ):
+            raise ConfigError(f"{stage}.{name} must be a list of {item_type.__name__}, got {value!r}")
+        return tuple(value)
+    if hint is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if not isinstance(value, hint) or (hint is not bool and isinstance(value, bool)):
+        raise ConfigError(f"{stage}.{name} must be {hint.__name__}, got {value!r}")
+    return value
+
+
+def _parse_text(stage: str, name: str, hint: Any, raw: str) -> Any:
+    """Parse a CLI string by the field's type (tuples as comma-separated lists)."""
+    try:
+        if get_origin(hint) is tuple:
+            (item_type, _) = get_args(hint)
+            return tuple(item_type(part) for part in raw.split(",") if part.strip())
+        if hint is bool:
+            if raw.lower() in ("1", "true", "yes"):
+                return True
+            if raw.lower() in ("0", "false", "no"):
+                return False
+            raise ValueError(raw)
+        if hint is int:
+            return int(raw)
+        if hint is float:
+            return float(raw)
+        return raw
+    except ValueError:
+        raise ConfigError(f"{stage}.{name}: cannot parse {raw!r} as {getattr(hint, '__name__', hint)}") from None
+
+
+__all__ = [
+    "METHODS",
+    "PRESETS",
+    "ConfigError",
+    "Stage0Config",
+    "Stage1Config",
+    "StageConfig",
+    "preset",
+    "config_from_dict",
+    "config_to_dict",
+    "config_json",
+]

@@ -1,0 +1,205 @@
+"""Read a swarm-data dataset lazily: `open_dataset(DIR) -> Dataset` (docs/contracts.md).
+
+Opening reads only manifest.json and stats the files it lists. Each group file is memory mapped
+(read-only) on first use, so `Split.load(i)` touches only the pages of episode i. The arrays an
+Episode holds are read-only views into those maps; copy them (np.array) before modifying.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from training.data.manifest import (
+    EPISODE_FIELDS,
+    FORMAT_NAME,
+    FORMAT_VERSION,
+    MANIFEST_NAME,
+    EpisodeMeta,
+    file_path,
+)
+
+
+class DatasetError(Exception):
+    """A dataset folder is missing, corrupt, or of an unsupported format (one-line message)."""
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One episode: the EpisodeBatch fields without the E axis, plus its identity."""
+
+    positions: np.ndarray  # [T, N, 2] float32, normalised
+    velocities: np.ndarray  # [T, N, 2] float32, normalised
+    task_vectors: np.ndarray  # [T, N, 2] float32
+    active: np.ndarray  # [T, N] bool
+    adjacency: np.ndarray  # [T, N, N] bool, communication graph at frame t
+    targets: np.ndarray  # [N, 2] float32 (NaN for flocking)
+    labels: np.ndarray  # [T, 10] float32, collective_state of frame t
+    gains: np.ndarray  # [4] float32 (alignment, cohesion, separation, cruise)
+    meta: EpisodeMeta
+
+    @property
+    def n_steps(self) -> int:
+        """Frames T."""
+        return int(self.positions.shape[0])
+
+    @property
+    def n_robots(self) -> int:
+        """Robots N."""
+        return int(self.positions.shape[1])
+
+    def observations(self) -> np.ndarray:
+        """Per-robot observations [T, N, 10] float32 (docs/contracts.md observation table)."""
+        from physics_server.observation import build_observation
+
+        obs = build_observation(self.positions, self.velocities, self.task_vectors, self.active)  # [T, N, 10]
+        return np.asarray(obs, dtype=np.float32)
+
+
+class Split:
+    """The episodes of one split; `load(i)` memory-maps only what episode i needs."""
+
+    def __init__(self, dataset: "Dataset", entry: dict[str, Any]):
+        self._dataset = dataset
+        self.name: str = entry["name"]
+        self.graph: str = entry["graph"]
+        self.sizes: tuple[int, ...] = tuple(entry["sizes"])
+        self._groups = {g["dir"]: g for g in entry["groups"]}
+        self._rows: list[tuple[str, int]] = []
+        self.episodes: list[EpisodeMeta] = []
+        for k, ep in enumerate(entry["episodes"]):
+            if ep["index"] != k or ep["group"] not in self._groups:
+                raise DatasetError(f"{dataset.root}: manifest episode list of split {self.name} is inconsistent")
+            self.episodes.append(EpisodeMeta(index=ep["index"], task=ep["task"], n_robots=ep["n_robots"],
+                                             graph=ep["graph"], seed=ep["seed"]))
+            self._rows.append((ep["group"], ep["row"]))
+        self._maps: dict[tuple[str, str], np.ndarray] = {}  # (group, field) -> read-only memmap [E, ...]
+
+    def __len__(self) -> int:
+        return len(self.episodes)
+
+    def __iter__(self) -> Iterator[Episode]:
+        return (self.load(i) for i in range(len(self)))
+
+    def __repr__(self) -> str:
+        return f"Split({self.name!r}, graph={self.graph!r}, sizes={self.sizes}, episodes={len(self)})"
+
+    def load(self, i: int) -> Episode:
+        """Episode i of this split, as read-only memory-mapped arrays."""
+        if not isinstance(i, (int, np.integer)) or not 0 <= i < len(self):
+            raise IndexError(f"split {self.name} has {len(self)} episodes; index {i!r} is out of range")
+        group, row = self._rows[int(i)]
+        arrays = {name: self._map(group, name)[row] for name in EPISODE_FIELDS}
+        return Episode(**arrays, meta=self.episodes[int(i)])
+
+    def _map(self, group: str, field_name: str) -> np.ndarray:
+        key = (group, field_name)
+        if key not in self._maps:
+            rel = file_path(self.name, group, field_name)
+            expected = self._dataset.manifest["files"][rel]
+            path = self._dataset.root / rel
+            try:
+                array = np.load(path, mmap_mode="r", allow_pickle=False)
+            except (OSError, ValueError) as exc:
+                raise DatasetError(f"{path}: cannot memory-map ({exc}); the dataset is corrupt") from None
+            if list(array.shape) != expected["shape"] or str(array.dtype) != expected["dtype"]:
+                raise DatasetError(
+                    f"{path}: holds {array.dtype}{list(array.shape)} but the manifest says "
+                    f"{expected['dtype']}{expected['shape']}; the dataset is corrupt"
+                )
+            self._maps[key] = np.asarray(array)  # plain ndarray view of the read-only map
+        return self._maps[key]
+
+
+class Dataset:
+    """A dataset folder: its manifest and its splits (opened lazily)."""
+
+    def __init__(self, root: Path, manifest: dict[str, Any], manifest_sha256: str):
+        self.root = root
+        self.manifest = manifest
+        self.manifest_sha256 = manifest_sha256
+        self._entries = {s["name"]: s for s in manifest["splits"]}
+        self._splits: dict[str, Split] = {}
+
+    @property
+    def splits(self) -> list[str]:
+        """Split names, in the order they were generated."""
+        return list(self._entries)
+
+    def split(self, name: str) -> Split:
+        """The split called `name` (DatasetError listing the available ones if absent)."""
+        if name not in self._entries:
+            raise DatasetError(f"{self.root}: no split {name!r} (available: {', '.join(self._entries)})")
+        if name not in self._splits:
+            self._splits[name] = Split(self, self._entries[name])
+        return self._splits[name]
+
+    def __repr__(self) -> str:
+        return f"Dataset({str(self.root)!r}, splits={self.splits}, manifest_sha256={self.manifest_sha256[:12]})"
+
+    def verify(self) -> int:
+        """Check every listed file's sha256; DatasetError on the first mismatch. Returns files checked."""
+        for rel, entry in self.manifest["files"].items():
+            path = self.root / rel
+            try:
+                with open(path, "rb") as fh:
+                    digest = hashlib.file_digest(fh, "sha256").hexdigest()
+            except OSError as exc:
+                raise DatasetError(f"{path}: cannot read ({exc.strerror})") from None
+            if digest != entry["sha256"]:
+                raise DatasetError(f"{path}: sha256 mismatch (file {digest[:12]}, manifest {entry['sha256'][:12]})")
+        return len(self.manifest["files"])
+
+
+def open_dataset(path: str | os.PathLike) -> Dataset:
+    """Open the dataset folder at `path`; one clear DatasetError if it is missing or malformed."""
+    root = Path(path)
+    manifest_path = root / MANIFEST_NAME
+    if not root.is_dir():
+        raise DatasetError(f"{root}: no such dataset folder (create one with swarm-data --out {root})")
+    try:
+        raw = manifest_path.read_bytes()
+    except OSError:
+        raise DatasetError(f"{root}: no {MANIFEST_NAME}; not a swarm-data dataset (or an interrupted write)") from None
+    try:
+        manifest = json.loads(raw)
+    except ValueError as exc:
+        raise DatasetError(f"{manifest_path}: not valid JSON ({exc.msg} at line {exc.lineno}); corrupt") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT_NAME:
+        raise DatasetError(f"{manifest_path}: not a {FORMAT_NAME} manifest")
+    version = manifest.get("format_version")
+    if version != FORMAT_VERSION:
+        raise DatasetError(f"{manifest_path}: format version {version!r} is not supported (this reader reads {FORMAT_VERSION})")
+    _check_structure(root, manifest)
+    return Dataset(root, manifest, hashlib.sha256(raw).hexdigest())
+
+
+def _check_structure(root: Path, manifest: dict[str, Any]) -> None:
+    """Cheap checks at open time: keys present, every expected file listed, exists, right size."""
+    for key in ("config", "splits", "files"):
+        if key not in manifest:
+            raise DatasetError(f"{root / MANIFEST_NAME}: missing key {key!r}; corrupt manifest")
+    files = manifest["files"]
+    try:
+        for split in manifest["splits"]:
+            for group in split["groups"]:
+                for name in EPISODE_FIELDS:
+                    rel = file_path(split["name"], group["dir"], name)
+                    if rel not in files:
+                        raise DatasetError(f"{root / MANIFEST_NAME}: does not list {rel}; corrupt manifest")
+    except (KeyError, TypeError) as exc:
+        raise DatasetError(f"{root / MANIFEST_NAME}: malformed split entry ({exc!r})") from None
+    for rel, entry in files.items():
+        path = root / rel
+        try:
+            size = path.stat().st_size
+        except OSError:
+            raise DatasetError(f"{path}: missing; the dataset is incomplete (verify or regenerate it)") from None
+        if size != entry.get("bytes"):
+            raise DatasetError(f"{path}: {size} bytes, manifest says {entry.get('bytes')}; the dataset is corrupt")

@@ -1,0 +1,308 @@
+"""Generate a dataset family with the point-mass simulator and write it atomically.
+
+Layout (docs/data_format.md): DIR/manifest.json plus DIR/<split>/<task>-n<N>/<field>.npy, one raw
+.npy file per EpisodeBatch field and (split, task, N) group, episode axis first. Raw .npy (not
+.npz) because a zip archive embeds timestamps: the same config must give byte-identical files.
+
+Atomicity: everything is written into a fresh sibling folder DIR.tmp-XXXX which is renamed onto
+DIR only once complete and fsynced. Any exception (KeyboardInterrupt included) removes the
+temporary folder; an existing DIR is untouched until the new one is complete, and replaced only
+with force=True (and only if it is itself a dataset or empty, so --force never deletes a folder
+that is something else).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+from tqdm import tqdm
+
+from training.data.config import ConfigError, DataConfig
+from training.data.manifest import (
+    EPISODE_FIELDS,
+    FORMAT_NAME,
+    FORMAT_VERSION,
+    MANIFEST_NAME,
+    SEED_DERIVATION,
+    PlannedGroup,
+    field_shape,
+    file_path,
+    plan_splits,
+)
+
+# simulate(cfg, *, task, n_robots, graph, n_episodes, rng) -> EpisodeBatch (docs/contracts.md)
+SimulateFn = Callable[..., Any]
+
+
+class DestinationError(Exception):
+    """The output folder cannot be used (exists without force, is a file, is not a dataset)."""
+
+
+def resolve_pointmass_config(cfg: DataConfig) -> Any:
+    """The PointMassConfig for `cfg`: defaults, then steps / process noise, then cfg.pointmass.
+
+    Unknown override names or values of the wrong type are a ConfigError (one line).
+    """
+    from physics_server.pointmass import PointMassConfig
+
+    known = {f.name: f for f in dataclasses.fields(PointMassConfig)}
+    default = PointMassConfig()
+    overrides: dict[str, Any] = {"steps": cfg.steps, _noise_field(known): float(cfg.process_noise)}
+    for key, value in cfg.pointmass.items():
+        if key not in known:
+            raise ConfigError(f"unknown PointMassConfig field {key!r} (known: {', '.join(sorted(known))})")
+        overrides[key] = _coerce_like(key, value, getattr(default, key))
+    try:
+        return dataclasses.replace(default, **overrides)
+    except (TypeError, ValueError) as exc:  # the simulator's own validation of a bad value
+        raise ConfigError(f"invalid PointMassConfig override: {exc}") from None
+
+
+def _noise_field(known: dict[str, Any]) -> str:
+    # The contract names T = cfg.steps; the process-noise field name is the simulator's choice.
+    for name in ("process_noise", "noise", "process_noise_std", "noise_std"):
+        if name in known:
+            return name
+    raise ConfigError("PointMassConfig has no process-noise field; cannot apply process_noise")
+
+
+def _coerce_like(key: str, value: Any, default: Any) -> Any:
+    """Coerce a parsed override to the type of the field's default (int -> float, list -> tuple)."""
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(f"PointMassConfig field {key!r} wants true/false, got {value!r}")
+        return value
+    if isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"PointMassConfig field {key!r} wants a number, got {value!r}")
+        return float(value)
+    if isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"PointMassConfig field {key!r} wants an integer, got {value!r}")
+        return value
+    if isinstance(default, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"PointMassConfig field {key!r} wants a list, got {value!r}")
+        return tuple(value)
+    if default is not None and not isinstance(value, type(default)):
+        raise ConfigError(f"PointMassConfig field {key!r} wants {type(default).__name__}, got {value!r}")
+    return value
+
+
+def check_registries(cfg: DataConfig) -> None:
+    """ConfigError (one line) if a task or graph name is unknown to physics_server."""
+    from physics_server.graphs import GRAPHS
+    from physics_server.tasks import TASKS
+
+    for task in cfg.tasks:
+        if task not in TASKS:
+            raise ConfigError(f"unknown task {task!r} (known: {', '.join(TASKS)})")
+    for spec in cfg.splits:
+        if spec.graph not in GRAPHS:
+            raise ConfigError(f"split {spec.name}: unknown graph {spec.graph!r} (known: {', '.join(GRAPHS)})")
+
+
+def check_destination(out: Path, force: bool) -> None:
+    """DestinationError unless `out` is absent, or force is set and it is a dataset or empty."""
+    if not out.exists() and not out.is_symlink():
+        return
+    if not out.is_dir() or out.is_symlink():
+        raise DestinationError(f"output path {out} exists and is not a folder; refusing to touch it")
+    if not force:
+        raise DestinationError(f"output folder {out} already exists (use --force to replace it)")
+    is_dataset = (out / MANIFEST_NAME).is_file() and _has_format_marker(out / MANIFEST_NAME)
+    if not is_dataset and any(out.iterdir()):
+        raise DestinationError(f"refusing to replace {out}: it is not empty and not a swarm-data dataset")
+
+
+def _has_format_marker(manifest: Path) -> bool:
+    try:
+        return json.loads(manifest.read_text()).get("format") == FORMAT_NAME
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def write_dataset(
+    cfg: DataConfig,
+    out: str | os.PathLike,
+    *,
+    force: bool = False,
+    progress: bool = True,
+    simulate: SimulateFn | None = None,
+) -> dict[str, Any]:
+    """Generate every split of `cfg` into folder `out` atomically; return the manifest dict.
+
+    `simulate` defaults to physics_server.pointmass.simulate (injectable for tests). Each
+    episode is simulated with its own Generator from its planned seed, so an episode does not
+    depend on which others are generated or in what order.
+    """
+    cfg.validate()
+    out = Path(out)
+    check_destination(out, force)  # fail fast, before spending time simulating
+    check_registries(cfg)
+    pm_cfg = resolve_pointmass_config(cfg)
+    if simulate is None:
+        from physics_server.pointmass import simulate
+    plan = plan_splits(cfg)
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f"{out.name}.tmp-", dir=out.parent))
+    try:
+        manifest = _generate_into(tmp, cfg, pm_cfg, plan, simulate, progress)
+        _commit(tmp, out, force)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return manifest
+
+
+def _generate_into(tmp: Path, cfg: DataConfig, pm_cfg: Any, plan: dict[str, list[PlannedGroup]],
+                   simulate: SimulateFn, progress: bool) -> dict[str, Any]:
+    """Simulate and write every group under `tmp`, then the manifest; return the manifest."""
+    total = sum(len(g.episodes) for groups in plan.values() for g in groups)
+    files: dict[str, dict[str, Any]] = {}
+    splits_meta: list[dict[str, Any]] = []
+    with tqdm(total=total, desc="swarm-data", unit="ep", file=sys.stderr, disable=not progress,
+              dynamic_ncols=True) as bar:
+        for spec in cfg.splits:
+            groups_meta = []
+            for group in plan[spec.name]:
+                bar.set_postfix_str(f"{spec.name}/{group.dirname}", refresh=False)
+                arrays = _simulate_group(group, cfg.steps, pm_cfg, simulate, bar)
+                group_dir = tmp / spec.name / group.dirname
+                group_dir.mkdir(parents=True)
+                for name, array in arrays.items():
+                    rel = file_path(spec.name, group.dirname, name)
+                    files[rel] = _write_array(tmp / rel, array)
+                groups_meta.append({
+                    "dir": group.dirname, "task": group.task, "n_robots": group.n_robots,
+                    "graph": group.graph, "first_index": group.first_index, "n_episodes": len(group.episodes),
+                })
+                _fsync_dir(group_dir)
+            splits_meta.append({
+                "name": spec.name, "graph": spec.graph, "sizes": list(spec.sizes), "n_episodes": spec.episodes,
+                "groups": groups_meta,
+                "episodes": [
+                    {**dataclasses.asdict(m), "group": g.dirname, "row": m.index - g.first_index}
+                    for g in plan[spec.name] for m in g.episodes
+                ],
+            })
+            _fsync_dir(tmp / spec.name)
+    manifest = {
+        "format": FORMAT_NAME,
+        "format_version": FORMAT_VERSION,
+        "config": cfg.to_dict(),
+        "pointmass_config": _jsonable(dataclasses.asdict(pm_cfg)),
+        "quantity_names": _quantity_names(),
+        "fields": {name: {"dtype": dt, "shape": ["E", *shape]} for name, (dt, shape) in EPISODE_FIELDS.items()},
+        "seed_derivation": SEED_DERIVATION,
+        "splits": splits_meta,
+        "files": files,
+    }
+    text = json.dumps(manifest, indent=1, allow_nan=False) + "\n"
+    _write_bytes(tmp / MANIFEST_NAME, text.encode("utf-8"))
+    _fsync_dir(tmp)
+    return manifest
+
+
+def _simulate_group(group: PlannedGroup, steps: int, pm_cfg: Any, simulate: SimulateFn,
+                    bar: tqdm) -> dict[str, np.ndarray]:
+    """Simulate a group's episodes one by one (own Generator each) into stacked [E, ...] arrays."""
+    n_ep = len(group.episodes)
+    arrays = {
+        name: np.empty(field_shape(name, n_ep, steps, group.n_robots), dtype=dt)
+        for name, (dt, _) in EPISODE_FIELDS.items()
+    }
+    for row, meta in enumerate(group.episodes):
+        batch = simulate(pm_cfg, task=group.task, n_robots=group.n_robots, graph=group.graph,
+                         n_episodes=1, rng=np.random.default_rng(meta.seed))
+        for name, dest in arrays.items():
+            value = np.asarray(getattr(batch, name))
+            if value.shape != (1, *dest.shape[1:]) or value.dtype != dest.dtype:
+                raise RuntimeError(
+                    f"simulate() broke the EpisodeBatch contract: {name} is {value.dtype}{list(value.shape)}, "
+                    f"expected {dest.dtype}{[1, *dest.shape[1:]]}"
+                )
+            dest[row] = value[0]
+        bar.update(1)
+    return arrays
+
+
+def _write_array(path: Path, array: np.ndarray) -> dict[str, Any]:
+    """Write one raw .npy file (fsynced); return its manifest entry."""
+    with open(path, "wb") as fh:
+        np.save(fh, array, allow_pickle=False)
+        fh.flush()
+        os.fsync(fh.fileno())
+    return {"sha256": sha256_file(path), "bytes": path.stat().st_size,
+            "dtype": str(array.dtype), "shape": list(array.shape)}
+
+
+def _write_bytes(path: Path, data: bytes) -> None:
+    with open(path, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def sha256_file(path: Path) -> str:
+    """Hex sha256 of a file's bytes."""
+    with open(path, "rb") as fh:
+        return hashlib.file_digest(fh, "sha256").hexdigest()
+
+
+def _fsync_dir(path: Path) -> None:
+    # Directory entries must reach the disk before the rename that publishes them.
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _commit(tmp: Path, out: Path, force: bool) -> None:
+    """Publish the complete folder `tmp` as `out`, replacing an old `out` only when forced."""
+    check_destination(out, force)  # it may have appeared while we were generating
+    if not out.exists():
+        os.rename(tmp, out)  # fails (instead of merging) if someone created `out` meanwhile
+        _fsync_dir(out.parent)
+        return
+    holder = Path(tempfile.mkdtemp(prefix=f"{out.name}.old-", dir=out.parent))
+    old = holder / out.name
+    os.rename(out, old)
+    try:
+        os.rename(tmp, out)
+    except BaseException:
+        os.rename(old, out)  # put the previous dataset back
+        shutil.rmtree(holder, ignore_errors=True)
+        raise
+    _fsync_dir(out.parent)
+    shutil.rmtree(holder, ignore_errors=True)
+
+
+def _quantity_names() -> list[str]:
+    from physics_server.collective import QUANTITY_NAMES
+
+    return list(QUANTITY_NAMES)
+
+
+def _jsonable(value: Any) -> Any:
+    """Make a resolved simulator config JSON-safe (tuples -> lists, numpy scalars -> Python)."""
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return value

@@ -1,0 +1,165 @@
+"""Markdown table (layout of the paper's Table III) and PNG figures from a results dict."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only, never a display
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+FAMILY_LABELS = {
+    "id_test": "ID",
+    "ring": "Ring OOD",
+    "mutual_knn": "Mutual-kNN",
+    "size_ood": "Size OOD",
+    "equal_weighted": "Equal-weighted",
+}
+METHOD_LABELS = {"cs-jepa": "CS-JEPA", "future-recon": "Future-Recon"}
+METHOD_COLOURS = {"cs-jepa": "#1f5fa8", "future-recon": "#e07b1a"}
+KIND_LABELS = {"z": "Z_hat(t+4) probe (1105-D)", "h": "matched h_t probe (64-D)"}
+
+
+def _num(x: float) -> str:
+    """Paper style: six decimals, no leading zero (.001568, -.000279)."""
+    text = f"{x:.6f}"
+    return text.replace("0.", ".", 1) if abs(x) < 1 else text
+
+
+def _effect_cell(effect: dict[str, Any]) -> str:
+    return f"{_num(effect['mean'])} [{_num(effect['ci_low'])}, {_num(effect['ci_high'])}]"
+
+
+def _p(x: float) -> str:
+    return f"{x:.6f}" if x >= 1e-4 else f"{x:.2e}"
+
+
+def effects_table(results: dict[str, Any], kind: str) -> str:
+    """One Table-III block: per family, accuracy and agreement delta [CI], favourable seeds, p."""
+    effects = results["effects"][kind]
+    lines = [
+        "| Split | Accuracy Δ [95% CI] | Agreement Δ [95% CI] | Fav. seeds (acc / agr) | p (acc / agr) |",
+        "|---|---|---|---|---|",
+    ]
+    for family in list(results["config"]["families"]) + ["equal_weighted"]:
+        acc, agr = effects["acc"][family]["auc"], effects["agr"][family]["auc"]
+        lines.append(
+            f"| {FAMILY_LABELS.get(family, family)} | {_effect_cell(acc)} | {_effect_cell(agr)} | "
+            f"{acc['n_favourable']}/{acc['n_seeds']} / {agr['n_favourable']}/{agr['n_seeds']} | "
+            f"{_p(acc['p_value'])} / {_p(agr['p_value'])} |"
+        )
+    return "\n".join(lines)
+
+
+def curve_table(results: dict[str, Any], kind: str) -> str:
+    """Absolute equal-weighted accuracy error per budget and method (mean [95% CI] over seeds)."""
+    curves = results["learning_curves"][kind]["acc"]
+    budgets = results["config"]["budgets"]
+    lines = ["| Method | " + " | ".join(f"E_acc at {b} labels" for b in budgets) + " |",
+             "|---|" + "---|" * len(budgets)]
+    for method in ("cs-jepa", "future-recon"):
+        cells = [f"{_num(c['mean'])} [{_num(c['ci_low'])}, {_num(c['ci_high'])}]"
+                 for c in curves[method]["equal_weighted"]]
+        lines.append(f"| {METHOD_LABELS[method]} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def markdown_report(results: dict[str, Any]) -> str:
+    """The whole ``table.md``: Table III for the Z_hat probe, the h_t probe, and the learning curve."""
+    n_seeds = len(results["pairs"])
+    parts = [
+        "# Label-efficiency evaluation",
+        "",
+        f"Values are Future-Recon minus CS-JEPA error AUC (AUC = "
+        f"{' + '.join(f'{w:g} E{b}' for w, b in zip(results['config']['auc_weights'], results['config']['budgets']))})"
+        f" with {results['config']['confidence']:.0%} percentile-bootstrap CIs over {n_seeds} paired outer seeds "
+        f"({results['config']['n_bootstrap']} resamples); positive favours CS-JEPA. p is the exact two-sided "
+        "sign-flip test on the seed mean.",
+        "",
+    ]
+    for kind in ("z", "h"):
+        parts += [f"## {KIND_LABELS[kind]}", "", effects_table(results, kind), "",
+                  "Equal-weighted four-family absolute accuracy error:", "", curve_table(results, kind), ""]
+    parts += [f"Dataset manifest sha256: `{results['dataset_manifest_sha256']}`", ""]
+    return "\n".join(parts)
+
+
+def plot_learning_curve(results: dict[str, Any], path: Path, kind: str = "z") -> None:
+    """Equal-weighted absolute accuracy error at each budget, both methods, 95 % seed intervals."""
+    budgets = np.asarray(results["config"]["budgets"])
+    fig, ax = plt.subplots(figsize=(4.8, 3.6))
+    for method in ("future-recon", "cs-jepa"):
+        curve = results["learning_curves"][kind]["acc"][method]["equal_weighted"]
+        mean = np.array([c["mean"] for c in curve])  # [K]
+        err = np.array([[c["mean"] - c["ci_low"] for c in curve], [c["ci_high"] - c["mean"] for c in curve]])
+        ax.errorbar(budgets, mean, yerr=err, marker="o" if method == "cs-jepa" else "s", capsize=3,
+                    color=METHOD_COLOURS[method], label=METHOD_LABELS[method],
+                    mfc="white" if method == "future-recon" else METHOD_COLOURS[method])
+        for b, m in zip(budgets, mean):
+            ax.annotate(f"{m:.4f}", (b, m), textcoords="offset points", xytext=(6, 4), fontsize=7,
+                        color=METHOD_COLOURS[method])
+    ax.set_xscale("log", base=2)
+    ax.set_xticks(budgets, [str(b) for b in budgets])
+    ax.set_xlabel("Globally labelled episodes")
+    ax.set_ylabel("Equal-weighted accuracy error")
+    ax.set_title("Label efficiency")
+    ax.legend(frameon=False)
+    fig.tight_layout()
+    fig.savefig(path, dpi=150)
+    plt.close(fig)
+
+
+def plot_auc_reduction(results: dict[str, Any], path: Path, kind: str = "z") -> None:
+    """Per-family relative AUC reduction vs Future-Recon (%), accuracy and agreement panels."""
+    families = list(results["config"]["families"])
+    fig, axes = plt.subplots(1, 2, figsize=(8.0, 3.4))
+    for ax, metric, title in zip(axes, ("acc", "agr"), ("Accuracy-AUC reduction", "Agreement-AUC reduction")):
+        values = [results["relative_auc_reduction_pct"][kind][metric][f] for f in families]
+        bars = ax.bar([FAMILY_LABELS.get(f, f) for f in families], values, color=METHOD_COLOURS["cs-jepa"], alpha=0.8)
+        ax.bar_label(bars, fmt="%.1f", fontsize=8)
+        ax.axhline(0.0, color="grey", lw=0.8)
+        ax.set_title(title)
+        ax.set_ylabel("Reduction vs. Future-Recon (%)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=150)
+    plt.close(fig)
+
+
+def plot_seed_effects(results: dict[str, Any], path: Path, kind: str = "z") -> None:
+    """Per-seed equal-weighted AUC deltas (dots) with their mean and 95 % interval (diamond, whisker)."""
+    fig, axes = plt.subplots(1, 2, figsize=(8.6, 2.8))
+    rng = np.random.default_rng(0)  # vertical jitter of the dots only
+    for ax, metric, title, colour in zip(axes, ("agr", "acc"),
+                                         ("Agreement AUC improvement", "Accuracy AUC improvement"),
+                                         ("#e07b1a", "#1f5fa8")):
+        effect = results["effects"][kind][metric]["equal_weighted"]["auc"]
+        deltas = np.asarray(effect["deltas"])  # [S]
+        ax.scatter(deltas, 0.35 + 0.6 * rng.random(deltas.shape[0]), color=colour, s=18)
+        ax.errorbar([effect["mean"]], [1.5], xerr=[[effect["mean"] - effect["ci_low"]],
+                                                   [effect["ci_high"] - effect["mean"]]],
+                    fmt="D", color=colour, mfc="white", capsize=4)
+        ax.axvline(0.0, color="grey", ls="--", lw=0.8)
+        ax.set_ylim(0, 2)
+        ax.set_yticks([])
+        ax.set_title(f"{title}\nΔ = {effect['mean']:.5f} [{effect['ci_low']:.5f}, {effect['ci_high']:.5f}]",
+                     fontsize=9)
+        ax.set_xlabel(f"CS-JEPA advantage ({effect['n_favourable']}/{effect['n_seeds']} seeds, "
+                      f"p = {_p(effect['p_value'])})", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=150)
+    plt.close(fig)
+
+
+def write_reports(results: dict[str, Any], out: Path) -> list[Path]:
+    """Write ``table.md`` and the three figures into ``out``; returns the paths written."""
+    out.mkdir(parents=True, exist_ok=True)
+    table = out / "table.md"
+    table.write_text(markdown_report(results))
+    figures = [out / "learning_curve.png", out / "auc_reduction.png", out / "seed_effects.png"]
+    plot_learning_curve(results, figures[0])
+    plot_auc_reduction(results, figures[1])
+    plot_seed_effects(results, figures[2])
+    return [table, *figures]

@@ -1,0 +1,126 @@
+"""Outer-seed inference for paired method contrasts.
+
+For each outer (stage-1 training) seed s the paired effect is
+``delta_s = AUC_future-recon(s) - AUC_cs-jepa(s)`` (positive favours CS-JEPA).  We report
+
+* the seed mean of delta,
+* a percentile bootstrap 95 % CI of that mean over seeds (``scipy.stats.bootstrap``,
+  ``method='percentile'``, 10,000 resamples, explicit ``numpy.random.Generator`` seed),
+* the exact two-sided sign-flip p-value of the seed mean: under H0 each delta_s is symmetric about
+  zero, so all 2^n sign patterns are equally likely; p = #{patterns with |mean| >= |observed|} / 2^n
+  (all patterns enumerated for n <= ``EXACT_MAX_SEEDS``; above that, scipy's paired
+  ``permutation_test`` with a seeded Monte-Carlo sample),
+* the favourable-seed count #{delta_s > 0}.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import scipy.stats
+
+EXACT_MAX_SEEDS = 20
+_TIE_RTOL = 1e-12  # |mean| ties with the observed value count as "at least as extreme"
+
+
+@dataclass(frozen=True)
+class PairedEffect:
+    """Summary of one paired contrast over outer seeds."""
+
+    mean: float
+    ci_low: float
+    ci_high: float
+    p_value: float
+    n_favourable: int
+    n_seeds: int
+    deltas: tuple[float, ...]
+
+    def to_dict(self) -> dict:
+        """JSON-ready dict."""
+        d = asdict(self)
+        d["deltas"] = list(self.deltas)
+        return d
+
+
+def sign_flip_p_value(deltas: np.ndarray, *, n_resamples: int = 100_000, seed: int = 0) -> float:
+    """Two-sided sign-flip p-value of the mean of paired ``deltas [n]`` (exact for n <= 20)."""
+    deltas = np.asarray(deltas, dtype=np.float64)
+    n = deltas.shape[0]
+    if n == 0:
+        raise ValueError("sign-flip test needs at least one seed")
+    observed = abs(deltas.mean())
+    if n <= EXACT_MAX_SEEDS:
+        # Bit b of pattern m decides the sign of seed b: all 2^n patterns, enumerated exactly.
+        bits = (np.arange(2**n, dtype=np.int64)[:, None] >> np.arange(n)) & 1  # [2^n, n]
+        null_means = np.abs((1 - 2 * bits) @ deltas) / n  # [2^n]
+        extreme = null_means >= observed * (1.0 - _TIE_RTOL) - 1e-300
+        return float(extreme.mean())
+    # Paired samples: permuting within pairs is exactly a sign flip of their difference.
+    result = scipy.stats.permutation_test(
+        (deltas, np.zeros_like(deltas)),
+        lambda a, b, axis: np.mean(a - b, axis=axis),
+        permutation_type="samples",
+        alternative="two-sided",
+        n_resamples=n_resamples,
+        vectorized=True,
+        rng=np.random.default_rng(seed),
+    )
+    return float(result.pvalue)
+
+
+def bootstrap_mean_ci(
+    deltas: np.ndarray, *, n_resamples: int = 10_000, confidence: float = 0.95, seed: int = 0
+) -> tuple[float, float]:
+    """Percentile bootstrap CI of the mean over seeds; a single seed gives a degenerate interval."""
+    deltas = np.asarray(deltas, dtype=np.float64)
+    if deltas.shape[0] == 0:
+        raise ValueError("bootstrap needs at least one seed")
+    if deltas.shape[0] == 1 or np.ptp(deltas) == 0.0:
+        # Every resample has the same mean; scipy refuses degenerate samples.
+        value = float(deltas.mean())
+        return value, value
+    result = scipy.stats.bootstrap(
+        (deltas,),
+        np.mean,
+        n_resamples=n_resamples,
+        confidence_level=confidence,
+        method="percentile",
+        vectorized=True,
+        rng=np.random.default_rng(seed),
+    )
+    return float(result.confidence_interval.low), float(result.confidence_interval.high)
+
+
+def paired_effect(
+    reference: np.ndarray,
+    candidate: np.ndarray,
+    *,
+    n_resamples: int = 10_000,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> PairedEffect:
+    """Effect of ``reference[s] - candidate[s]`` over seeds (both ``[n]``, aligned by seed)."""
+    reference = np.asarray(reference, dtype=np.float64)
+    candidate = np.asarray(candidate, dtype=np.float64)
+    if reference.shape != candidate.shape or reference.ndim != 1:
+        raise ValueError("paired effect needs two 1-D arrays of equal length")
+    deltas = reference - candidate  # [n]
+    low, high = bootstrap_mean_ci(deltas, n_resamples=n_resamples, confidence=confidence, seed=seed)
+    return PairedEffect(
+        mean=float(deltas.mean()),
+        ci_low=low,
+        ci_high=high,
+        p_value=sign_flip_p_value(deltas, seed=seed),
+        n_favourable=int((deltas > 0).sum()),
+        n_seeds=int(deltas.shape[0]),
+        deltas=tuple(float(d) for d in deltas),
+    )
+
+
+def mean_ci(values: np.ndarray, *, n_resamples: int = 10_000, confidence: float = 0.95,
+            seed: int = 0) -> tuple[float, float, float]:
+    """``(mean, low, high)`` of per-seed values with a percentile bootstrap CI (learning curves)."""
+    values = np.asarray(values, dtype=np.float64)
+    low, high = bootstrap_mean_ci(values, n_resamples=n_resamples, confidence=confidence, seed=seed)
+    return float(values.mean()), low, high

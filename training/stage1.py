@@ -1,0 +1,265 @@
+"""Stage 1: CS-JEPA or Future-Recon on top of the frozen stage-0 encoders (paper schedule).
+
+Run layout (docs/contracts.md): ``RUN/last.pt`` (resume state after every completed epoch),
+``RUN/best.pt`` (the selected epoch), ``RUN/deploy.pt`` (``agent.export`` of the selected epoch),
+``RUN/log.jsonl`` (one record per epoch), ``RUN/config.json`` (resolved config + identities).
+
+* Initialisation: ``agents.init_shared_state(agent_cfg, seed)`` for the deployed modules and
+  seed-derived anchor head — bitwise identical for both methods; the stage-0 context encoder
+  then replaces the (frozen) local encoder, and the stage-0 target encoder builds the targets.
+* Frozen parts are precomputed once per episode (``training.windows``); a step gathers
+  ``(episode, t)`` slices and unrolls only the trainable GRU + predictor (+ heads).
+* Optimiser: ``torch.optim.Adam`` with coupled (L2) weight decay — what "Adam + weight decay"
+  means in PyTorch — set per epoch from the cosine schedule 1e-7 -> 1e-6; gradient-norm clip 1.0.
+* Selection: the epoch with the lowest self-supervised loss on ``model_selection`` (no labels).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from agents import Agent, AgentConfig, init_shared_state, unroll_window_embedded
+from agents.encoder import LocalEncoder
+from training.checkpointing import (
+    CheckpointError,
+    atomic_save,
+    atomic_write_text,
+    capture_rng_state,
+    check_resume_compatible,
+    epoch_bar,
+    file_sha256,
+    kill_point,
+    load_checkpoint,
+    maybe_kill,
+    restore_rng_state,
+    write_log,
+)
+from training.config import Stage1Config, config_to_dict
+from training.heads import AnchorHead, RawDecoder
+from training.objectives import ObjectiveConfig, stage1_loss
+from training.selection import SelectionState, evaluate_split_loss
+from training.tokenizer import raw_field, tokenize
+from training.windows import WindowSet, build_window_set, split_episodes
+
+
+class Stage1Model(nn.Module):
+    """Deployed agent (frozen encoder) + training-only heads of one method."""
+
+    def __init__(self, agent_cfg: AgentConfig, method: str, seed: int) -> None:
+        super().__init__()
+        self.method = method
+        self.agent = Agent(agent_cfg)
+        self.agent.load_state_dict(init_shared_state(agent_cfg, seed))
+        self.anchor_head = AnchorHead(agent_cfg, seed=seed)
+        self.raw_decoder = RawDecoder(agent_cfg, seed=seed) if method == "future-recon" else None
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        """GRU + predictor + anchor head (+ raw decoder); the encoder stays frozen."""
+        return [p for p in self.parameters() if p.requires_grad]
+
+    def freeze_encoder(self, encoder_state: dict[str, torch.Tensor]) -> None:
+        """Load the stage-0 context encoder into the agent and freeze it."""
+        self.agent.encoder.load_state_dict(encoder_state)
+        for param in self.agent.encoder.parameters():
+            param.requires_grad_(False)
+
+
+@dataclass
+class Stage1Result:
+    """Outcome of ``train_stage1`` (``summary`` is what the CLI prints)."""
+
+    run_dir: Path
+    best_epoch: int
+    best_loss: float
+    epochs_run: int
+    summary: str
+
+
+def load_stage0(path: str | Path) -> dict[str, Any]:
+    """Read a stage-0 checkpoint (kind "stage0"), one-line ``CheckpointError`` otherwise."""
+    data = load_checkpoint(path, "stage0")
+    state = data.get("state", {})
+    if "context_encoder" not in state or "target_encoder" not in state or "agent_config" not in data:
+        raise CheckpointError(f"{path} lacks the context/target encoders of a stage-0 checkpoint")
+    return data
+
+
+def _episode_arrays(encoder: LocalEncoder, target_encoder: LocalEncoder, method: str):
+    """Per-episode precompute: frozen e, and Z (cs-jepa) or the raw field R (future-recon)."""
+
+    @torch.no_grad()
+    def compute(episode, obs_np: np.ndarray) -> dict[str, np.ndarray]:
+        obs = torch.from_numpy(obs_np)  # [T, N, 10]
+        active = torch.from_numpy(np.array(episode.active, dtype=bool))  # [T, N]
+        pos = obs[..., 0:2]  # [T, N, 2]
+        e = encoder(obs)  # [T, N, 64]
+        if method == "cs-jepa":
+            target = tokenize(target_encoder(obs), pos, active)  # [T, 17, 65]
+        else:
+            target = raw_field(obs[..., 0:6], pos, active)  # [T, 17, 7]
+        return {"e": e.numpy(), "target": target.numpy()}
+
+    return compute
+
+
+def batch_losses(model: Stage1Model, windows: WindowSet, n_robots: int, ids: np.ndarray,
+                 objective: ObjectiveConfig) -> dict[str, torch.Tensor]:
+    """Self-supervised losses of one size-homogeneous batch of windows."""
+    group = windows.groups[n_robots]
+    episode, end = group.window_episode[ids], group.window_end[ids]  # [B], [B]
+    context, horizons = windows.context_frames, windows.horizons
+    e_ctx = group.context("e", episode, end, context)  # [B, C, N, 64]
+    active_ctx = group.context("active", episode, end, context)  # [B, C, N]
+    adj_ctx = group.context("adjacency", episode, end, context)  # [B, C, N, N]
+    target = group.future("target", episode, end, horizons)  # [B, H, 17, D]
+    e_future = group.future("e", episode, end, horizons).transpose(1, 2)  # [B, N, H, 64]
+    active_future = group.future("active", episode, end, horizons).transpose(1, 2)  # [B, N, H]
+    h = unroll_window_embedded(model.agent, e_ctx, active_ctx, adj_ctx)  # [B, N, 64]
+    z_hat = model.agent.predict_collective(h)  # [B, N, H, 17, 65]
+    e_hat = model.anchor_head(h)  # [B, N, H, 64]
+    r_hat = model.raw_decoder(z_hat) if model.raw_decoder is not None else None  # [B, N, H, 17, 7]
+    return stage1_loss(
+        model.method, z_hat=z_hat, target=target, e_hat=e_hat, e_future=e_future,
+        active_t=active_ctx[:, -1], active_future=active_future, cfg=objective, r_hat=r_hat,
+    )
+
+
+def _identity(cfg: Stage1Config, stage0_sha: str) -> dict[str, Any]:
+    """What must match to resume: the resolved config and the stage-0 checkpoint bytes."""
+    return {**config_to_dict(cfg), "stage0_sha256": stage0_sha}
+
+
+def train_stage1(cfg: Stage1Config, dataset, stage0_path: str | Path, out_dir: str | Path,
+                 *, progress: bool = True) -> Stage1Result:
+    """Train (or resume, or confirm finished) one stage-1 run into ``out_dir``."""
+    run = Path(out_dir)
+    stage0 = load_stage0(stage0_path)
+    identity = _identity(cfg, file_sha256(stage0_path))
+    sha = dataset.manifest_sha256
+    last_path, best_path, deploy_path = run / "last.pt", run / "best.pt", run / "deploy.pt"
+    resume = load_checkpoint(last_path, "stage1-epoch") if last_path.exists() else None
+    if resume is not None:
+        check_resume_compatible(resume, identity, sha, last_path)
+        if resume["epoch"] + 1 >= cfg.epochs and deploy_path.exists():
+            sel = SelectionState.from_dict(resume["selection"])
+            return Stage1Result(run, sel.best_epoch, sel.best_loss, 0,
+                                f"{run}: already finished ({cfg.epochs} epochs, selected epoch "
+                                f"{sel.best_epoch}); nothing to do")
+
+    agent_cfg = AgentConfig.from_dict(stage0["agent_config"])
+    model = Stage1Model(agent_cfg, cfg.method, cfg.seed)
+    model.freeze_encoder(stage0["state"]["context_encoder"])
+    target_encoder = LocalEncoder(agent_cfg)
+    target_encoder.load_state_dict(stage0["state"]["target_encoder"])
+    target_encoder.requires_grad_(False)
+    optimizer = torch.optim.Adam(model.trainable_parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay_at(0))
+    objective = ObjectiveConfig(anchor_weight=cfg.anchor_weight, agreement_weight=cfg.agreement_weight)
+    selection, records, start_epoch = SelectionState(), [], 0
+    if resume is not None:
+        model.load_state_dict(resume["state"]["model"])
+        optimizer.load_state_dict(resume["state"]["optimizer"])
+        selection = SelectionState.from_dict(resume["selection"])
+        records, start_epoch = list(resume["log"]), int(resume["epoch"]) + 1
+        restore_rng_state(resume["rng"])
+
+    run.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(json.dumps({"config": config_to_dict(cfg), "dataset_manifest_sha256": sha,
+                                  "stage0": str(stage0_path), "stage0_sha256": identity["stage0_sha256"],
+                                  "agent_config": agent_cfg.to_dict()}, indent=2) + "\n", run / "config.json")
+    write_log(run / "log.jsonl", records)
+
+    started = time.perf_counter()
+    compute = _episode_arrays(model.agent.encoder, target_encoder, cfg.method)
+    train = build_window_set(split_episodes(dataset.split("train"), cfg.max_train_episodes), compute,
+                             cfg.context, cfg.horizons)
+    select = build_window_set(split_episodes(dataset.split("model_selection"), cfg.max_selection_episodes),
+                              compute, cfg.context, cfg.horizons)
+    precompute_s = time.perf_counter() - started
+    kill_at = kill_point()
+
+    for epoch in range(start_epoch, cfg.epochs):
+        t0 = time.perf_counter()
+        for group in optimizer.param_groups:
+            group["weight_decay"] = cfg.weight_decay_at(epoch)
+        model.train()
+        sums: dict[str, float] = {}
+        batches = train.batches(cfg.batch_size, cfg.seed, epoch)
+        with epoch_bar(len(batches), f"stage1 {cfg.method} s{cfg.seed} epoch {epoch + 1}/{cfg.epochs}",
+                       progress) as bar:
+            for index, (n_robots, ids) in enumerate(batches):
+                maybe_kill(kill_at, epoch, index)
+                losses = batch_losses(model, train, n_robots, ids, objective)
+                optimizer.zero_grad(set_to_none=True)
+                losses["total"].backward()
+                nn.utils.clip_grad_norm_(model.trainable_parameters(), cfg.grad_clip)
+                optimizer.step()
+                for name, value in losses.items():
+                    sums[name] = sums.get(name, 0.0) + float(value.detach()) * len(ids)
+                bar.update(1)
+                bar.set_postfix(loss=f"{float(losses['total'].detach()):.4f}")
+        model.eval()
+        sel_losses = evaluate_split_loss(
+            lambda n, ids: batch_losses(model, select, n, ids, objective), select.ordered_batches(cfg.batch_size)
+        )
+        record = _epoch_record(cfg, epoch, sums, train.n_windows, sel_losses, optimizer, time.perf_counter() - t0)
+        records.append(record)
+        if selection.update(epoch, record["selection_loss"]):
+            atomic_save({"kind": "stage1", "config": config_to_dict(cfg), "dataset_manifest_sha256": sha,
+                         "stage0_sha256": identity["stage0_sha256"], "agent_config": agent_cfg.to_dict(),
+                         "epoch": epoch, "selection_loss": record["selection_loss"],
+                         "state": {"model": model.state_dict()}}, best_path)
+        atomic_save({"kind": "stage1-epoch", "config": identity, "dataset_manifest_sha256": sha,
+                     "epoch": epoch, "state": {"model": model.state_dict(), "optimizer": optimizer.state_dict()},
+                     "selection": selection.to_dict(), "log": records, "rng": capture_rng_state()}, last_path)
+        write_log(run / "log.jsonl", records)
+
+    _export_selected(best_path, deploy_path, agent_cfg, cfg, sha, identity["stage0_sha256"])
+    epochs_run = cfg.epochs - start_epoch
+    summary = (f"{run}: stage1 {cfg.method} seed {cfg.seed}: {epochs_run} epoch(s) run"
+               f"{' (resumed at epoch ' + str(start_epoch) + ')' if start_epoch else ''}, selected epoch "
+               f"{selection.best_epoch} (model-selection loss {selection.best_loss:.5f}), precompute "
+               f"{precompute_s:.1f}s, total {time.perf_counter() - started:.1f}s -> {deploy_path}")
+    return Stage1Result(run, selection.best_epoch, selection.best_loss, epochs_run, summary)
+
+
+def _epoch_record(cfg: Stage1Config, epoch: int, sums: dict[str, float], n_windows: int,
+                  sel_losses: dict[str, float], optimizer: torch.optim.Optimizer, seconds: float) -> dict[str, Any]:
+    """One JSONL record: train losses (window-weighted epoch means) and model-selection losses."""
+    component = "L_CS" if cfg.method == "cs-jepa" else "L_FR"
+    return {
+        "epoch": epoch,
+        "method": cfg.method,
+        "seed": cfg.seed,
+        "train_loss": sums["total"] / n_windows,
+        f"train_{component}": sums["target"] / n_windows,
+        "train_L_anchor": sums["anchor"] / n_windows,
+        "selection_loss": sel_losses["total"],
+        f"selection_{component}": sel_losses["target"],
+        "selection_L_anchor": sel_losses["anchor"],
+        "weight_decay": optimizer.param_groups[0]["weight_decay"],
+        "lr": optimizer.param_groups[0]["lr"],
+        "windows": n_windows,
+        "seconds": round(seconds, 3),
+    }
+
+
+def _export_selected(best_path: Path, deploy_path: Path, agent_cfg: AgentConfig, cfg: Stage1Config,
+                     sha: str, stage0_sha: str) -> None:
+    """Write RUN/deploy.pt: the deployed parameters of the selected epoch."""
+    best = load_checkpoint(best_path, "stage1")
+    model = Stage1Model(agent_cfg, cfg.method, cfg.seed)
+    model.load_state_dict(best["state"]["model"])
+    model.agent.export(deploy_path, {"method": cfg.method, "seed": cfg.seed, "epoch": int(best["epoch"]),
+                                     "selection_loss": float(best["selection_loss"]),
+                                     "dataset_manifest_sha256": sha, "stage0_sha256": stage0_sha})
+
+
+__all__ = ["Stage1Model", "Stage1Result", "train_stage1", "batch_losses", "load_stage0"]
