@@ -35,10 +35,10 @@ def gru_from_projections(gi: torch.Tensor, gh: torch.Tensor, h: torch.Tensor) ->
     gi = W_ih x + b_ih [..., 3H], gh = W_hh h + b_hh [..., 3H], h [..., H] -> h' [..., H].
     Shared by the step path and the fused training unroll so both have identical semantics.
     """
-    i_r, i_z, i_n = gi.chunk(3, dim=-1)  # 3 x [..., H]
-    h_r, h_z, h_n = gh.chunk(3, dim=-1)  # 3 x [..., H]
-    reset = torch.sigmoid(i_r + h_r)
-    update = torch.sigmoid(i_z + h_z)
+    width = h.shape[-1]
+    i_rz, i_n = gi.split((2 * width, width), dim=-1)  # [..., 2H], [..., H]
+    h_rz, h_n = gh.split((2 * width, width), dim=-1)
+    reset, update = torch.sigmoid(i_rz + h_rz).chunk(2, dim=-1)  # both gates in one pass
     candidate = torch.tanh(i_n + reset * h_n)
     return candidate + update * (h - candidate)  # == (1 - z) n + z h
 

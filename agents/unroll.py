@@ -46,22 +46,22 @@ def unroll_window_embedded(
     _check_shapes(e, norm_adj)
     memory = agent.memory
     cell = memory.cell
-    width = cell.hidden_size
-    gates = 3 * width
-    gi_e = memory.input_projection_e(e)  # [B, T, N, 192]
+    gates = 3 * cell.hidden_size
+    # Time-major so every per-frame slice is contiguous; unbind() keeps the backward to one stack
+    # (indexing gi_e[:, t] would zero-fill and copy a full [B,T,N,192] gradient on every frame).
+    gi_e_frames = memory.input_projection_e(e.transpose(0, 1)).unbind(0)  # T x [B, N, 192]
+    adj_frames = norm_adj.transpose(0, 1).unbind(0)  # T x [B, N, N]
+    keep_frames = active.transpose(0, 1).unsqueeze(-1).to(e.dtype).unbind(0)  # T x [B, N, 1]
     fused_weight = torch.cat([cell.weight_ih[:, memory.latent :], cell.weight_hh], dim=0)  # [384, 64]
-    keep = active.unsqueeze(-1).to(e.dtype)  # [B, T, N, 1]
-    steps = e.shape[1]
-    h = e.new_zeros(e.shape[0], e.shape[2], width)  # [B, N, 64]
-    gh_zero = cell.bias_hh.expand(e.shape[0], e.shape[2], gates)  # [B, N, 192]: W_hh 0 + b_hh
-    for t in range(steps):
+    h = e.new_zeros(e.shape[0], e.shape[2], cell.hidden_size)  # [B, N, 64]
+    for t, (gi_e, adj, keep) in enumerate(zip(gi_e_frames, adj_frames, keep_frames)):
         if t == 0:
-            gi, gh = gi_e[:, 0], gh_zero  # neighbour mean of zero memories is zero
+            gi, gh = gi_e, cell.bias_hh  # h = 0: the neighbour mean is 0 and W_hh h = 0
         else:
-            projected = torch.matmul(h, fused_weight.t())  # [B, N, 384]
-            gi = torch.baddbmm(gi_e[:, t], norm_adj[:, t], projected[..., :gates])  # [B, N, 192]
-            gh = projected[..., gates:] + cell.bias_hh  # [B, N, 192]
-        h = gru_from_projections(gi, gh, h) * keep[:, t]  # [B, N, 64]
+            projected_mean, projected_h = torch.matmul(h, fused_weight.t()).split(gates, dim=-1)  # 2 x [B, N, 192]
+            gi = torch.baddbmm(gi_e, adj, projected_mean)  # [B, N, 192]
+            gh = projected_h + cell.bias_hh  # [B, N, 192]
+        h = gru_from_projections(gi, gh, h) * keep  # [B, N, 64]
     return h
 
 

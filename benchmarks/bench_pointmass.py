@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import resource
 import shutil
 import subprocess
 import sys
@@ -25,9 +26,9 @@ import numpy as np
 
 from physics_server.collective import format_regime_spread, regime_spread
 from physics_server.flocking import (A_MAX, K_WALL, L_ARRIVE, L_COH, R_SEP, V_CRUISE, W_SEP_MAX,
-                                     WALL_MARGIN, FlockingGains)
+                                     WALL_MARGIN, FlockingGains, flocking_acceleration)
 from physics_server.graphs import restrict_to_active, small_world_adjacency
-from physics_server.pointmass import PointMassConfig, advance, simulate
+from physics_server.pointmass import PointMassConfig, advance, integrate, simulate
 from physics_server.units import V_MAX, V_REF
 
 # Paper split family (Table "Label-efficiency data family"): (split, graph, sizes, episodes).
@@ -104,7 +105,30 @@ def reference_step(pos, vel, q, act, act_next, adj, gains, impulse, dt, n_avoid)
     return new_pos, new_vel
 
 
-def bench_step(n_ep: int, n: int, steps: int, repeats: int, seed: int) -> None:
+def reference_step_numpy(pos, vel, q, act, act_next, adj, gains_arr, impulse, dt, n_avoid):
+    """The same dynamics as a per-robot loop that calls the numpy law once per robot, as each
+    robot process of the distributed runtime does. Arrays as in ``advance``; gains_arr [E, 5]."""
+    new_pos, new_vel = np.empty_like(pos), np.empty_like(vel)
+    n = pos.shape[1]
+    for e in range(pos.shape[0]):
+        gains = FlockingGains(*gains_arr[e])
+        for i in range(n):
+            nbrs = np.flatnonzero(adj[e, i])[:4]
+            d2 = ((pos[e] - pos[e, i]) ** 2).sum(axis=-1)
+            d2 = np.where(act[e] & act[e, i] & (np.arange(n) != i), d2, np.inf)
+            near = np.argsort(d2, kind="stable")[:min(n_avoid, n - 1)]
+            acc = flocking_acceleration(pos[e, nbrs] - pos[e, i], vel[e, nbrs] - vel[e, i],
+                                        np.ones(len(nbrs), dtype=bool), vel[e, i], q[e, i], gains,
+                                        avoid_rel_pos=pos[e, near] - pos[e, i],
+                                        avoid_mask=d2[near] < np.inf)
+            p1, v1 = integrate(pos[e, i][None, None], vel[e, i][None, None], acc[None, None],
+                               act[e, i][None, None], act_next[e, i][None, None],
+                               impulse[e, i][None, None], dt)
+            new_pos[e, i], new_vel[e, i] = p1[0, 0], v1[0, 0]
+    return new_pos, new_vel
+
+
+def bench_step(n_ep: int, n: int, steps: int, repeats: int, seed: int, sim_episodes: int) -> None:
     """Batched vs per-robot loop on the same small-world states, flocking task."""
     rng = np.random.default_rng(seed)
     pos0 = rng.uniform(0.3, 0.6, size=(n_ep, n, 2))
@@ -129,43 +153,55 @@ def bench_step(n_ep: int, n: int, steps: int, repeats: int, seed: int) -> None:
             pos, vel = reference_step(pos, vel, ql, a, a, ad, g, noise[t].tolist(), 0.1, 4)
         return np.array(pos), np.array(vel)
 
-    t_batched, t_loop = [], []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        pb, vb = run_batched()
-        t_batched.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        pl, vl = run_loop()
-        t_loop.append(time.perf_counter() - t0)
-    robot_steps = n_ep * n * steps
-    rate_b = robot_steps / float(np.median(t_batched))
-    rate_l = robot_steps / float(np.median(t_loop))
-    dev = max(np.abs(pb - pl).max(), np.abs(vb - vl).max())
-    # The simulator itself on one realistic call (20 episodes x 18 robots x 200 steps, labels too).
-    t_sim = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
+    def run_numpy_loop():
+        pos, vel = pos0, vel0
+        for t in range(steps):
+            pos, vel = reference_step_numpy(pos, vel, q, act, act, adj, gains_arr, noise[t], 0.1, 4)
+        return pos, vel
+
+    def sim():
         simulate(PointMassConfig(), task="flocking", n_robots=n, graph="small_world",
-                 n_episodes=20, rng=np.random.default_rng(seed))
-        t_sim.append(time.perf_counter() - t0)
-    rate_s = 20 * n * PointMassConfig().steps / float(np.median(t_sim))
-    print(f"[dynamics] N={n}, median of {repeats}")
-    print(f"  per-robot Python loop (E={n_ep}, {steps} steps)  : {rate_l:12,.0f} robot-steps/s")
-    print(f"  batched advance() on the same states           : {rate_b:12,.0f} robot-steps/s "
-          f"({rate_b / rate_l:.1f}x)")
-    print(f"  simulate() E=20 x 200 steps, labels included   : {rate_s:12,.0f} robot-steps/s "
-          f"({rate_s / rate_l:.1f}x; target >= 50x)")
-    print(f"  max |advance - loop| after {steps} steps        : {dev:.2e} (same dynamics)")
+                 n_episodes=sim_episodes, rng=np.random.default_rng(seed))
+        return None, None
+
+    robot_steps = n_ep * n * steps
+    sim_steps = sim_episodes * n * PointMassConfig().steps
+    rows = {}
+    for name, fn, work in (("python_loop", run_loop, robot_steps),
+                           ("numpy_per_robot_loop", run_numpy_loop, robot_steps),
+                           ("batched_advance", run_batched, robot_steps),
+                           ("simulate_with_labels", sim, sim_steps)):
+        wall, cpu = [], []
+        for _ in range(repeats):
+            w0, c0 = time.perf_counter(), time.process_time()
+            result = fn()
+            wall.append(time.perf_counter() - w0)
+            cpu.append(time.process_time() - c0)
+        rows[name] = (work / float(np.median(wall)), work / float(np.median(cpu)), result)
+    base_wall, base_cpu = rows["python_loop"][:2]
+    print(f"[dynamics] N={n}, small world, median of {repeats}; loops and advance(): E={n_ep}, "
+          f"{steps} steps; simulate(): E={sim_episodes}, 200 steps. Rates in robot-steps/s; the "
+          f"machine is shared, so CPU-time rates are the steadier figure.")
+    print(f"  {'':24} {'wall rate':>12} {'cpu rate':>12} {'x loop (wall)':>14} {'x loop (cpu)':>13}")
+    for name, (rate_wall, rate_cpu, _) in rows.items():
+        print(f"  {name:24} {rate_wall:12,.0f} {rate_cpu:12,.0f} {rate_wall / base_wall:14.1f} "
+              f"{rate_cpu / base_cpu:13.1f}")
+    pb, vb = rows["batched_advance"][2]
+    for name in ("python_loop", "numpy_per_robot_loop"):
+        pl, vl = rows[name][2]
+        dev = max(np.abs(pb - np.asarray(pl)).max(), np.abs(vb - np.asarray(vl)).max())
+        print(f"  max |advance - {name}| after {steps} steps: {dev:.2e} (same dynamics)")
+    print("  target: simulate >= 50x the per-robot loop")
 
 
 def bench_split_family(episode_scale: float, seed: int, repeats: int) -> None:
     """Simulate the paper split family (labels included), print wall time and regime spread."""
     cfg = PointMassConfig()
-    times, all_labels, robot_steps = [], [], 0
+    times, cpu_times, all_labels, robot_steps = [], [], [], 0
     for rep in range(repeats):
         rng = np.random.default_rng(seed)
         per_split: dict[str, list[np.ndarray]] = {}
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for split, graph, sizes, total in PAPER_SPLITS:
             combos = [(task, n) for task in TASKS for n in sizes]
             count = max(1, int(round(total * episode_scale)))
@@ -179,11 +215,12 @@ def bench_split_family(episode_scale: float, seed: int, repeats: int) -> None:
                 if rep == 0:
                     robot_steps += int(e) * n * cfg.steps
         times.append(time.perf_counter() - t0)
+        cpu_times.append(time.process_time() - c0)
         all_labels = per_split
-    wall = float(np.median(times))
-    print(f"[split family] episode scale {episode_scale:g}, median of {repeats}: {wall:.2f} s "
-          f"for {robot_steps:,} robot-steps with labels ({robot_steps / wall:,.0f} robot-steps/s; "
-          f"target < 60 s at scale 1)")
+    wall, cpu = float(np.median(times)), float(np.median(cpu_times))
+    print(f"[split family] episode scale {episode_scale:g}, one simulate() call per (split, task, N), "
+          f"median of {repeats}: {wall:.2f} s wall, {cpu:.2f} s CPU for {robot_steps:,} robot-steps "
+          f"with labels ({robot_steps / wall:,.0f} robot-steps/s wall; target < 60 s at scale 1)")
     for split in ("train", "size_ood", "mutual_knn"):
         labels = np.concatenate(all_labels[split])
         print(f"regime spread, split {split}:")
@@ -197,6 +234,7 @@ def bench_swarm_data(timeout_s: float) -> None:
         print("[swarm-data] skipped: command not found")
         return
     with tempfile.TemporaryDirectory() as tmp:
+        cpu0 = resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.perf_counter()
         try:
             proc = subprocess.run([exe, "--preset", "paper", "--out", f"{tmp}/data"],
@@ -205,11 +243,13 @@ def bench_swarm_data(timeout_s: float) -> None:
             print(f"[swarm-data] skipped: exceeded {timeout_s:.0f} s")
             return
         wall = time.perf_counter() - t0
+        cpu1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (cpu1.ru_utime - cpu0.ru_utime) + (cpu1.ru_stime - cpu0.ru_stime)
     if proc.returncode != 0:
         last = (proc.stderr.strip() or proc.stdout.strip()).splitlines()[-1:] or ["(no output)"]
         print(f"[swarm-data] skipped: exit code {proc.returncode}: {last[0][:200]}")
         return
-    print(f"[swarm-data] --preset paper: {wall:.2f} s wall (target < 60 s)")
+    print(f"[swarm-data] --preset paper: {wall:.2f} s wall, {cpu:.2f} s CPU (target < 60 s)")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -222,11 +262,11 @@ def main(argv: list[str] | None = None) -> int:
     if repeats < 1:
         parser.error("--repeats must be >= 1")
     if args.quick:
-        bench_step(n_ep=2, n=18, steps=10, repeats=repeats, seed=args.seed)
+        bench_step(n_ep=2, n=18, steps=10, repeats=repeats, seed=args.seed, sim_episodes=20)
         bench_split_family(episode_scale=0.1, seed=args.seed, repeats=repeats)
         print("[swarm-data] skipped: --quick")
     else:
-        bench_step(n_ep=20, n=18, steps=20, repeats=repeats, seed=args.seed)
+        bench_step(n_ep=20, n=18, steps=20, repeats=repeats, seed=args.seed, sim_episodes=60)
         bench_split_family(episode_scale=1.0, seed=args.seed, repeats=repeats)
         bench_swarm_data(timeout_s=600)
     return 0

@@ -94,18 +94,22 @@ def _gain(g: float | np.ndarray) -> np.ndarray:
     return np.asarray(g, dtype=np.float64)[..., None]
 
 
+def _norm(vec: np.ndarray, keepdims: bool = False) -> np.ndarray:
+    """Euclidean norm over the last axis of 2-vectors (cheaper than np.linalg.norm here)."""
+    out = np.sqrt(vec[..., 0] ** 2 + vec[..., 1] ** 2)
+    return out[..., None] if keepdims else out
+
+
 def _clip_norm(vec: np.ndarray, limit: float) -> np.ndarray:
     """Scale vectors [..., 2] whose norm exceeds ``limit`` back onto the limit."""
-    norm = np.linalg.norm(vec, axis=-1, keepdims=True)  # [..., 1]
-    return vec * np.minimum(1.0, limit / np.maximum(norm, _EPS))
+    return vec * np.minimum(1.0, limit / np.maximum(_norm(vec, keepdims=True), _EPS))
 
 
 def separation_term(rel_pos: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """Unit-gain separation push sum_k -w(|r_k|) r_k/|r_k| over masked robots -> [..., 2]."""
-    dist = np.linalg.norm(rel_pos, axis=-1)  # [..., K]
-    weight = np.clip(R_SEP / np.maximum(dist, _EPS) - 1.0, 0.0, W_SEP_MAX) * mask  # [..., K]
-    unit = rel_pos / np.maximum(dist, _EPS)[..., None]  # [..., K, 2]
-    return -(weight[..., None] * unit).sum(axis=-2)  # [..., 2]
+    dist = np.maximum(_norm(rel_pos), _EPS)  # [..., K]
+    weight = np.clip(R_SEP / dist - 1.0, 0.0, W_SEP_MAX) * mask / dist  # [..., K]
+    return -np.einsum("...k,...kd->...d", weight, rel_pos)  # [..., 2]
 
 
 def flocking_acceleration(rel_pos: np.ndarray, rel_vel: np.ndarray, nbr_mask: np.ndarray,
@@ -131,8 +135,8 @@ def flocking_acceleration(rel_pos: np.ndarray, rel_vel: np.ndarray, nbr_mask: np
     count = mask.sum(axis=-1, keepdims=True)  # [..., 1]
     inv_count = 1.0 / np.maximum(count, 1.0)  # [..., 1]; zero neighbours -> sums are zero
 
-    mean_rel_vel = (rel_vel * mask[..., None]).sum(axis=-2) * inv_count  # [..., 2]
-    mean_rel_pos = (rel_pos * mask[..., None]).sum(axis=-2) * inv_count  # [..., 2]
+    mean_rel_vel = np.einsum("...k,...kd->...d", mask, rel_vel) * inv_count  # [..., 2]
+    mean_rel_pos = np.einsum("...k,...kd->...d", mask, rel_pos) * inv_count  # [..., 2]
     if avoid_rel_pos is None:
         sep = separation_term(rel_pos, mask)  # [..., 2]
     else:
@@ -141,9 +145,9 @@ def flocking_acceleration(rel_pos: np.ndarray, rel_vel: np.ndarray, nbr_mask: np
         sep = separation_term(np.asarray(avoid_rel_pos, dtype=np.float64),
                               np.asarray(avoid_mask, dtype=np.float64))
 
-    speed = np.linalg.norm(vel, axis=-1, keepdims=True)  # [..., 1]
+    speed = _norm(vel, keepdims=True)  # [..., 1]
     heading = np.where(speed > _EPS, vel / np.maximum(speed, _EPS), 0.0)  # [..., 2]
-    q_norm = np.linalg.norm(task_vec, axis=-1, keepdims=True)  # [..., 1]
+    q_norm = _norm(task_vec, keepdims=True)  # [..., 1]
     v_des = V_CRUISE * task_vec / np.maximum(q_norm, L_ARRIVE)  # [..., 2]
 
     acc = (_gain(gains.alignment) * mean_rel_vel

@@ -34,7 +34,7 @@ LAYOUTS: tuple[str, ...] = ("flock", "mill", "split", "scatter")
 LAYOUT_GAIN_SCALES: dict[str, tuple[float, float, float, float, float]] = {
     # multipliers of the drawn (alignment, cohesion, separation, cruise, task) gains
     "flock": (1.0, 1.0, 1.0, 1.0, 1.0),
-    "mill": (0.05, 1.0, 1.0, 1.0, 0.05),    # self-propelled + attraction, ~no alignment -> mills
+    "mill": (0.0, 1.5, 1.0, 1.5, 0.0),      # self-propulsion + attraction, no alignment -> mills
     "split": (1.0, 0.3, 1.0, 1.0, 0.5),     # weak cohesion lets the two halves separate
     "scatter": (1.0, 0.5, 1.0, 1.0, 1.0),   # spread-out start, weaker cohesion
 }
@@ -207,7 +207,9 @@ def _initial_layout(layout: str, n: int, task: str, cfg: PointMassConfig,
         pos = centre + r[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=-1)
         heading = rng.uniform(0.0, 2 * np.pi) + rng.normal(0.0, 0.4, size=n)  # [N]
     elif layout == "mill":
-        r = rng.uniform(0.6, 1.0, size=n) * max(radius * 1.5, 0.1)  # [N] annulus
+        ring = min(max(radius * 1.5, 0.1), 0.3)  # outer radius of the annulus
+        centre = np.clip(centre, ring + 0.05, 1.0 - ring - 0.05)  # keep the ring in the arena
+        r = rng.uniform(0.6, 1.0, size=n) * ring  # [N]
         pos = centre + r[:, None] * np.stack([np.cos(ang), np.sin(ang)], axis=-1)
         heading = ang + rng.choice([-1.0, 1.0]) * np.pi / 2 + rng.normal(0.0, 0.2, size=n)
     elif layout == "split":
@@ -228,88 +230,110 @@ def _initial_layout(layout: str, n: int, task: str, cfg: PointMassConfig,
     return np.clip(pos, 0.02, 0.98), vel
 
 
-def _episode_gains(cfg: PointMassConfig, layouts: np.ndarray,
-                   rng: np.random.Generator) -> np.ndarray:
-    """Per-episode law gains [E, 4]: uniform in the ranges times the layout's scales, or exactly
-    nominal with nominal_gain_prob. layouts: [E] indices into LAYOUTS."""
-    n_ep = len(layouts)
+def _episode_gains(cfg: PointMassConfig, layout: str, rng: np.random.Generator) -> np.ndarray:
+    """Law gains [4] of one episode: uniform in the ranges times the layout's scales, or exactly
+    nominal with probability nominal_gain_prob."""
     ranges = np.array([cfg.alignment_range, cfg.cohesion_range, cfg.separation_range,
                        cfg.cruise_range])  # [4, 2]
-    scales = np.array([LAYOUT_GAIN_SCALES[name][:4] for name in LAYOUTS])[layouts]  # [E, 4]
-    drawn = rng.uniform(ranges[:, 0], ranges[:, 1], size=(n_ep, 4)) * scales  # [E, 4]
-    nominal = FlockingGains().as_array()  # [4]
-    use_nominal = rng.uniform(size=n_ep) < cfg.nominal_gain_prob  # [E]
-    return np.where(use_nominal[:, None], nominal, drawn)
+    drawn = rng.uniform(ranges[:, 0], ranges[:, 1]) * np.array(LAYOUT_GAIN_SCALES[layout][:4])
+    if rng.uniform() < cfg.nominal_gain_prob:
+        return FlockingGains().as_array().astype(np.float64)
+    return drawn
 
 
-def _dropout_schedule(cfg: PointMassConfig, n_ep: int, n: int, steps: int,
+def _dropout_schedule(cfg: PointMassConfig, n: int, steps: int,
                       rng: np.random.Generator) -> np.ndarray:
-    """Active flags [E, T, N]: some robots drop out at a random frame and may rejoin."""
-    active = np.ones((n_ep, steps, n), dtype=bool)
+    """Active flags [T, N] of one episode: some robots drop out at a random frame, may rejoin."""
+    active = np.ones((steps, n), dtype=bool)
     max_drop = int(np.floor(cfg.dropout_max_fraction * n))
-    frames = np.arange(steps)
-    for e in range(n_ep):
-        if max_drop < 1 or rng.uniform() >= cfg.dropout_episode_prob:
-            continue
-        who = rng.choice(n, size=int(rng.integers(1, max_drop + 1)), replace=False)  # [D]
-        start = rng.integers(steps // 20, max(steps - steps // 20, steps // 20 + 1), size=len(who))
-        back = np.where(rng.uniform(size=len(who)) < cfg.rejoin_prob,
-                        start + rng.integers(steps // 10, steps // 2 + 1, size=len(who)),
-                        steps)  # [D]
-        off = (frames[:, None] >= start[None, :]) & (frames[:, None] < back[None, :])  # [T, D]
-        active[e][:, who] &= ~off
+    if max_drop < 1 or rng.uniform() >= cfg.dropout_episode_prob:
+        return active
+    who = rng.choice(n, size=int(rng.integers(1, max_drop + 1)), replace=False)  # [D]
+    start = rng.integers(steps // 20, max(steps - steps // 20, steps // 20 + 1), size=len(who))
+    back = np.where(rng.uniform(size=len(who)) < cfg.rejoin_prob,
+                    start + rng.integers(steps // 10, steps // 2 + 1, size=len(who)), steps)  # [D]
+    frames = np.arange(steps)[:, None]  # [T, 1]
+    active[:, who] = ~((frames >= start[None, :]) & (frames < back[None, :]))  # [T, D]
     return active
 
 
-def _kick_schedule(cfg: PointMassConfig, n_ep: int, n: int, steps: int,
+def _kick_schedule(cfg: PointMassConfig, n: int, steps: int,
                    rng: np.random.Generator) -> np.ndarray:
-    """Velocity kicks [E, T, N, 2]: a random subset of robots pushed together in one direction."""
-    kicks = np.zeros((n_ep, steps, n, 2), dtype=np.float32)
-    for e in range(n_ep):
-        if rng.uniform() >= cfg.kick_episode_prob:
-            continue
-        for _ in range(int(rng.integers(1, cfg.kick_max_count + 1))):
-            t = int(rng.integers(steps // 10, max(steps - steps // 10, steps // 10 + 1)))
-            size = max(1, int(round(rng.uniform(*cfg.kick_fraction_range) * n)))
-            who = rng.choice(n, size=size, replace=False)
-            ang = rng.uniform(0.0, 2 * np.pi)
-            kicks[e, t, who] += rng.uniform(*cfg.kick_speed_range) * np.array([np.cos(ang), np.sin(ang)])
+    """Velocity kicks [T, N, 2] of one episode: random subsets pushed together in one direction."""
+    kicks = np.zeros((steps, n, 2))
+    if rng.uniform() >= cfg.kick_episode_prob:
+        return kicks
+    for _ in range(int(rng.integers(1, cfg.kick_max_count + 1))):
+        t = int(rng.integers(steps // 10, max(steps - steps // 10, steps // 10 + 1)))
+        size = max(1, int(round(rng.uniform(*cfg.kick_fraction_range) * n)))
+        who = rng.choice(n, size=size, replace=False)
+        ang = rng.uniform(0.0, 2 * np.pi)
+        kicks[t, who] += rng.uniform(*cfg.kick_speed_range) * np.array([np.cos(ang), np.sin(ang)])
     return kicks
+
+
+def _draw_episode(cfg: PointMassConfig, task_spec, graph_kind, n: int,
+                  rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """Every random choice of one episode, drawn from ``rng`` alone (so an episode does not
+    depend on the other episodes of its batch)."""
+    steps = cfg.steps
+    weights = np.asarray(cfg.layout_weights, dtype=np.float64)
+    layout = LAYOUTS[int(rng.choice(len(LAYOUTS), p=weights / weights.sum()))]
+    pos, vel = _initial_layout(layout, n, task_spec.name, cfg, rng)  # [N, 2] each
+    return {
+        "pos": pos, "vel": vel,
+        "targets": task_spec.assign_targets(pos, rng),  # [N, 2]
+        "static_adj": (graph_kind.build(n, rng) if not graph_kind.dynamic
+                       else np.zeros((n, n), dtype=bool)),  # [N, N]
+        "gains": _episode_gains(cfg, layout, rng),  # [4]
+        "task_gain": np.asarray(rng.uniform(*task_spec.task_gain_range)
+                                * LAYOUT_GAIN_SCALES[layout][4]),  # []
+        "active": _dropout_schedule(cfg, n, steps, rng),  # [T, N]
+        "impulse": _kick_schedule(cfg, n, steps, rng)
+                   + rng.normal(0.0, cfg.process_noise, size=(steps, n, 2)),  # [T, N, 2]
+    }
 
 
 def simulate(cfg: PointMassConfig, *, task: str, n_robots: int, graph: str, n_episodes: int,
              rng: np.random.Generator) -> EpisodeBatch:
     """Simulate n_episodes episodes of n_robots robots; deterministic given ``rng``.
 
-    task: a name in physics_server.tasks; graph: a name in physics_server.graphs.
+    task: a name in physics_server.tasks; graph: a name in physics_server.graphs. The episodes'
+    random draws are taken from ``rng`` one episode after another, so this equals
+    ``simulate_episodes(cfg, ..., rngs=[rng] * n_episodes)``.
+    """
+    if n_episodes < 1:
+        raise ValueError(f"need n_episodes >= 1, got {n_episodes}")
+    return simulate_episodes(cfg, task=task, n_robots=n_robots, graph=graph,
+                             rngs=[rng] * n_episodes)
+
+
+def simulate_episodes(cfg: PointMassConfig, *, task: str, n_robots: int, graph: str,
+                      rngs: list[np.random.Generator]) -> EpisodeBatch:
+    """Simulate one episode per Generator in ``rngs`` as one vectorised batch.
+
+    Episode e uses only rngs[e] (drawn in order), so row e equals
+    ``simulate(cfg, ..., n_episodes=1, rng=<a fresh copy of rngs[e]>)``: a writer that gives every
+    episode its own seed can still simulate a whole group in one call.
     """
     task_spec = get_task(task)
     graph_kind = get_graph(graph)
-    if n_robots < 2 or n_episodes < 1:
-        raise ValueError(f"need n_robots >= 2 and n_episodes >= 1, got {n_robots}, {n_episodes}")
-    if not graph_kind.dynamic and graph == "small_world" and n_robots < 2 * (MAX_DEGREE // 2) + 1:
+    if n_robots < 2 or len(rngs) < 1:
+        raise ValueError(f"need n_robots >= 2 and at least one episode, got {n_robots}, {len(rngs)}")
+    if not graph_kind.dynamic and graph == "small_world" and n_robots < MAX_DEGREE + 1:
         raise ValueError(f"small_world needs n_robots >= {MAX_DEGREE + 1}, got {n_robots}")
-    n_ep, n, steps = n_episodes, n_robots, cfg.steps
+    n_ep, n, steps = len(rngs), n_robots, cfg.steps
 
-    # --- per-episode randomisation (loops over episodes only, not over steps) ---
-    weights = np.asarray(cfg.layout_weights, dtype=np.float64)
-    layouts = rng.choice(len(LAYOUTS), size=n_ep, p=weights / weights.sum())  # [E]
-    pos = np.empty((n_ep, n, 2))
-    vel = np.empty((n_ep, n, 2))
-    targets = np.empty((n_ep, n, 2))
-    static_adj = np.zeros((n_ep, n, n), dtype=bool)
-    for e in range(n_ep):
-        pos[e], vel[e] = _initial_layout(LAYOUTS[layouts[e]], n, task, cfg, rng)
-        targets[e] = task_spec.assign_targets(pos[e], rng)
-        if not graph_kind.dynamic:
-            static_adj[e] = graph_kind.build(n, rng)
-    gains_arr = _episode_gains(cfg, layouts, rng)  # [E, 4]
-    task_scale = np.array([LAYOUT_GAIN_SCALES[name][4] for name in LAYOUTS])[layouts]  # [E]
-    task_gain = rng.uniform(*task_spec.task_gain_range, size=n_ep) * task_scale  # [E]
-    gains = FlockingGains(*(gains_arr[:, k:k + 1] for k in range(4)), task=task_gain[:, None])
-    active = _dropout_schedule(cfg, n_ep, n, steps, rng)  # [E, T, N]
-    kicks = _kick_schedule(cfg, n_ep, n, steps, rng)  # [E, T, N, 2]
-    noise = rng.normal(0.0, cfg.process_noise, size=(n_ep, steps, n, 2))  # [E, T, N, 2]
+    # --- per-episode randomisation (a loop over episodes only, never over steps or robots) ---
+    draws = [_draw_episode(cfg, task_spec, graph_kind, n, r) for r in rngs]
+    stacked = {k: np.stack([d[k] for d in draws]) for k in draws[0]}
+    pos, vel, targets = stacked["pos"], stacked["vel"], stacked["targets"]  # [E, N, 2]
+    static_adj = stacked["static_adj"]  # [E, N, N]
+    gains_arr = stacked["gains"]  # [E, 4]
+    gains = FlockingGains(*(gains_arr[:, k:k + 1] for k in range(4)),
+                          task=stacked["task_gain"][:, None])  # each [E, 1]
+    active = stacked["active"]  # [E, T, N]
+    impulse = stacked["impulse"]  # [E, T, N, 2]
 
     out_pos = np.empty((n_ep, steps, n, 2), dtype=np.float32)
     out_vel = np.empty((n_ep, steps, n, 2), dtype=np.float32)
@@ -336,7 +360,7 @@ def simulate(cfg: PointMassConfig, *, task: str, n_robots: int, graph: str, n_ep
         out_pos[:, t], out_vel[:, t], out_task[:, t], out_adj[:, t] = pos, vel, q, adj
         acc = slot_acceleration(pos, vel, q, nbr_idx, nbr_mask, avoid_idx, avoid_mask, gains)
         pos, vel = integrate(pos, vel, acc, act, active[:, min(t + 1, steps - 1)],
-                             kicks[:, t] + noise[:, t], cfg.dt)
+                             impulse[:, t], cfg.dt)
 
     labels = collective_state(out_pos, out_vel, active, out_task, task)  # [E, T, 10]
     return EpisodeBatch(positions=out_pos, velocities=out_vel, task_vectors=out_task,

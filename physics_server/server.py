@@ -4,13 +4,15 @@ The engine owns the physical world and its clocks (240 Hz physics, 40 Hz control
 step); ``swarm_runtime/server_node.py`` puts it on the bus. Agents live in the normalised planar
 frame of ``physics_server.units``; the drones hold a fixed altitude that the agents never see.
 A robot's command is the flocking law's normalised planar acceleration ``a``; the engine turns it
-into a velocity set-point ``v_sp = v + a * model_dt`` (clipped to ``v_max``) and the vectorised
-DSL PID tracks it. Contract: docs/contracts.md, section "Physics server engine".
+into a velocity set-point ``v_sp = v_t + a * model_dt`` (v_t: the velocity of the last model-step
+frame; clipped to ``v_max``) and the vectorised DSL PID tracks it.
+Contract: docs/contracts.md, section "Physics server engine"; model and figures: docs/physics.md.
 """
 
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -29,13 +31,17 @@ from physics_server.tasks import get_task
 from physics_server.units import ARENA_SIDE_M, DT, V_MAX, V_REF
 
 _RATE_TOL = 1e-9
+_FIELD_TYPES = {"int": numbers.Integral, "float": numbers.Real, "bool": bool, "str": str}
 VEL_INTEGRAL_SHARE = 0.1
 """Integral action on the planar velocity error as a share of the DSL position gain (Ki = 0.04 N/m).
-Without it rotor drag leaves a ~3 % speed lag; 0.1 removes it without adding overshoot."""
+Without it rotor drag leaves a ~3 % steady speed lag; 0.1 removes it (to ~1 %) for ~5 % more overshoot
+on a set-point step (22 % instead of 17 %, docs/physics.md)."""
 VEL_INTEGRAL_LEASH_M = 0.2
 """Bound of the integrated planar velocity error (m), so a blocked drone does not wind up."""
 LAYOUT_SPACING = PointMassConfig().layout_spacing
 """Start grid pitch, arena units (0.07 = 0.7 m, the point-mass layout spacing)."""
+N_SENSED = PointMassConfig().n_avoid
+"""Nearest active robots each robot senses for separation (as in the point-mass episodes)."""
 LAYOUT_JITTER = 0.2
 """Uniform start jitter per axis, as a fraction of the pitch (pairs stay >= 0.6 pitch apart)."""
 LANDED_ALTITUDE_M = 0.05
@@ -67,6 +73,10 @@ class EngineConfig:
     gui: bool = False
 
     def __post_init__(self) -> None:
+        for f in fields(self):  # types first, so a wrong type is one clear error, not a TypeError below
+            value, want = getattr(self, f.name), _FIELD_TYPES[f.type]
+            if not isinstance(value, want) or (isinstance(value, bool) and f.type != "bool"):
+                raise ValueError(f"engine config {f.name} must be {f.type}, got {value!r}")
         if self.n_robots < 2:
             raise ValueError(f"n_robots must be >= 2, got {self.n_robots}")
         if self.physics_hz <= 0 or self.control_hz <= 0 or not self.model_dt > 0:
@@ -75,7 +85,8 @@ class EngineConfig:
             raise ValueError(f"physics_hz {self.physics_hz} is not a whole multiple of control_hz {self.control_hz}")
         ticks = self.model_dt * self.control_hz
         if abs(ticks - round(ticks)) > _RATE_TOL or round(ticks) < 1:
-            raise ValueError(f"model_dt {self.model_dt} s is not a whole number of control ticks at {self.control_hz} Hz")
+            raise ValueError(f"model_dt {self.model_dt} s is not a whole number of control ticks "
+                             f"at {self.control_hz} Hz")
         if not (self.altitude_m > 2 * cf.COLLISION_HEIGHT and self.arena_side_m > 0 and self.v_ref > 0
                 and self.v_max > 0 and self.landing_speed_mps > 0):
             raise ValueError("altitude_m, arena_side_m, v_ref, v_max and landing_speed_mps must be positive "
@@ -122,6 +133,8 @@ class EngineView:
     neighbors: list[np.ndarray]  # N x [k_i] int64
     rel_pos: list[np.ndarray]  # N x [k_i, 2] float32
     rel_vel: list[np.ndarray]  # N x [k_i, 2] float32
+    sensed_rel_pos: np.ndarray  # [N, M, 2] float32, the M nearest active robots (separation input)
+    sensed_mask: np.ndarray  # [N, M] bool
 
 
 _RECORD_FIELDS = ("positions", "velocities", "altitude_m", "commands", "active", "adjacency",
@@ -176,6 +189,23 @@ def spread_layout(n: int, task: str, rng: np.random.Generator, spacing: float = 
     half = np.abs(grid).max(axis=0) + LAYOUT_JITTER * pitch  # [2]
     centre = np.clip(centre, 0.05 + half, 0.95 - half)
     return grid + jitter + centre
+
+
+def nearest_active(pos: np.ndarray, active: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """Relative positions [N, M, 2] and mask [N, M] of each robot's m nearest active robots.
+
+    Nearest first (ties by index); inactive robots sense and are sensed by none. The same set the
+    point-mass simulator feeds to the separation term.
+    """
+    n = len(active)
+    diff = pos[None, :, :] - pos[:, None, :]  # [N, N, 2], diff[i, j] = p_j - p_i
+    dist2 = np.einsum("ijd,ijd->ij", diff, diff)  # [N, N]
+    valid = active[:, None] & active[None, :] & ~np.eye(n, dtype=bool)  # [N, N]
+    dist2 = np.where(valid, dist2, np.inf)
+    order = np.argsort(dist2, axis=1, kind="stable")[:, :min(m, n - 1)]  # [N, M]
+    mask = np.take_along_axis(dist2, order, axis=1) < np.inf  # [N, M]
+    rel = np.take_along_axis(diff, order[:, :, None], axis=1)  # [N, M, 2]
+    return np.where(mask[:, :, None], rel, 0.0), mask
 
 
 class SwarmEngine:
@@ -252,8 +282,11 @@ class SwarmEngine:
         neighbors = [np.flatnonzero(row).astype(np.int64) for row in adjacency]
         rel_pos = [(pos[ids] - pos[i]).astype(np.float32) for i, ids in enumerate(neighbors)]  # [k_i, 2]
         rel_vel = [(vel[ids] - vel[i]).astype(np.float32) for i, ids in enumerate(neighbors)]  # [k_i, 2]
+        # Separation uses the nearest sensed robots, exactly as in the point-mass episodes.
+        sensed, sensed_mask = nearest_active(pos, self._active, N_SENSED)  # [N, M, 2], [N, M]
         return EngineView(self.model_step, self.sim_time, build_observation(pos, vel, task_vec, self._active),
-                          self._active.copy(), adjacency, neighbors, rel_pos, rel_vel)
+                          self._active.copy(), adjacency, neighbors, rel_pos, rel_vel,
+                          sensed.astype(np.float32), sensed_mask)
 
     def collective(self) -> tuple[np.ndarray, float]:
         """The 10 collective quantities [10] float32 and the utility of the current planar state."""
@@ -265,6 +298,9 @@ class SwarmEngine:
     # -- commands ------------------------------------------------------------------------------
     def apply(self, commands) -> None:
         """Set per-robot normalised planar accelerations and the velocity set-points they imply.
+
+        v_sp = v_t + (a + wall term) * model_dt, with v_t the velocity of the current model step's
+        frame (the last boundary), clipped to ``v_max``.
 
         ``commands``: ndarray [N, 2], or a Mapping {robot: (ax, ay) | None}, or a Sequence of N
         entries (ax, ay) | None. None or missing -> that robot keeps its previous acceleration.
@@ -295,7 +331,9 @@ class SwarmEngine:
                 raise ValueError(f"command of robot {robot} must be 2 finite numbers, got {cmd!r}")
             accel[robot] = vec
         self._accel = np.where(self._active[:, None], accel, 0.0)  # [N, 2]
-        pos, vel = self._planar()
+        # Anchor at the frame the robots observed: applying at every control tick of a step then
+        # gives the point-mass update v_{t+1} = v_t + a dt with the newest a, not a compounding one.
+        pos, vel = self._frame_pos, self._frame_vel
         total = self._accel + (arena_containment_acceleration(pos) if cfg.walls else 0.0)  # [N, 2]
         v_sp = vel + total * cfg.model_dt  # [N, 2] normalised
         speed = np.linalg.norm(v_sp, axis=1, keepdims=True)
@@ -337,7 +375,8 @@ class SwarmEngine:
         physics_dt = 1.0 / cfg.physics_hz
         for _ in range(cfg.physics_steps_per_tick):
             # The attitude loop runs at the physics rate (see physics_server/crazyflie/control.py).
-            rpm = self._pid.attitude_control(self._world.states.rotation, thrust_pwm, target_r, physics_dt)  # [N, 4]
+            rotation = self._world.states.rotation  # [N, 3, 3]
+            rpm = self._pid.attitude_control(rotation, thrust_pwm, target_r, physics_dt)  # [N, 4]
             rpm[landed] = 0.0
             self._world.step(rpm)
         self._tick += 1
@@ -345,7 +384,7 @@ class SwarmEngine:
             self._append_frame()
 
     def advance_model_step(self) -> None:
-        """Advance to the next model-step boundary (4 control ticks from one) and record it."""
+        """Advance to the next model-step boundary (4 control ticks from a boundary) and record it."""
         self._require_episode()
         self.advance_control_tick()
         while self._tick % self.config.ticks_per_model_step:
@@ -354,7 +393,8 @@ class SwarmEngine:
     # -- record --------------------------------------------------------------------------------
     def _append_frame(self) -> None:
         pos, vel = self._planar()
-        task_vec = self._task.task_vectors(pos, self._targets)
+        self._frame_pos, self._frame_vel = pos, vel  # [N, 2] each, the anchor of apply()
+        task_vec = np.where(self._active[:, None], self._task.task_vectors(pos, self._targets), 0.0)  # [N, 2]
         q, u = self.collective()
         self._frames.append({
             "positions": pos.astype(np.float32), "velocities": vel.astype(np.float32),
@@ -369,7 +409,8 @@ class SwarmEngine:
     def record(self) -> EngineRecord:
         """The episode so far, one frame per model step (numpy arrays, see ``EngineRecord``)."""
         self._require_episode()
-        stacked = {name: np.stack([f[name] for f in self._frames]) for name in _RECORD_FIELDS if name != "targets"}
+        stacked = {name: np.stack([f[name] for f in self._frames])
+                   for name in _RECORD_FIELDS if name != "targets"}
         return EngineRecord(targets=self._targets.astype(np.float32), **stacked)
 
     # -- lifetime ------------------------------------------------------------------------------

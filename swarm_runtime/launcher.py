@@ -29,6 +29,8 @@ from pathlib import Path
 
 import msgpack
 
+_T_IMPORT = time.monotonic()  # swarm-run start (this module is imported first)
+
 from swarm_runtime.config import CLOCKS, CONTROLLERS, FAULT_PRESETS, FaultConfig, RunConfig
 
 
@@ -135,6 +137,7 @@ class Launcher:
         self.procs: list = []
         self.pred_lock = threading.Lock()
         self.progress: dict = {}
+        self.t_launch = _T_IMPORT
         self.measure_memory = os.environ.get("SWARM_RUN_MEASURE_PSS") == "1"
 
     def _prepare_agent(self):
@@ -161,7 +164,9 @@ class Launcher:
         cfg, run_dir = self.cfg, self.run_dir
         agent = self._prepare_agent()
         env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
-        router = subprocess.Popen([sys.executable, "-m", "swarm_runtime.bus", "--router", str(cfg.port)], env=env)
+        self.logs = [open(run_dir / "router.log", "ab"), open(run_dir / "server.log", "ab")]
+        router = subprocess.Popen([sys.executable, "-m", "swarm_runtime.bus", "--router", str(cfg.port)], env=env,
+                                  stdout=self.logs[0], stderr=subprocess.STDOUT)
         self.procs.append(router)
         deadline = time.monotonic() + 10.0
         while not _port_open(cfg.port):
@@ -169,7 +174,7 @@ class Launcher:
                 raise RuntimeError(f"the Zenoh router did not start on port {cfg.port}")
             time.sleep(0.05)
         server = subprocess.Popen([sys.executable, "-m", "swarm_runtime.server_node", str(run_dir), str(cfg.port)],
-                                  env=env)
+                                  env=env, stdout=self.logs[1], stderr=subprocess.STDOUT)
         self.procs.append(server)
         t_fork = time.monotonic()
         ctx = multiprocessing.get_context("fork")
@@ -187,7 +192,15 @@ class Launcher:
         self._monitor(server, router, t_fork, fork_s)
         for p in robots:  # robots leave on the server's stop (or its disappearance)
             p.join(max(0.1, 6.0 - (time.monotonic() - self._server_done)))
-        return 0 if server.returncode == 0 else 1
+        for log in self.logs:
+            log.close()
+        if server.returncode != 0:
+            lines = (run_dir / "server.log").read_text(errors="replace").strip().splitlines()
+            reason = lines[-1] if lines else "no output"
+            print(f"swarm-run: error: the server exited with code {server.returncode} ({reason}); "
+                  f"see {run_dir / 'server.log'}", file=sys.stderr)
+            return 1
+        return 0
 
     def _monitor(self, server: subprocess.Popen, router: subprocess.Popen, t_fork: float, fork_s: float) -> None:
         from swarm_runtime.bus import Keys, closing, open_client
@@ -206,12 +219,13 @@ class Launcher:
 
         expected = self.cfg.robots - len(self.cfg.absent)
         seen: set[str] = set()
-        launch = {"fork_s": fork_s, "all_alive_s": None}
+        launch = {"fork_s": fork_s, "all_alive_s": None, "since_launch_s": None}
 
         def on_alive(sample) -> None:
             seen.add(str(sample.key_expr))
             if len(seen) == expected and launch["all_alive_s"] is None:
-                launch["all_alive_s"] = time.monotonic() - t_fork
+                launch["all_alive_s"] = time.monotonic() - t_fork  # from the first fork
+                launch["since_launch_s"] = time.monotonic() - self.t_launch  # from swarm-run start
 
         session = open_client(self.cfg.port)
         with closing(session):

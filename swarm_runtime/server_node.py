@@ -179,7 +179,9 @@ class ServerNode:
                 while not self.alive <= set(commands) and time.monotonic() < deadline:
                     self._drain(deadline - time.monotonic(), tick, episode, commands)
             else:
-                apply_at = t_start + (tick + 1) * period - REALTIME_MARGIN_S
+                # Commands are due by the end of the tick, but never less than half a period after
+                # the state went out (after a physics overrun the robots still get time to answer).
+                apply_at = max(t_start + (tick + 1) * period - REALTIME_MARGIN_S, t_wait + 0.5 * period)
                 while time.monotonic() < apply_at:
                     self._drain(apply_at - time.monotonic(), tick, episode, commands)
                     if self.alive <= set(commands):

@@ -11,6 +11,15 @@ from agents.memory import normalized_adjacency
 TOL = 1e-5
 
 
+@pytest.fixture(autouse=True)
+def _single_thread():
+    """Thousands of tiny B = N = 1 steps: intra-op threads only add synchronisation overhead."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
 def _random_episode(steps: int, n: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
     """obs[T,N,10] with dropouts and a symmetric adjacency[T,N,N] between active robots only."""
     g = torch.Generator().manual_seed(seed)

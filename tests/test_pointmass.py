@@ -108,3 +108,16 @@ def test_bad_inputs_are_clear_errors():
     cfg = PointMassConfig.from_dict({"steps": 10, "cohesion_range": [0.1, 0.2]})
     assert cfg.cohesion_range == (0.1, 0.2)
     assert PointMassConfig.from_dict(cfg.to_dict()) == cfg
+
+
+@pytest.mark.parametrize("graph", ["small_world", "mutual_knn"])
+def test_simulate_episodes_rows_equal_single_episode_calls(graph):
+    from physics_server.pointmass import simulate_episodes
+
+    seeds = [21, 22, 23]
+    batch = simulate_episodes(SHORT, task="coverage", n_robots=10, graph=graph,
+                              rngs=[np.random.default_rng(s) for s in seeds])
+    for row, seed in enumerate(seeds):
+        one = _batch("coverage", graph, n=10, e=1, seed=seed)
+        for name in EpisodeBatch.__dataclass_fields__:
+            np.testing.assert_array_equal(getattr(batch, name)[row], getattr(one, name)[0])

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from physics_server.flocking import flocking_acceleration
+from physics_server.flocking import NOMINAL_GAINS, flocking_acceleration
+from physics_server.pointmass import swarm_acceleration
 from physics_server.observation import OBS_DIM
 from physics_server.server import EngineConfig, EngineRecord, SwarmEngine
 
@@ -28,13 +29,15 @@ def flocking_commands(view):
     for i in np.flatnonzero(view.active):
         mask = np.ones(len(view.neighbors[i]), dtype=bool)
         cmds[int(i)] = flocking_acceleration(view.rel_pos[i], view.rel_vel[i], mask,
-                                             view.obs[i, 2:4], view.obs[i, 4:6])
+                                             view.obs[i, 2:4], view.obs[i, 4:6],
+                                             avoid_rel_pos=view.sensed_rel_pos[i], avoid_mask=view.sensed_mask[i])
     return cmds
 
 
 @pytest.mark.parametrize("bad", [dict(physics_hz=250), dict(control_hz=50), dict(model_dt=0.11),
                                  dict(model_dt=0.01), dict(graph="nope"), dict(task="nope"),
-                                 dict(graph="small_world"), dict(n_robots=1)])
+                                 dict(graph="small_world"), dict(n_robots=1), dict(n_robots="8"),
+                                 dict(gui=1), dict(altitude_m="high"), dict(physics_hz=240.0)])
 def test_config_rejects_bad_rates_and_names(bad):
     with pytest.raises(ValueError):
         EngineConfig(**{"n_robots": 4, **bad})
@@ -62,6 +65,26 @@ def test_observe_contract(engine_factory):
         assert len(view.neighbors[i]) == 2  # ring
         assert np.allclose(view.rel_pos[i], view.obs[view.neighbors[i], :2] - view.obs[i, :2], atol=1e-6)
         assert np.allclose(view.rel_vel[i], view.obs[view.neighbors[i], 2:4] - view.obs[i, 2:4], atol=1e-6)
+        nearest = np.sort(np.linalg.norm(view.obs[:, :2] - view.obs[i, :2], axis=1))[1:5]
+        assert np.allclose(np.linalg.norm(view.sensed_rel_pos[i], axis=1), nearest, atol=1e-6)
+
+
+def test_view_feeds_the_flocking_law_like_the_point_mass_simulator(engine_factory):
+    eng = engine_factory(n_robots=9, graph="small_world")
+    eng.reset(6)
+    for _ in range(3):
+        eng.apply(np.random.default_rng(0).uniform(-2, 2, size=(9, 2)))
+        eng.advance_model_step()
+    eng.deactivate(4)
+    view = eng.observe()
+    assert view.sensed_rel_pos.shape == (9, 4, 2) and view.sensed_mask.shape == (9, 4)
+    assert not view.sensed_mask[4].any() and view.sensed_mask[[0, 1, 2, 3, 5, 6, 7, 8]].all()
+    per_robot = flocking_commands(view)
+    obs = view.obs.astype(np.float64)[None]
+    batched = swarm_acceleration(obs[..., 0:2], obs[..., 2:4], obs[..., 4:6], view.active[None],
+                                 view.adjacency[None], NOMINAL_GAINS, 4)[0]  # [N, 2]
+    for i, acc in per_robot.items():
+        assert np.allclose(acc, batched[i], atol=1e-5)
 
 
 def test_hover_with_zero_commands_holds_altitude_and_place(engine_factory):
@@ -175,3 +198,18 @@ def test_engine_requires_reset(engine_factory):
     eng = engine_factory()
     with pytest.raises(RuntimeError):
         eng.observe()
+
+
+def test_applying_every_control_tick_equals_applying_once_per_step(engine_factory):
+    commands = np.random.default_rng(7).uniform(-2, 2, size=(5, 4, 2))  # [steps, N, 2]
+    once, every = engine_factory(), engine_factory()
+    for eng in (once, every):
+        eng.reset(8)
+    for cmd in commands:
+        once.apply(cmd)
+        once.advance_model_step()
+        for _ in range(every.config.ticks_per_model_step):  # the server node applies at 40 Hz
+            every.apply(cmd)
+            every.advance_control_tick()
+    assert every.model_step == once.model_step == 5
+    assert np.array_equal(once.record.positions, every.record.positions)

@@ -199,6 +199,17 @@ class DatasetSource:
         return predict_episode(self.agent, self._split(split).load(position), stride=self.stride)
 
 
+def _finite_or_null(value: Any) -> Any:
+    """Replace NaN/inf (e.g. a reduction relative to a zero AUC) by None so the JSON is standard."""
+    if isinstance(value, float):
+        return value if np.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite_or_null(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite_or_null(v) for v in value]
+    return value
+
+
 def run(argv: Sequence[str] | None) -> int:
     """Parse ``argv`` and evaluate (raises ``UsageError`` / ``EvalConfigError`` on user error)."""
     args = build_parser().parse_args(argv)
@@ -217,16 +228,21 @@ def run(argv: Sequence[str] | None) -> int:
     out = Path(args.out)
     scales = np.asarray(QUANTITY_SCALES, dtype=np.float64)  # [10]
     say = (lambda msg: None) if args.no_progress else (lambda msg: print(f"[swarm-eval] {msg}", file=sys.stderr))
+    keys = {rec.run_id: cache_key(rec.deploy_sha256, manifest_sha, cfg) for rec in records}
+    cached_scores = {} if args.no_cache else {
+        rec.run_id: load_scores(out / "cache" / f"{rec.run_id}.npz", keys[rec.run_id], cfg.families)
+        for rec in records}
+    # Load every checkpoint that must be scored before any compute: a bad file refuses at once.
+    agents = {rec.run_id: load_agent(rec) for rec in records if cached_scores.get(rec.run_id) is None}
     scored, run_meta = [], {}
     for i, rec in enumerate(records):
-        key = cache_key(rec.deploy_sha256, manifest_sha, cfg)
-        cache_path = out / "cache" / f"{rec.run_id}.npz"
-        scores = None if args.no_cache else load_scores(cache_path, key, cfg.families)
+        key, cache_path = keys[rec.run_id], out / "cache" / f"{rec.run_id}.npz"
+        scores = cached_scores.get(rec.run_id)
         cached = scores is not None
         start = time.perf_counter()
         if scores is None:
             say(f"run {i + 1}/{len(records)} {rec.run_id} ({rec.method}, seed {rec.seed}): predicting and probing")
-            source = DatasetSource(dataset, load_agent(rec), cfg.window_stride)
+            source = DatasetSource(dataset, agents.pop(rec.run_id), cfg.window_stride)
             try:
                 scores = score_run(source, cfg, scales)
             except (EvalConfigError, ValueError) as exc:
@@ -251,7 +267,7 @@ def run(argv: Sequence[str] | None) -> int:
     }
     out.mkdir(parents=True, exist_ok=True)
     tmp = out / "results.json.tmp"
-    tmp.write_text(json.dumps(results, indent=1, allow_nan=True))
+    tmp.write_text(json.dumps(_finite_or_null(results), indent=1, allow_nan=False))
     tmp.replace(out / "results.json")
     written = write_reports(results, out)
     say(f"wrote {out / 'results.json'} and {', '.join(p.name for p in written)}")

@@ -1,14 +1,15 @@
 """DSL-style cascaded PID for the cf2x, vectorised over all drones.
 
+This is the controller of gym-pybullet-drones' ``DSLPIDControl`` with the same gains, written once
+over arrays ``[N, ...]`` so that 108 drones cost one numpy pass instead of 108 Python calls.
 Outer loop (``position_control``): position/velocity error -> desired thrust vector (world frame)
 -> collective thrust and desired attitude. Inner loop (``attitude_control``): attitude error on
 SO(3) and Euler-rate error -> torque commands -> PWM mix -> rotor RPM. ``compute`` runs both at the
 control rate, as DSL does; the world engine runs the outer loop at 40 Hz and the inner loop at every
-physics step (240 Hz), like the Crazyflie firmware's faster attitude loop, because with these
-gains the attitude loop limit-cycles when it is closed at 40 Hz (it is clean from about 80 Hz). This is the controller of gym-pybullet-drones' ``DSLPIDControl`` with the
-same gains, written once over arrays ``[N, ...]`` so that 108 drones cost one numpy pass per
-control tick instead of 108 Python calls. ``PerDroneDSLPID`` is the literal one-drone version; the
-tests check both agree and ``benchmarks/bench_physics.py`` uses it as the per-drone baseline.
+physics step (240 Hz), like the Crazyflie firmware's faster attitude loop, because with these gains
+the attitude loop limit-cycles when it is closed at 40 Hz (it is clean from about 80 Hz).
+``PerDroneDSLPID`` is the literal one-drone version; the tests check both agree and
+``benchmarks/bench_physics.py`` uses it as the per-drone baseline.
 """
 
 from __future__ import annotations
@@ -19,27 +20,59 @@ from scipy.spatial.transform import Rotation
 from physics_server.crazyflie import params as cf
 
 
+# Index pairs that read the vee map of a skew part: vee(M - M^T) = M[VEE_A] - M[VEE_B].
+_VEE_A = (np.array([2, 0, 1]), np.array([1, 2, 0]))
+_VEE_B = (np.array([1, 2, 0]), np.array([2, 0, 1]))
+_POS_INT_HI = np.array([cf.POS_INTEGRAL_CLIP_XY, cf.POS_INTEGRAL_CLIP_XY, cf.POS_INTEGRAL_CLIP_Z])
+_ATT_INT_HI = np.array([cf.ATT_INTEGRAL_CLIP_XY, cf.ATT_INTEGRAL_CLIP_XY, cf.ATT_INTEGRAL_CLIP_Z])
+
+
+def _quat_matrix_coefficients() -> np.ndarray:
+    """T [16, 9] with R.flat = (q q^T).flat @ T / |q|^2 for a quaternion q = (x, y, z, w).
+
+    Every entry of the rotation matrix is a quadratic form of q (homogeneous form, so it holds for
+    unnormalised q after dividing by |q|^2).
+    """
+    x, y, z, w = range(4)
+    terms = {  # R_ij -> [(coefficient, a, b)] meaning coefficient * q_a * q_b
+        (0, 0): [(1, w, w), (1, x, x), (-1, y, y), (-1, z, z)],
+        (0, 1): [(2, x, y), (-2, w, z)], (0, 2): [(2, x, z), (2, w, y)],
+        (1, 0): [(2, x, y), (2, w, z)], (1, 1): [(1, w, w), (-1, x, x), (1, y, y), (-1, z, z)],
+        (1, 2): [(2, y, z), (-2, w, x)], (2, 0): [(2, x, z), (-2, w, y)],
+        (2, 1): [(2, y, z), (2, w, x)], (2, 2): [(1, w, w), (-1, x, x), (-1, y, y), (1, z, z)],
+    }
+    coeff = np.zeros((4, 4, 3, 3))
+    for (i, j), quads in terms.items():
+        for c, a, b in quads:
+            coeff[a, b, i, j] += c / 2.0  # split evenly over q_a q_b and q_b q_a
+            coeff[b, a, i, j] += c / 2.0
+    return coeff.reshape(16, 9)
+
+
+_QUAT_TO_MATRIX = _quat_matrix_coefficients()  # [16, 9]
+
+
 def quat_to_matrix(quat: np.ndarray) -> np.ndarray:
     """Rotation matrices ``[N, 3, 3]`` (body -> world) of quaternions ``[N, 4]`` (x, y, z, w).
 
-    The closed form, because it runs at every physics step for every drone and scipy's ``Rotation``
-    costs ~0.1 ms per construction; tests check it against scipy.
+    One outer product and one matmul with a fixed coefficient table, because it runs at every
+    physics step for every drone and scipy's ``Rotation`` costs ~0.1 ms per construction; tests
+    check it against scipy.
     """
-    q = quat / np.linalg.norm(quat, axis=1, keepdims=True)  # [N, 4]
-    x, y, z, w = q.T  # [N] each
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=1),
-    ], axis=1)  # [N, 3, 3]
+    n = quat.shape[0]
+    outer = (quat[:, :, None] * quat[:, None, :]).reshape(n, 16)  # [N, 16]
+    rot = outer @ _QUAT_TO_MATRIX  # [N, 9]
+    rot /= outer[:, ::5].sum(axis=1, keepdims=True)  # diagonal of q q^T = |q|^2
+    return rot.reshape(n, 3, 3)
 
 
 def matrix_to_rpy(rotation: np.ndarray) -> np.ndarray:
     """Roll, pitch, yaw ``[N, 3]`` (extrinsic x-y-z, as ``p.getEulerFromQuaternion``) of ``[N, 3, 3]``."""
-    roll = np.arctan2(rotation[:, 2, 1], rotation[:, 2, 2])
-    pitch = np.arcsin(np.clip(-rotation[:, 2, 0], -1.0, 1.0))
-    yaw = np.arctan2(rotation[:, 1, 0], rotation[:, 0, 0])
-    return np.stack([roll, pitch, yaw], axis=1)
+    rpy = np.empty((rotation.shape[0], 3))
+    rpy[:, 0] = np.arctan2(rotation[:, 2, 1], rotation[:, 2, 2])
+    rpy[:, 1] = np.arcsin(np.clip(-rotation[:, 2, 0], -1.0, 1.0))
+    rpy[:, 2] = np.arctan2(rotation[:, 1, 0], rotation[:, 0, 0])
+    return rpy
 
 
 class VectorDSLPID:
@@ -97,8 +130,7 @@ class VectorDSLPID:
         pos_e = target_pos - pos  # [N, 3]
         vel_e = target_vel - vel  # [N, 3]
         self.integral_pos_e += pos_e * dt
-        self.integral_pos_e[:, :2] = np.clip(self.integral_pos_e[:, :2], -cf.POS_INTEGRAL_CLIP_XY, cf.POS_INTEGRAL_CLIP_XY)
-        self.integral_pos_e[:, 2] = np.clip(self.integral_pos_e[:, 2], -cf.POS_INTEGRAL_CLIP_Z, cf.POS_INTEGRAL_CLIP_Z)
+        np.clip(self.integral_pos_e, -_POS_INT_HI, _POS_INT_HI, out=self.integral_pos_e)
         target_thrust = cf.P_FOR * pos_e + cf.I_FOR * self.integral_pos_e + cf.D_FOR * vel_e  # [N, 3]
         target_thrust[:, 2] += cf.GRAVITY * cf.MASS
         scalar_thrust = np.maximum(0.0, np.einsum("ni,ni->n", target_thrust, cur_z))  # [N]
@@ -116,18 +148,19 @@ class VectorDSLPID:
                          dt: float) -> np.ndarray:
         """Inner loop over ``dt`` s from the body->world ``rotation`` ``[N, 3, 3]``: attitude error on
         SO(3) + Euler-rate damping -> rotor RPM ``[N, 4]``."""
-        cur_r = rotation
-        rot_matrix_e = np.transpose(target_r, (0, 2, 1)) @ cur_r - np.transpose(cur_r, (0, 2, 1)) @ target_r  # [N, 3, 3]
-        rot_e = np.stack([rot_matrix_e[:, 2, 1], rot_matrix_e[:, 0, 2], rot_matrix_e[:, 1, 0]], axis=1)  # [N, 3]
-        cur_rpy = matrix_to_rpy(cur_r)  # [N, 3], same convention as p.getEulerFromQuaternion
-        rpy_rates_e = -(cur_rpy - self.last_rpy) / dt  # target body rates are zero
+        # vee(Rt^T R - R^T Rt): Rt^T R minus its own transpose.
+        att = np.matmul(np.swapaxes(target_r, 1, 2), rotation)  # [N, 3, 3]
+        rot_e = att[:, _VEE_A[0], _VEE_A[1]] - att[:, _VEE_B[0], _VEE_B[1]]  # [N, 3]
+        cur_rpy = matrix_to_rpy(rotation)  # [N, 3], same convention as p.getEulerFromQuaternion
+        rpy_rates_e = (self.last_rpy - cur_rpy) / dt  # target body rates are zero
         self.last_rpy = cur_rpy
         self.integral_rpy_e -= rot_e * dt
-        self.integral_rpy_e = np.clip(self.integral_rpy_e, -cf.ATT_INTEGRAL_CLIP_Z, cf.ATT_INTEGRAL_CLIP_Z)
-        self.integral_rpy_e[:, :2] = np.clip(self.integral_rpy_e[:, :2], -cf.ATT_INTEGRAL_CLIP_XY, cf.ATT_INTEGRAL_CLIP_XY)
-        torques = -cf.P_TOR * rot_e + cf.D_TOR * rpy_rates_e + cf.I_TOR * self.integral_rpy_e  # [N, 3]
-        torques = np.clip(torques, -cf.TORQUE_CMD_CLIP, cf.TORQUE_CMD_CLIP)
-        pwm = np.clip(thrust_pwm[:, None] + torques @ cf.MIXER.T, cf.MIN_PWM, cf.MAX_PWM)  # [N, 4]
+        np.clip(self.integral_rpy_e, -_ATT_INT_HI, _ATT_INT_HI, out=self.integral_rpy_e)
+        torques = cf.D_TOR * rpy_rates_e - cf.P_TOR * rot_e + cf.I_TOR * self.integral_rpy_e  # [N, 3]
+        np.clip(torques, -cf.TORQUE_CMD_CLIP, cf.TORQUE_CMD_CLIP, out=torques)
+        pwm = torques @ cf.MIXER.T  # [N, 4]
+        pwm += thrust_pwm[:, None]
+        np.clip(pwm, cf.MIN_PWM, cf.MAX_PWM, out=pwm)
         return cf.PWM2RPM_SCALE * pwm + cf.PWM2RPM_CONST  # [N, 4]
 
 
@@ -162,9 +195,8 @@ class PerDroneDSLPID:
         self.integral_pos_e = self.integral_pos_e + pos_e * dt
         self.integral_pos_e = np.clip(self.integral_pos_e, -cf.POS_INTEGRAL_CLIP_XY, cf.POS_INTEGRAL_CLIP_XY)
         self.integral_pos_e[2] = np.clip(self.integral_pos_e[2], -cf.POS_INTEGRAL_CLIP_Z, cf.POS_INTEGRAL_CLIP_Z)
-        target_thrust = (
-            cf.P_FOR * pos_e + cf.I_FOR * self.integral_pos_e + cf.D_FOR * vel_e + np.array([0.0, 0.0, cf.GRAVITY * cf.MASS])
-        )
+        target_thrust = (cf.P_FOR * pos_e + cf.I_FOR * self.integral_pos_e + cf.D_FOR * vel_e
+                         + np.array([0.0, 0.0, cf.GRAVITY * cf.MASS]))
         scalar_thrust = max(0.0, float(np.dot(target_thrust, cur_rotation[:, 2])))
         thrust = (np.sqrt(scalar_thrust / (4 * cf.KF)) - cf.PWM2RPM_CONST) / cf.PWM2RPM_SCALE
         target_z_ax = target_thrust / np.linalg.norm(target_thrust)

@@ -29,36 +29,36 @@ class DroneStates:
     rotation: np.ndarray
 
 
+# Body torque per unit rotor thrust: roll = r_y F, pitch = -r_x F, yaw = spin * (KM / KF) F.
+ROTOR_MOMENTS = np.column_stack([cf.ROTOR_XY[:, 1], -cf.ROTOR_XY[:, 0], cf.ROTOR_SPIN * (cf.KM / cf.KF)])  # [4, 3]
+
+
 def rotor_wrench(rpm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Collective thrust ``[N]`` (N) and body-frame torque ``[N, 3]`` (N m) of rotor speeds ``[N, 4]`` (RPM)."""
-    rpm_sq = np.square(rpm)  # [N, 4]
-    forces = cf.KF * rpm_sq  # [N, 4], thrust per rotor along body z
-    torque = np.stack(
-        [
-            forces @ cf.ROTOR_XY[:, 1],  # roll: r_y * F
-            -(forces @ cf.ROTOR_XY[:, 0]),  # pitch: -r_x * F
-            (cf.KM * rpm_sq) @ cf.ROTOR_SPIN,  # yaw: rotor reaction torques
-        ],
-        axis=1,
-    )  # [N, 3]
-    return forces.sum(axis=1), torque
+    forces = cf.KF * rpm * rpm  # [N, 4], thrust per rotor along body z
+    return forces.sum(axis=1), forces @ ROTOR_MOMENTS
 
 
-def drag_force(rotation: np.ndarray, vel: np.ndarray, rpm: np.ndarray) -> np.ndarray:
-    """Linear rotor drag in the world frame ``[N, 3]``.
+def drag_body(vel_body: np.ndarray, rpm: np.ndarray) -> np.ndarray:
+    """Linear rotor drag in the body frame ``[N, 3]`` of body-frame velocities ``[N, 3]``.
 
     F_body = -DRAG_COEFF * (sum of rotor speeds in rad/s) * v_body (Foerster 2015): proportional to
     the velocity, opposing it, and scaled by how fast the rotors spin.
+    """
+    omega_sum = rpm.sum(axis=1) * (2.0 * np.pi / 60.0)  # [N], rad/s
+    return -cf.DRAG_COEFF * omega_sum[:, None] * vel_body  # [N, 3]
+
+
+def drag_force(rotation: np.ndarray, vel: np.ndarray, rpm: np.ndarray) -> np.ndarray:
+    """Linear rotor drag in the world frame ``[N, 3]`` (see ``drag_body``).
 
     Args:
         rotation: body -> world rotation matrices ``[N, 3, 3]``.
         vel: world velocity ``[N, 3]``.
         rpm: rotor speeds ``[N, 4]``.
     """
-    omega_sum = np.sum(rpm, axis=1) * (2.0 * np.pi / 60.0)  # [N], rad/s
     vel_body = np.einsum("nji,nj->ni", rotation, vel)  # [N, 3], R^T v
-    force_body = -cf.DRAG_COEFF * omega_sum[:, None] * vel_body  # [N, 3]
-    return np.einsum("nij,nj->ni", rotation, force_body)  # [N, 3]
+    return np.einsum("nij,nj->ni", rotation, drag_body(vel_body, rpm))  # [N, 3]
 
 
 class CrazyflieWorld:
@@ -126,11 +126,13 @@ class CrazyflieWorld:
         cid = self.client
         s = self.states
         rotation = s.rotation  # [N, 3, 3]
-        thrust, torque_body = rotor_wrench(rpm)
-        force = rotation[:, :, 2] * thrust[:, None]  # [N, 3], thrust along body z
-        if self.drag:
-            force += drag_force(rotation, s.vel, rpm)
-        torque = np.einsum("nij,nj->ni", rotation, torque_body)  # [N, 3], world frame
+        thrust, torque_body = rotor_wrench(rpm)  # [N], [N, 3]
+        wrench_body = np.empty((self.n_drones, 2, 3))  # [N, (force, torque), 3]
+        wrench_body[:, 0] = drag_body(np.einsum("nji,nj->ni", rotation, s.vel), rpm) if self.drag else 0.0
+        wrench_body[:, 0, 2] += thrust  # thrust along body z
+        wrench_body[:, 1] = torque_body
+        wrench = np.einsum("nij,nkj->nki", rotation, wrench_body)  # [N, 2, 3], world frame
+        force, torque = wrench[:, 0], wrench[:, 1]
         for body, f, pos, tau in zip(self.drone_ids, force.tolist(), s.pos.tolist(), torque.tolist()):
             # At the centre of mass, so the force adds no moment of its own.
             p.applyExternalForce(body, -1, f, pos, p.WORLD_FRAME, physicsClientId=cid)

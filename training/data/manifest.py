@@ -59,12 +59,7 @@ class PlannedGroup:
     n_robots: int
     graph: str
     dirname: str  # folder inside the split folder, e.g. "flocking-n10"
-    episodes: tuple[EpisodeMeta, ...]
-
-    @property
-    def first_index(self) -> int:
-        """Split index of the group's first episode (row 0 of its files)."""
-        return self.episodes[0].index
+    episodes: tuple[EpisodeMeta, ...]  # row r of the group's files holds episodes[r]
 
 
 def name_key(name: str) -> int:
@@ -88,20 +83,22 @@ def group_dirname(task: str, n_robots: int) -> str:
 
 
 def plan_split(cfg: DataConfig, spec: SplitSpec) -> list[PlannedGroup]:
-    """Every group of one split, in storage order (task-major, then N), with its episodes."""
-    per_group = spec.episodes // (len(cfg.tasks) * len(spec.sizes))
+    """Every group of one split (storage order: task-major, then N), with its episodes.
+
+    Split indices interleave the strata (index = k * n_strata + stratum), so every prefix of a
+    split is as evenly stratified over (task, N) as its length allows: a consumer that takes
+    "the first k episodes" still sees every task and size.
+    """
+    strata = [(task, n_robots) for task in cfg.tasks for n_robots in spec.sizes]
+    per_group = spec.episodes // len(strata)
     groups: list[PlannedGroup] = []
-    index = 0
-    for task in cfg.tasks:
-        for n_robots in spec.sizes:
-            metas = []
-            for k in range(per_group):
-                seed = episode_seed(cfg.seed, spec.name, task, n_robots, k)
-                metas.append(EpisodeMeta(index=index, task=task, n_robots=n_robots, graph=spec.graph, seed=seed))
-                index += 1
-            groups.append(
-                PlannedGroup(spec.name, task, n_robots, spec.graph, group_dirname(task, n_robots), tuple(metas))
-            )
+    for s, (task, n_robots) in enumerate(strata):
+        metas = tuple(
+            EpisodeMeta(index=k * len(strata) + s, task=task, n_robots=n_robots, graph=spec.graph,
+                        seed=episode_seed(cfg.seed, spec.name, task, n_robots, k))
+            for k in range(per_group)
+        )
+        groups.append(PlannedGroup(spec.name, task, n_robots, spec.graph, group_dirname(task, n_robots), metas))
     return groups
 
 
@@ -112,8 +109,9 @@ def plan_splits(cfg: DataConfig) -> dict[str, list[PlannedGroup]]:
 
 
 def plan_episodes(cfg: DataConfig) -> dict[str, list[EpisodeMeta]]:
-    """Every episode of every split of `cfg`, as the reader's Split.episodes will list them."""
-    return {name: [m for g in groups for m in g.episodes] for name, groups in plan_splits(cfg).items()}
+    """Every episode of every split of `cfg`, in split-index order, as Split.episodes lists them."""
+    return {name: sorted((m for g in groups for m in g.episodes), key=lambda m: m.index)
+            for name, groups in plan_splits(cfg).items()}
 
 
 def field_shape(name: str, n_episodes: int, steps: int, n_robots: int) -> tuple[int, ...]:

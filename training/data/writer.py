@@ -5,7 +5,7 @@ Layout (docs/data_format.md): DIR/manifest.json plus DIR/<split>/<task>-n<N>/<fi
 .npz) because a zip archive embeds timestamps: the same config must give byte-identical files.
 
 Atomicity: everything is written into a fresh sibling folder DIR.tmp-XXXX which is renamed onto
-DIR only once complete and fsynced. Any exception (KeyboardInterrupt included) removes the
+DIR only once complete and synced to disk. Any exception (KeyboardInterrupt included) removes the
 temporary folder; an existing DIR is untouched until the new one is complete, and replaced only
 with force=True (and only if it is itself a dataset or empty, so --force never deletes a folder
 that is something else).
@@ -185,24 +185,24 @@ def _generate_into(tmp: Path, cfg: DataConfig, pm_cfg: Any, plan: dict[str, list
                     files[rel] = _write_array(tmp / rel, array)
                 groups_meta.append({
                     "dir": group.dirname, "task": group.task, "n_robots": group.n_robots,
-                    "graph": group.graph, "first_index": group.first_index, "n_episodes": len(group.episodes),
+                    "graph": group.graph, "n_episodes": len(group.episodes),
                 })
-                _fsync_dir(group_dir)
             splits_meta.append({
                 "name": spec.name, "graph": spec.graph, "sizes": list(spec.sizes), "n_episodes": spec.episodes,
                 "groups": groups_meta,
-                "episodes": [
-                    {**dataclasses.asdict(m), "group": g.dirname, "row": m.index - g.first_index}
-                    for g in plan[spec.name] for m in g.episodes
-                ],
+                "episodes": sorted(
+                    ({**dataclasses.asdict(m), "group": g.dirname, "row": row}
+                     for g in plan[spec.name] for row, m in enumerate(g.episodes)),
+                    key=lambda e: e["index"],
+                ),
             })
-            _fsync_dir(tmp / spec.name)
     manifest = {
         "format": FORMAT_NAME,
         "format_version": FORMAT_VERSION,
         "config": cfg.to_dict(),
         "pointmass_config": _jsonable(dataclasses.asdict(pm_cfg)),
         "quantity_names": _quantity_names(),
+        "provenance": _provenance(),
         "fields": {name: {"dtype": dt, "shape": ["E", *shape]} for name, (dt, shape) in EPISODE_FIELDS.items()},
         "seed_derivation": SEED_DERIVATION,
         "splits": splits_meta,
@@ -210,7 +210,9 @@ def _generate_into(tmp: Path, cfg: DataConfig, pm_cfg: Any, plan: dict[str, list
     }
     text = json.dumps(manifest, indent=1, allow_nan=False) + "\n"
     _write_bytes(tmp / MANIFEST_NAME, text.encode("utf-8"))
-    _fsync_dir(tmp)
+    # Everything must be on disk before the rename publishes it. One sync() instead of an fsync
+    # per file: ~300 fsyncs cost seconds on a busy disk, one sync() about nothing.
+    os.sync()
     return manifest
 
 
@@ -238,11 +240,9 @@ def _simulate_group(group: PlannedGroup, steps: int, pm_cfg: Any, simulate: Simu
 
 
 def _write_array(path: Path, array: np.ndarray) -> dict[str, Any]:
-    """Write one raw .npy file (fsynced); return its manifest entry."""
+    """Write one raw .npy file; return its manifest entry."""
     with open(path, "wb") as fh:
         np.save(fh, array, allow_pickle=False)
-        fh.flush()
-        os.fsync(fh.fileno())
     return {"sha256": sha256_file(path), "bytes": path.stat().st_size,
             "dtype": str(array.dtype), "shape": list(array.shape)}
 
@@ -250,8 +250,6 @@ def _write_array(path: Path, array: np.ndarray) -> dict[str, Any]:
 def _write_bytes(path: Path, data: bytes) -> None:
     with open(path, "wb") as fh:
         fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
 
 
 def sha256_file(path: Path) -> str:
@@ -261,7 +259,7 @@ def sha256_file(path: Path) -> str:
 
 
 def _fsync_dir(path: Path) -> None:
-    # Directory entries must reach the disk before the rename that publishes them.
+    # Make a rename durable: the directory entry itself must reach the disk.
     fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
@@ -287,6 +285,27 @@ def _commit(tmp: Path, out: Path, force: bool) -> None:
         raise
     _fsync_dir(out.parent)
     shutil.rmtree(holder, ignore_errors=True)
+
+
+def _provenance() -> dict[str, str]:
+    """What produced the data besides the config: versions and a hash of the simulator source.
+
+    Deterministic for a given checkout, so it keeps same-seed runs byte-identical, yet a changed
+    simulator shows up as a changed manifest (and manifest sha256).
+    """
+    from importlib import metadata
+
+    import physics_server
+
+    digest = hashlib.sha256()
+    package_root = Path(physics_server.__file__).parent
+    for source in sorted(package_root.rglob("*.py")):
+        digest.update(source.relative_to(package_root).as_posix().encode() + b"\0" + source.read_bytes() + b"\0")
+    try:
+        version = metadata.version("csjepa-swarm")
+    except metadata.PackageNotFoundError:
+        version = "unknown"
+    return {"csjepa_swarm": version, "numpy": np.__version__, "physics_server_sha256": digest.hexdigest()}
 
 
 def _quantity_names() -> list[str]:

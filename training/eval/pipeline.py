@@ -93,11 +93,11 @@ class EvalConfig:
 
 
 def preset(name: str) -> EvalConfig:
-    """``paper`` (defaults) or ``smoke`` (the 12-episode smoke pool: budgets 2/4/8, stride 2)."""
+    """``paper`` (defaults) or ``smoke`` (12-episode smoke pool: budgets 2/4/8, 3 draws, stride 4)."""
     if name == "paper":
         return EvalConfig()
     if name == "smoke":
-        return EvalConfig(budgets=(2, 4, 8), window_stride=2, n_bootstrap=2000)
+        return EvalConfig(budgets=(2, 4, 8), n_draws=3, window_stride=4, n_bootstrap=2000)
     raise EvalConfigError(f"unknown eval preset {name!r} (choose from paper, smoke)")
 
 

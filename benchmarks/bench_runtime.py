@@ -1,0 +1,189 @@
+"""Benchmark of the distributed runtime on this machine.
+
+Prints (medians over repeats):
+- realtime mode, N = 16: real-time factor and share of late commands (targets RTF >= 1, late <= 1 %);
+- lockstep speed at N = 16 (target >= 3x real time) and N = 108 (target >= 1x);
+- memory latency p50 / p99 of the bus next to a raw UDP baseline on the same pattern (N processes,
+  one 283 B memory per 0.1 s step to each of 4 ring neighbours, received by a callback thread and
+  picked up by the main thread), target p99 within 3x; plus the latency measured inside real runs;
+- wire bytes per memory message (target <= 300);
+- start-up time and total PSS of all processes at N = 16 and N = 108 (targets N = 108: < 10 s, < 3 GB).
+
+Usage: ``python benchmarks/bench_runtime.py [--quick]`` (quick: shorter runs, one repeat).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import os
+import queue
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from swarm_runtime import codec
+from swarm_runtime.stats import memory_wire_bytes
+
+
+def run_swarm(out: Path, robots: int, clock: str, steps: int, faults: str = "combined") -> dict:
+    """One `swarm-run` in a subprocess; returns summary, server and launch figures."""
+    env = dict(os.environ, SWARM_RUN_MEASURE_PSS="1")
+    cmd = [sys.executable, "-m", "swarm_runtime.launcher", "--robots", str(robots), "--faults", faults,
+           "--clock", clock, "--steps", str(steps), "--out", str(out), "--quiet", "--startup-timeout", "60"]
+    t0 = time.monotonic()
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1800)
+    total = time.monotonic() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"swarm-run failed ({proc.returncode}): {proc.stderr.strip().splitlines()[-1:]}")
+    return {"summary": json.loads((out / "summary.json").read_text()),
+            "server": json.loads((out / "server.json").read_text()),
+            "launch": json.loads((out / "launch.json").read_text()), "total_s": total}
+
+
+# ----- latency pattern: Zenoh vs raw UDP -------------------------------------------------------------
+def _pattern_worker(kind: str, me: int, n: int, steps: int, port: int, base_port: int, out_q) -> None:
+    """One process of the latency pattern: send a memory to 4 ring neighbours every 0.1 s."""
+    nbrs = [(me + d) % n for d in (-2, -1, 1, 2)]
+    inbox: queue.Queue = queue.Queue()
+    h = np.zeros(codec.MEMORY_DIM, dtype=np.float32)
+    lat = []
+    if kind == "udp":
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind(("127.0.0.1", base_port + me))
+        sock.settimeout(0.2)
+
+        def recv_loop() -> None:
+            while True:
+                try:
+                    data = sock.recv(2048)
+                except socket.timeout:
+                    continue
+                except OSError:
+                    return
+                if data == b"end":
+                    return
+                inbox.put(data)
+
+        thread = threading.Thread(target=recv_loop, daemon=True)
+        thread.start()
+        send = lambda payload: [sock.sendto(payload, ("127.0.0.1", base_port + j)) for j in nbrs]
+        close = sock.close
+    else:
+        from swarm_runtime.bus import open_client
+
+        session = open_client(port)
+        pub = session.declare_publisher(f"bench/mem/{me}")
+        subs = [session.declare_subscriber(f"bench/mem/{j}", lambda s: inbox.put(s.payload.to_bytes()))
+                for j in nbrs]
+        send = pub.put
+
+        def close() -> None:
+            for s in subs:
+                s.undeclare()
+            session.close()
+    time.sleep(1.0)  # everyone up
+    t0 = time.monotonic()
+    for step in range(steps):
+        send(codec.encode_memory(1, me, 0, step, time.time_ns(), h))
+        next_t = t0 + (step + 1) * 0.1
+        while (remaining := next_t - time.monotonic()) > 0:
+            try:
+                raw = inbox.get(timeout=remaining)
+            except queue.Empty:
+                break
+            msg = codec.decode_memory(raw, 1, n)
+            lat.append((time.time_ns() - msg.sent_ns) / 1e6)
+    close()
+    out_q.put(lat)
+
+
+def latency_pattern(kind: str, n: int, steps: int) -> tuple[float, float]:
+    """p50 / p99 latency (ms) of the memory pattern over ``kind`` = 'zenoh' or 'udp'."""
+    from swarm_runtime.bus import free_port
+
+    port = free_port()
+    router = None
+    if kind == "zenoh":
+        router = subprocess.Popen([sys.executable, "-m", "swarm_runtime.bus", "--router", str(port)])
+        time.sleep(1.0)
+    base = 20000 + (os.getpid() % 2000) * 10
+    ctx = multiprocessing.get_context("fork")
+    out_q = ctx.Queue()
+    procs = [ctx.Process(target=_pattern_worker, args=(kind, i, n, steps, port, base, out_q)) for i in range(n)]
+    for p in procs:
+        p.start()
+    lat = []
+    for _ in procs:
+        lat.extend(out_q.get(timeout=steps * 0.1 + 60))
+    for p in procs:
+        p.join(10)
+    if router is not None:
+        router.terminate()
+        router.wait(10)
+    arr = np.asarray(lat)
+    return float(np.percentile(arr, 50)), float(np.percentile(arr, 99))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run every measurement and print the figures."""
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="short runs, one repeat")
+    p.add_argument("--skip-108", action="store_true", help="leave out the N = 108 runs")
+    args = p.parse_args(argv)
+    repeats = 1 if args.quick else 3
+    rt_steps, ls16_steps, ls108_steps = (50, 50, 10) if args.quick else (200, 200, 50)
+    print(f"machine: {os.cpu_count()} CPU cores, load average {os.getloadavg()[0]:.1f} at start")
+    print(f"wire bytes per memory message: {memory_wire_bytes()} (target <= 300)")
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        rt = [run_swarm(tmp / f"rt{r}", 16, "realtime", rt_steps) for r in range(repeats)]
+        rtf = np.median([x["summary"]["real_time_factor"] for x in rt])
+        late = np.median([x["summary"]["late_command_share"] for x in rt])
+        print(f"realtime N=16 ({rt_steps} steps x{repeats}): real-time factor {rtf:.3f} (target >= 1.0), "
+              f"late commands {100 * late:.2f} % (target <= 1 %), server overruns "
+              f"{np.median([x['server']['tick_overruns'] for x in rt]):.0f} of {rt_steps * 4} ticks")
+        in_run = [x["summary"]["memory_latency_ms"] for x in rt]
+        ls = [run_swarm(tmp / f"ls{r}", 16, "lockstep", ls16_steps) for r in range(repeats)]
+        speed16 = np.median([x["summary"]["real_time_factor"] for x in ls])
+        phys = np.median([x["server"]["physics_s"] / x["server"]["wall_s"] for x in ls])
+        print(f"lockstep N=16 ({ls16_steps} steps x{repeats}): {speed16:.2f}x real time (target >= 3x); "
+              f"physics engine share of wall time {100 * phys:.0f} %")
+        for label, runs in (("N=16", ls),):
+            print(f"start-up {label}: all robots alive {np.median([x['launch']['all_alive_s'] for x in runs]):.2f} s "
+                  f"after the first fork ({np.median([x['launch']['since_launch_s'] for x in runs]):.2f} s after "
+                  f"swarm-run start), total PSS {np.median([x['launch']['pss']['bytes'] for x in runs]) / 2**20:.0f} MiB "
+                  f"over {runs[0]['launch']['pss']['processes']} processes")
+        if not args.skip_108:
+            big = [run_swarm(tmp / f"big{r}", 108, "lockstep", ls108_steps) for r in range(1 if args.quick else 2)]
+            speed108 = np.median([x["summary"]["real_time_factor"] for x in big])
+            phys = np.median([x["server"]["physics_s"] / x["server"]["wall_s"] for x in big])
+            print(f"lockstep N=108 ({ls108_steps} steps): {speed108:.2f}x real time (target >= 1x); "
+                  f"physics engine share of wall time {100 * phys:.0f} %")
+            print(f"start-up N=108: all robots alive {np.median([x['launch']['all_alive_s'] for x in big]):.2f} s "
+                  f"after the first fork (target < 10 s; {np.median([x['launch']['since_launch_s'] for x in big]):.2f} s "
+                  f"after swarm-run start), total PSS "
+                  f"{np.median([x['launch']['pss']['bytes'] for x in big]) / 2**30:.2f} GiB (target < 3 GB) over "
+                  f"{big[0]['launch']['pss']['processes']} processes")
+    lat_steps = 50 if args.quick else 200
+    z = [latency_pattern("zenoh", 16, lat_steps) for _ in range(repeats)]
+    u = [latency_pattern("udp", 16, lat_steps) for _ in range(repeats)]
+    z50, z99 = np.median([a for a, _ in z]), np.median([b for _, b in z])
+    u50, u99 = np.median([a for a, _ in u]), np.median([b for _, b in u])
+    print(f"memory latency pattern (16 processes, 4 neighbours, 10 Hz): Zenoh p50 {z50:.2f} ms p99 {z99:.2f} ms; "
+          f"raw UDP p50 {u50:.2f} ms p99 {u99:.2f} ms; p99 ratio {z99 / u99:.2f} (target <= 3)")
+    print("memory latency inside realtime N=16 runs (until the robot's main loop picks it up): "
+          f"p50 {np.median([x['p50'] for x in in_run]):.2f} ms, p99 {np.median([x['p99'] for x in in_run]):.2f} ms")
+    print(f"load average at end {os.getloadavg()[0]:.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,159 @@
+"""Stage-1 training throughput against the machine's dense float32 matmul peak (2 threads).
+
+Prints, in one run:
+1. dense float32 matmul throughput (torch 2048x2048 @ 2048x2048, median of repeats);
+2. achieved FLOP/s of a full stage-1 training step (gather, unroll, predictor, heads, loss,
+   backward, clip, Adam) on paper-sized batches (B = 256 windows, N = 10 and 18), synthetic inputs;
+3. their ratio (target >= 0.60);
+4. the projected wall time of one 50-epoch paper run: per epoch, ceil(60*181/256) = 43 training
+   batches per swarm size (120 train episodes x 181 windows, half N = 10, half N = 18) plus the
+   model-selection pass (30 episodes, forward only), plus the one-off precompute (target <= 15 min).
+
+FLOPs are counted analytically (2 FLOPs per multiply-add) over the matmuls only: GRU input
+projection of the frozen embeddings, per-frame fused [W_ih_mean; W_hh] projection and the
+neighbour-mean bmm, the role-conditioned predictor (17 tokens x 2 horizons), the anchor head and
+(Future-Recon) the raw decoder. Backward = 2x forward (input and weight gradients) for every matmul
+except the projection of the frozen embeddings (weight gradient only). Elementwise work (GELU,
+gates, losses, Adam) is not counted, so the ratio is a lower bound on matmul efficiency.
+
+Usage: python benchmarks/bench_train.py [--method cs-jepa|future-recon] [--repeats 5] [--profile]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import time
+
+import numpy as np
+import torch
+
+from agents import AgentConfig
+from training.objectives import ObjectiveConfig
+from training.stage1 import Stage1Model, batch_losses
+from training.windows import SizeGroup, WindowSet, row_normalised_adjacency, window_end_frames
+
+BATCH = 256
+SIZES = (10, 18)
+EPOCHS = 50
+TRAIN_EPISODES_PER_SIZE = 60  # 120 train episodes, half N = 10, half N = 18
+SELECTION_EPISODES_PER_SIZE = 15
+WINDOWS_PER_EPISODE = 181
+FRAMES = 200
+
+
+def matmul_gflops(repeats: int, n: int = 2048) -> float:
+    """Median dense float32 matmul throughput in GFLOP/s."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    torch.mm(a, b)  # warm-up
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        torch.mm(a, b)
+        times.append(time.perf_counter() - t0)
+    return 2 * n**3 / statistics.median(times) / 1e9
+
+
+def synthetic_windows(n_robots: int, n_episodes: int, target_dim: tuple[int, int], seed: int) -> WindowSet:
+    """Random precomputed episodes shaped like the real ones (degree <= 4 graphs, all active)."""
+    rng = np.random.default_rng(seed)
+    adjacency = np.zeros((n_episodes, FRAMES, n_robots, n_robots), dtype=bool)  # [E, T, N, N]
+    for k in (1, 2):  # ring-of-lattice neighbours +-1, +-2: degree 4
+        idx = np.arange(n_robots)
+        adjacency[..., idx, (idx + k) % n_robots] = True
+        adjacency[..., (idx + k) % n_robots, idx] = True
+    arrays = {
+        "e": torch.from_numpy(rng.standard_normal((n_episodes, FRAMES, n_robots, 64), dtype=np.float32)),
+        "active": torch.ones(n_episodes, FRAMES, n_robots, dtype=torch.bool),
+        "adjacency": torch.from_numpy(row_normalised_adjacency(adjacency)),
+        "target": torch.from_numpy(rng.standard_normal((n_episodes, FRAMES, *target_dim), dtype=np.float32)),
+    }
+    ends = window_end_frames(FRAMES)
+    group = SizeGroup(n_robots, arrays, np.repeat(np.arange(n_episodes), len(ends)), np.tile(ends, n_episodes))
+    return WindowSet({n_robots: group}, 16, (2, 4))
+
+
+def step_flops(method: str, batch: int, n_robots: int, cfg: AgentConfig, context: int = 16) -> float:
+    """Analytic forward+backward FLOPs of one training step (see the module docstring)."""
+    r, hid, lat, mem, tok, k, h = batch * n_robots, cfg.hidden, cfg.latent, cfg.memory, cfg.token_dim, cfg.n_tokens, cfg.n_horizons
+    gates = 3 * mem
+    e_projection = r * context * lat * gates
+    recurrent = r * (context - 1) * mem * 2 * gates + batch * (context - 1) * n_robots * n_robots * gates
+    predictor = r * mem * hid + r * h * k * (hid * hid * 2 + hid * tok) + r * (h - 1) * k * tok * hid
+    anchor = r * h * ((mem + h) * hid + hid * hid + hid * lat)
+    decoder = r * h * k * ((tok + h) * hid + hid * 7) if method == "future-recon" else 0
+    macs_fwd_bwd = 2 * e_projection + 3 * (recurrent + predictor + anchor + decoder)
+    return 2.0 * macs_fwd_bwd
+
+
+def time_steps(model: Stage1Model, windows: WindowSet, n_robots: int, repeats: int) -> tuple[float, float]:
+    """Median seconds of one full training step and of one forward-only (evaluation) batch."""
+    objective = ObjectiveConfig()
+    optimizer = torch.optim.Adam(model.trainable_parameters(), lr=5e-4, weight_decay=1e-7)
+    rng = np.random.default_rng(0)
+    step_times, eval_times = [], []
+    for i in range(repeats + 1):
+        ids = rng.choice(windows.groups[n_robots].n_windows, size=BATCH, replace=False)
+        t0 = time.perf_counter()
+        losses = batch_losses(model, windows, n_robots, ids, objective)
+        optimizer.zero_grad(set_to_none=True)
+        losses["total"].backward()
+        torch.nn.utils.clip_grad_norm_(model.trainable_parameters(), 1.0)
+        optimizer.step()
+        t1 = time.perf_counter()
+        with torch.no_grad():
+            batch_losses(model, windows, n_robots, ids, objective)
+        t2 = time.perf_counter()
+        if i > 0:  # first iteration is warm-up
+            step_times.append(t1 - t0)
+            eval_times.append(t2 - t1)
+    return statistics.median(step_times), statistics.median(eval_times)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--method", choices=("cs-jepa", "future-recon"), default="cs-jepa")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--profile", action="store_true", help="print the top ops of one N = 18 step")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    cfg = AgentConfig()
+    target_dim = (17, 65) if args.method == "cs-jepa" else (17, 7)
+
+    peak = matmul_gflops(max(args.repeats, 5))
+    print(f"threads {args.threads}; dense fp32 matmul 2048^3: {peak:.1f} GFLOP/s (median of {max(args.repeats, 5)})")
+    model = Stage1Model(cfg, args.method, seed=0)
+    for p in model.agent.encoder.parameters():
+        p.requires_grad_(False)
+    epoch_s = 0.0
+    total_flops, total_time = 0.0, 0.0
+    for n in SIZES:
+        windows = synthetic_windows(n, 4, target_dim, seed=n)
+        step_s, eval_s = time_steps(model, windows, n, args.repeats)
+        flops = step_flops(args.method, BATCH, n, cfg)
+        total_flops, total_time = total_flops + flops, total_time + step_s
+        train_batches = math.ceil(TRAIN_EPISODES_PER_SIZE * WINDOWS_PER_EPISODE / BATCH)
+        eval_batches = math.ceil(SELECTION_EPISODES_PER_SIZE * WINDOWS_PER_EPISODE / BATCH)
+        epoch_s += train_batches * step_s + eval_batches * eval_s
+        print(f"N={n:>3} B={BATCH}: step {step_s * 1e3:7.1f} ms (fwd-only {eval_s * 1e3:6.1f} ms), "
+              f"{flops / 1e9:6.2f} GFLOP/step -> {flops / step_s / 1e9:6.1f} GFLOP/s "
+              f"({flops / step_s / 1e9 / peak:.2f} of matmul peak)")
+        if args.profile and n == max(SIZES):
+            from torch.profiler import ProfilerActivity, profile
+
+            with profile(activities=[ProfilerActivity.CPU]) as prof:
+                time_steps(model, windows, n, 1)
+            print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=15))
+    achieved = total_flops / total_time / 1e9
+    print(f"stage-1 {args.method} step, both sizes: {achieved:.1f} GFLOP/s achieved; "
+          f"ratio to matmul peak {achieved / peak:.2f} (target >= 0.60)")
+    print(f"projected paper run: {epoch_s:.1f} s/epoch x {EPOCHS} epochs = {epoch_s * EPOCHS / 60:.1f} min "
+          f"(target <= 15 min; excludes the one-off precompute, seconds)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,116 @@
+"""Aggregation of paired runs, the Table-III markdown, figures, and the per-run score cache."""
+
+import json
+
+import numpy as np
+import pytest
+
+from training.eval.pipeline import (
+    EvalConfig,
+    EvalConfigError,
+    RunScores,
+    ScoredRun,
+    cache_key,
+    load_scores,
+    pair_runs,
+    save_scores,
+    summarise_runs,
+)
+from training.eval.reports import markdown_report, write_reports
+
+FAMILIES = ("id_test", "ring", "mutual_knn", "size_ood")
+TASKS = ["flocking", "formation", "coverage"] * 2
+
+
+def _scores(level: float, seed: int) -> RunScores:
+    """Synthetic scores [E=6, F=2, K=3, Dr=5, Q=10]: error `level`, falling with the budget."""
+    rng = np.random.default_rng(seed)
+    budget_factor = np.array([1.0, 0.7, 0.5])[None, None, :, None, None]
+    acc = {f: level * budget_factor * (1 + 0.1 * rng.random((6, 2, 3, 5, 10))) for f in FAMILIES}
+    agr = {f: 0.5 * level * budget_factor * (1 + 0.1 * rng.random((6, 2, 3, 5, 10))) for f in FAMILIES}
+    return RunScores(tasks={f: list(TASKS) for f in FAMILIES}, acc=acc, agr=agr)
+
+
+def _runs(n_seeds=5):
+    runs = []
+    for s in range(n_seeds):
+        runs.append(ScoredRun(f"future-recon-seed{s}", "future-recon", s, _scores(2.0, 100 + s)))
+        runs.append(ScoredRun(f"cs-jepa-seed{s}", "cs-jepa", s, _scores(1.0, 200 + s)))
+    return runs
+
+
+def _results(cfg, runs):
+    return {"config": cfg.to_dict(), "dataset_manifest_sha256": "0" * 64, **summarise_runs(runs, cfg)}
+
+
+def test_summary_values_effects_and_reductions():
+    cfg = EvalConfig(n_bootstrap=2000)
+    runs = _runs()
+    results = _results(cfg, runs)
+    ref = results["per_run"]["future-recon-seed0"]["z"]["acc"]["ring"]
+    # AUC = .25 E6 + .5 E12 + .25 E24 of the draw-averaged, task-balanced budget values.
+    assert ref["auc"] == pytest.approx(float(np.dot([0.25, 0.5, 0.25], ref["by_budget"])))
+    tb = runs[0].scores.acc["ring"][:, 0].reshape(2, 3, 3, 5, 10).mean(axis=0)  # tasks repeat: [3,K,Dr,Q]
+    assert ref["by_budget"] == pytest.approx(tb.mean(axis=(0, 2, 3)).tolist())
+    eq = results["per_run"]["cs-jepa-seed1"]["h"]["agr"]["equal_weighted"]["auc"]
+    fams = [results["per_run"]["cs-jepa-seed1"]["h"]["agr"][f]["auc"] for f in FAMILIES]
+    assert eq == pytest.approx(np.mean(fams))
+    effect = results["effects"]["z"]["acc"]["equal_weighted"]["auc"]
+    assert effect["n_favourable"] == 5 and effect["p_value"] == pytest.approx(0.0625)
+    assert 0 < effect["ci_low"] <= effect["mean"] <= effect["ci_high"]
+    assert len(results["effects"]["z"]["agr"]["size_ood"]["per_quantity_auc"]) == 10
+    assert results["relative_auc_reduction_pct"]["z"]["acc"]["id_test"] == pytest.approx(50.0, abs=3.0)
+    curve = results["learning_curves"]["z"]["acc"]["cs-jepa"]["equal_weighted"]
+    assert [c["budget"] for c in curve] == [6, 12, 24] and curve[0]["mean"] > curve[2]["mean"]
+    json.dumps(results)  # JSON-serialisable
+
+
+def test_markdown_table_and_figures(tmp_path):
+    cfg = EvalConfig(n_bootstrap=500)
+    results = _results(cfg, _runs(3))
+    text = markdown_report(results)
+    for row in ("| ID |", "| Ring OOD |", "| Mutual-kNN |", "| Size OOD |", "| Equal-weighted |"):
+        assert text.count(row) == 2  # Z_hat table and h table
+    assert "3/3 / 3/3" in text and "0.250000" in text  # 3/3 favourable -> p = 2/8
+    written = write_reports(results, tmp_path)
+    assert [p.name for p in written] == ["table.md", "learning_curve.png", "auc_reduction.png", "seed_effects.png"]
+    for png in written[1:]:
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
+
+
+def test_pairing_refuses_unpaired_duplicate_and_unknown_runs():
+    scores = _scores(1.0, 0)
+    with pytest.raises(EvalConfigError, match="no future-recon partner"):
+        pair_runs([ScoredRun("a", "cs-jepa", 0, scores)])
+    with pytest.raises(EvalConfigError, match="two cs-jepa runs"):
+        pair_runs([ScoredRun("a", "cs-jepa", 0, scores), ScoredRun("b", "cs-jepa", 0, scores)])
+    with pytest.raises(EvalConfigError, match="unknown method"):
+        pair_runs([ScoredRun("a", "supervised", 0, scores)])
+    pairs = pair_runs(_runs(2)[::-1])
+    assert [(s, r.run_id, c.run_id) for s, r, c in pairs] == [
+        (0, "future-recon-seed0", "cs-jepa-seed0"), (1, "future-recon-seed1", "cs-jepa-seed1")]
+
+
+def test_score_cache_round_trip_and_key(tmp_path):
+    cfg = EvalConfig()
+    key = cache_key("a" * 64, "b" * 64, cfg)
+    assert key != cache_key("a" * 64, "c" * 64, cfg)  # another dataset
+    assert key != cache_key("a" * 64, "b" * 64, EvalConfig(window_stride=2))  # another protocol
+    assert key == cache_key("a" * 64, "b" * 64, EvalConfig(n_bootstrap=99))  # statistics only
+    scores = _scores(1.0, 3)
+    path = tmp_path / "cache" / "run.npz"
+    save_scores(path, key, scores)
+    loaded = load_scores(path, key, FAMILIES)
+    np.testing.assert_array_equal(loaded.acc["ring"], scores.acc["ring"])
+    assert loaded.tasks["size_ood"] == TASKS
+    assert load_scores(path, "other", FAMILIES) is None
+    path.write_bytes(b"corrupt")
+    assert load_scores(path, key, FAMILIES) is None
+
+
+def test_config_is_strict():
+    with pytest.raises(EvalConfigError, match="unknown"):
+        EvalConfig.from_dict({"alpha": 1.0})
+    with pytest.raises(EvalConfigError):
+        EvalConfig(budgets=(6, 12), auc_weights=(0.25, 0.5, 0.25))
+    assert EvalConfig.from_dict(EvalConfig().to_dict()) == EvalConfig()

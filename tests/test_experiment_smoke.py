@@ -1,0 +1,100 @@
+"""End to end: ``swarm-experiment label-efficiency --preset smoke`` (subprocess), resume, refusals."""
+
+import importlib.util
+import json
+import shutil
+import subprocess
+import sys
+import time
+
+import pytest
+
+_NEEDED = ("training.cli_data", "training.cli_train", "training.stage0", "training.stage1", "training.predict",
+           "training.data", "physics_server.collective", "agents")
+_MISSING = [m for m in _NEEDED if importlib.util.find_spec(m) is None]
+pytestmark = pytest.mark.skipif(bool(_MISSING), reason=f"pipeline parts not built yet: {', '.join(_MISSING)}")
+
+
+@pytest.fixture(scope="module")
+def experiment(tmp_path_factory):
+    root = tmp_path_factory.mktemp("experiment")
+    cmd = [sys.executable, "-m", "training.cli_experiment", "label-efficiency", "--seeds", "2",
+           "--preset", "smoke", "--out", str(root), "--no-progress"]
+    start = time.perf_counter()
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    first_s = time.perf_counter() - start
+    assert done.returncode == 0, done.stderr[-3000:]
+    return root, cmd, first_s
+
+
+@pytest.mark.timeout(1200)
+def test_smoke_experiment_runs_end_to_end_and_resumes(experiment):
+    root, cmd, first_s = experiment
+    print(f"smoke experiment: {first_s:.1f} s")
+    eval_dir = root / "eval"
+    results = json.loads((eval_dir / "results.json").read_text())
+    assert sorted(results["runs"]) == ["cs-jepa-seed0", "cs-jepa-seed1", "future-recon-seed0", "future-recon-seed1"]
+    assert [p["seed"] for p in results["pairs"]] == [0, 1]
+    assert len(results["dataset_manifest_sha256"]) == 64
+    for kind in ("z", "h"):
+        for metric in ("acc", "agr"):
+            effect = results["effects"][kind][metric]["equal_weighted"]["auc"]
+            assert effect["n_seeds"] == 2 and effect["ci_low"] <= effect["mean"] <= effect["ci_high"]
+    per_run = results["per_run"]["cs-jepa-seed0"]["z"]["acc"]["size_ood"]
+    assert len(per_run["by_budget_draw"]) == 3 and len(per_run["per_quantity_auc"]) == 10
+    assert all(len(d["subsets"]["8"]) == 8 for d in results["draws"])
+    table = (eval_dir / "table.md").read_text()
+    assert "| Equal-weighted |" in table
+    for name in ("learning_curve.png", "auc_reduction.png", "seed_effects.png"):
+        assert (eval_dir / name).stat().st_size > 5000
+    stamps = {p: p.stat().st_mtime_ns for p in root.rglob("*") if p.is_file() and p.name != "timings.jsonl"}
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert again.stderr.count("skipped") == 7  # data, stage 0, 4 stage-1 runs, evaluation
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps  # nothing was rewritten
+
+
+@pytest.mark.timeout(600)
+def test_eval_uses_its_cache_and_refuses_bad_runs(experiment, tmp_path, capsys):
+    from training import cli_eval
+
+    root, _, _ = experiment
+    data, runs = root / "data", root / "runs"
+    pair = [str(runs / "cs-jepa-seed0"), str(runs / "future-recon-seed0")]
+    out = tmp_path / "eval"
+    shutil.copytree(root / "eval" / "cache", out / "cache")
+    assert cli_eval.main(["--data", str(data), "--runs", *pair, "--out", str(out), "--preset", "smoke",
+                          "--no-progress"]) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert all(meta["from_cache"] for meta in results["runs"].values())
+    full = json.loads((root / "eval" / "results.json").read_text())
+    assert results["per_run"]["cs-jepa-seed0"] == full["per_run"]["cs-jepa-seed0"]
+
+    def refused(run_dirs, *extra):
+        capsys.readouterr()
+        code = cli_eval.main(["--data", str(data), "--runs", *run_dirs, "--out", str(tmp_path / "x"),
+                              "--preset", "smoke", "--no-progress", *extra])
+        err = capsys.readouterr().err.strip()
+        assert code == 2 and len(err.splitlines()) == 1 and "Traceback" not in err, err
+        return err
+
+    assert "not a folder" in refused([str(tmp_path / "missing"), pair[1]])
+    corrupt = tmp_path / "corrupt-run"
+    shutil.copytree(runs / "cs-jepa-seed1", corrupt)
+    (corrupt / "deploy.pt").write_bytes(b"not a checkpoint")
+    assert "cannot load" in refused([str(corrupt), str(runs / "future-recon-seed1")])
+    other_data = tmp_path / "other-data-run"
+    shutil.copytree(runs / "cs-jepa-seed1", other_data)
+    record = json.loads((other_data / "config.json").read_text())
+    record["dataset_manifest_sha256"] = "f" * 64
+    (other_data / "config.json").write_text(json.dumps(record))
+    assert "not this dataset" in refused([str(other_data), str(runs / "future-recon-seed1")])
+    other_stage0 = tmp_path / "other-stage0-run"
+    shutil.copytree(runs / "cs-jepa-seed1", other_stage0)
+    record = json.loads((other_stage0 / "config.json").read_text())
+    record["stage0_sha256"] = "e" * 64
+    (other_stage0 / "config.json").write_text(json.dumps(record))
+    assert "different stage-0" in refused([str(other_stage0), str(runs / "future-recon-seed1")])
+    assert "no future-recon partner" in refused([pair[0]])
+    assert "known key" in refused(pair, "--set", "alpha=1")
+    assert "error" in refused(pair, "--stride", "0")

@@ -1,0 +1,115 @@
+"""Reliability of the distributed runtime: dead / missing robots, dead server or router, garbage
+on the bus, two runs at once, lockstep repeatability. Small swarms, few steps."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from swarm_runtime import codec
+from swarm_runtime.bus import Keys, closing, open_client
+from swarm_runtime.record import load_record
+from test_runtime_support import pid_alive, swarm  # noqa: F401  (fixture)
+
+
+def test_killed_robot_and_robot_that_never_starts(swarm):
+    run = swarm("kill", "--robots", "6", "--faults", "clean", "--steps", "40", "--absent", "5",
+                "--startup-timeout", "4", "--deadline", "1")
+    pids = run.pids()
+    assert "5" not in pids["robots"]
+    run.wait_for(run.saved_steps, what="10 model steps")
+    os.kill(pids["robots"]["2"], signal.SIGKILL)
+    rc, out, err = run.finish()
+    assert rc == 0, err[-2000:]
+    s = run.summary()
+    assert s["episodes_completed"] == 1
+    assert list(s["dead_robots"]) == ["2"] and s["never_started"] == [5]
+    assert "never started: [5]" in out and "died" in out
+    ep = load_record(run.out).episodes[0]
+    assert ep["positions"].shape[0] == 41
+    assert not ep["active"][-1, 2] and not ep["active"][-1, 5] and ep["active"][-1, [0, 1, 3, 4]].all()
+
+
+@pytest.mark.parametrize("victim", ["server", "router"])
+def test_server_or_router_death_stops_every_robot(swarm, victim):
+    run = swarm(victim, "--robots", "5", "--faults", "clean", "--steps", "400")
+    pids = run.pids()
+    run.wait_for(run.saved_steps, what="10 model steps")
+    os.kill(pids[victim], signal.SIGKILL)
+    t_kill = time.monotonic()
+    robots = list(pids["robots"].values())
+    while any(pid_alive(p) for p in robots) and time.monotonic() - t_kill < 10:
+        time.sleep(0.05)
+    exit_s = time.monotonic() - t_kill
+    assert not any(pid_alive(p) for p in robots)
+    assert exit_s < 5.0, f"robots took {exit_s:.1f} s to exit"
+    rc, _, err = run.finish(60)
+    assert "Traceback" not in err
+    rec = load_record(run.out)  # the partial record is valid
+    assert len(rec.episodes) == 1 and 11 <= rec.episodes[0]["positions"].shape[0] < 401
+    assert np.isfinite(rec.episodes[0]["positions"]).all()
+    assert run.summary()["episodes_completed"] == 0
+
+
+def test_garbage_on_the_bus_is_rejected_and_counted(swarm):
+    run = swarm("garbage", "--robots", "5", "--faults", "clean", "--steps", "50")
+    run.pids()
+    run.wait_for(run.saved_steps, what="10 model steps")
+    cfg = json.loads((run.out / "config.json").read_text())
+    keys, rh = Keys(cfg["run_id"]), codec.run_hash(cfg["run_id"])
+    h = np.zeros(64, dtype=np.float32)
+    bad_mem = [
+        os.urandom(280),  # random bytes
+        msgpack.packb([codec.SCHEMA_VERSION, "mem", rh, 1, 0, 20, 0, b"\0" * 12]),  # wrong length
+        codec.encode_memory(rh, 1, 0, 20, 0, h)[:-256] + b"\xc4\x00",  # torn
+        msgpack.packb([codec.SCHEMA_VERSION, "mem", rh, 1, 0, 20, 0,
+                       np.full(64, np.nan, dtype="<f4").tobytes()]),  # NaN
+        codec.encode_memory(rh, 3, 0, 20, 0, h),  # spoofed sender (published on mem/1)
+        codec.encode_memory(codec.run_hash("another-run"), 1, 0, 20, 0, h),  # other run
+        os.urandom(1 << 20),  # 1 MB
+    ]
+    session = open_client(cfg["port"])
+    with closing(session):
+        for payload in bad_mem:
+            session.put(keys.mem(1), payload)
+        for target in (keys.state(0), keys.cmd(2)):
+            session.put(target, os.urandom(64))
+            session.put(target, os.urandom(1 << 20))
+        session.put(keys.cmd(2), codec.encode_command(rh, 4, 0, 5, np.zeros(2), False))  # spoofed
+        time.sleep(0.3)
+    rc, _, err = run.finish()
+    assert rc == 0, err[-2000:]
+    s = run.summary()
+    assert s["episodes_completed"] == 1
+    by_reason = s["messages"]["rejected_by_reason"]
+    # every neighbour of robot 1 saw all 7 bad memories; robot 0 and the server 2 + 3 more
+    assert s["messages"]["rejected"] >= 7 + 2 + 3
+    for reason in ("not_msgpack", "bad_length", "non_finite", "sender_mismatch", "other_run", "oversized"):
+        assert by_reason.get(reason, 0) > 0, by_reason
+
+
+def test_lockstep_same_seed_identical_records_and_no_cross_talk(swarm):
+    args = ("--robots", "5", "--faults", "combined", "--steps", "30", "--seed", "3")
+    runs = [swarm("a", *args), swarm("b", *args)]  # concurrently: also checks isolation
+    for run in runs:
+        rc, _, err = run.finish()
+        assert rc == 0, err[-2000:]
+    cfgs = [json.loads((r.out / "config.json").read_text()) for r in runs]
+    assert cfgs[0]["run_id"] != cfgs[1]["run_id"] and cfgs[0]["port"] != cfgs[1]["port"]
+    a, b = (load_record(r.out) for r in runs)
+    for key, value in a.episodes[0].items():
+        np.testing.assert_array_equal(value, b.episodes[0][key], err_msg=key)
+    np.testing.assert_array_equal(a.z_hat, b.z_hat)
+    np.testing.assert_array_equal(a.pred_used, b.pred_used)
+    assert a.predicted.sum() > 0 and (~a.predicted).sum() > 0  # combined faults: some skipped steps
+    for r in runs:
+        s = r.summary()
+        assert s["lockstep_wait_timeouts"] == 0
+        assert s["messages"]["rejected"] == 0  # nothing of the other run got through
+        assert s["messages"]["dropped"] > 0
