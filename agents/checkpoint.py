@@ -1,6 +1,7 @@
 """Deployment checkpoint: atomic write, strict validated read (torch.load weights_only=True)."""
 from __future__ import annotations
 
+import json
 import os
 import tempfile
 from pathlib import Path
@@ -29,6 +30,10 @@ def save_deploy(path: str | os.PathLike, agent_config: dict, state_dict: dict[st
     """
     if not isinstance(meta, dict):
         raise TypeError(f"meta must be a dict, got {type(meta).__name__}")
+    try:  # weights_only loading accepts plain containers and scalars only
+        json.dumps(meta, allow_nan=False)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"meta must hold plain JSON values (str, int, float, bool, None, list, dict): {exc}") from None
     payload = {
         "kind": DEPLOY_KIND,
         "format_version": DEPLOY_FORMAT_VERSION,

@@ -38,12 +38,15 @@ def unroll_window_embedded(
     norm_adj[B,T,N,N] (row-normalised, see agents.memory.normalized_adjacency) -> h_last[B,N,64].
 
     Same semantics as T calls of ``Agent.step_embedded`` with the masked neighbour mean, but
-    - the e-half of the GRU input projection is done for all T frames in one matmul (e is frozen),
+    - the e-half of the GRU input projection is done for all T frames in one matmul (e is
+      precomputed; in stage 1 it is frozen, in stage 0 gradients still flow into it),
     - per frame, ONE matmul projects h by [W_ih_mean; W_hh] ([64 -> 384]); the neighbour mean is
       then applied to the projected messages (A (W h) == W (A h) by linearity) as one bmm,
     - frame 0 needs no matmul at all (h = 0).
     """
     _check_shapes(e, norm_adj)
+    if not norm_adj.is_floating_point():
+        raise ValueError("norm_adj must be the row-normalised float adjacency (agents.memory.normalized_adjacency)")
     memory = agent.memory
     cell = memory.cell
     gates = 3 * cell.hidden_size

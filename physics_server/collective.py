@@ -62,28 +62,52 @@ _MAX_PAIRS_PER_CHUNK = 2_000_000  # frames are processed in chunks of about this
 
 
 def _unit(vec: np.ndarray) -> np.ndarray:
-    """x / |x| on the last axis, 0 where |x| < eps."""
-    norm = np.linalg.norm(vec, axis=-1, keepdims=True)
+    """x / |x| on the last axis (2-vectors), 0 where |x| < eps."""
+    norm = np.sqrt(vec[..., 0] ** 2 + vec[..., 1] ** 2)[..., None]  # [..., 1] as np.linalg.norm
     return np.where(norm > _EPS, vec / np.maximum(norm, _EPS), 0.0)
 
 
-def _components(adjacency: np.ndarray, active: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _below_sqrt_threshold(radius: float) -> float:
+    """Smallest float c with sqrt(c) >= radius, so ``d2 < c`` decides ``sqrt(d2) < radius``
+    exactly (sqrt is monotone and correctly rounded) without taking N^2 square roots."""
+    c = radius * radius
+    while np.sqrt(c) >= radius:
+        c = np.nextafter(c, 0.0)
+    while np.sqrt(c) < radius:
+        c = np.nextafter(c, np.inf)
+    return float(c)
+
+
+_PROX_D2 = _below_sqrt_threshold(R_PROX)
+_FAR = 1.0e3  # inactive robots are parked this far apart: never near, never nearest
+
+
+def _components(close: np.ndarray, active: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Largest component size and component count per frame over active robots.
 
-    adjacency: [F, N, N] bool (only between active robots); active: [F, N] bool.
-    One block-diagonal sparse graph holds all frames, so scipy labels them in one call.
+    close: [F, N, N] bool symmetric proximity graph (only between active robots); active: [F, N].
+    One block-diagonal sparse graph holds all frames (upper-triangle edges; scipy treats them as
+    undirected), built directly in CSR form, so scipy labels every frame in one call.
     """
     n_frames, n = active.shape
-    f, i, j = np.nonzero(adjacency)
     size = n_frames * n
-    graph = csr_matrix((np.ones(len(f), dtype=np.int8), (f * n + i, f * n + j)), shape=(size, size))
+    upper = np.flatnonzero(close & np.triu(np.ones((n, n), dtype=bool), 1))  # flat (f, i, j), i < j
+    row = upper // n  # [P] node f * N + i (sorted, as flatnonzero is)
+    col = row - row % n + upper % n  # [P] node f * N + j
+    indptr = np.zeros(size + 1, dtype=np.int64)
+    np.cumsum(np.bincount(row, minlength=size), out=indptr[1:])
+    graph = csr_matrix((np.ones(len(col), dtype=np.int8), col, indptr), shape=(size, size))
     n_comp, labels = connected_components(graph, directed=False)
     active_flat = active.reshape(-1).astype(np.float64)  # [F*N]
     comp_size = np.bincount(labels, weights=active_flat, minlength=n_comp)  # [C]
     comp_frame = np.zeros(n_comp, dtype=np.int64)
     comp_frame[labels] = np.arange(size) // n
     largest = np.zeros(n_frames)
-    np.maximum.at(largest, comp_frame, comp_size)
+    if np.all(np.diff(comp_frame) >= 0):  # scipy numbers components by first node: frame order
+        starts = np.flatnonzero(np.r_[True, np.diff(comp_frame) > 0])  # [F] first component
+        largest[comp_frame[starts]] = np.maximum.reduceat(comp_size, starts)
+    else:
+        np.maximum.at(largest, comp_frame, comp_size)
     count = np.bincount(comp_frame[comp_size > 0], minlength=n_frames).astype(np.float64)
     return largest, count
 
@@ -120,12 +144,21 @@ def _frames(pos: np.ndarray, vel: np.ndarray, active: np.ndarray, task_vec: np.n
     cross = rel_unit[..., 0] * heading[..., 1] - rel_unit[..., 1] * heading[..., 0]  # [F, N]
     out[:, 4] = np.abs((cross * w).sum(axis=-1)) * inv
 
-    dist = np.sqrt((pos[:, None, :, 0] - pos[:, :, None, 0]) ** 2
-                   + (pos[:, None, :, 1] - pos[:, :, None, 1]) ** 2)  # [F, N, N]
-    pair = active[:, :, None] & active[:, None, :] & ~np.eye(n, dtype=bool)  # [F, N, N]
-    nearest = np.where(pair, dist, np.inf).min(axis=-1)  # [F, N]
+    # Pair distances: inactive robots are parked far apart (never within R_PROX of anything,
+    # never anyone's nearest), the diagonal is inf; squared distances only (no N^2 sqrt).
+    park = _FAR * (1.0 + np.arange(n, dtype=np.float64))  # [N] distinct far x positions
+    px = np.where(active, pos[..., 0], park)  # [F, N]
+    py = np.where(active, pos[..., 1], 0.0)  # [F, N]
+    d2 = px[:, None, :] - px[:, :, None]  # [F, N, N]
+    d2 *= d2
+    dy = py[:, None, :] - py[:, :, None]  # [F, N, N]
+    dy *= dy
+    d2 += dy
+    d2.reshape(n_frames, n * n)[:, ::n + 1] = np.inf  # no self pairs
+    nearest = np.sqrt(d2.min(axis=-1))  # [F, N]
+    nearest = np.where(count[:, None] > 1, nearest, np.inf)  # alone: nobody is nearest
     out[:, 2] = (np.clip(1.0 - nearest / R_PROX, 0.0, 1.0) * w).sum(axis=-1) * inv
-    largest, n_comp = _components(pair & (dist < R_PROX), active)
+    largest, n_comp = _components(d2 < _PROX_D2, active)
     out[:, 5] = largest * inv
     out[:, 6] = np.where(count > 1, (n_comp - 1.0) / np.maximum(count - 1.0, 1.0), 0.0)
     out[:, 7] = ((nearest < R_COLLIDE) * w).sum(axis=-1) * inv

@@ -9,10 +9,11 @@ Dynamics per model step (dt = 0.1 s), for every active robot, in the normalised 
 
 Inactive robots are frozen (v = 0), have no edges, are not sensed and are excluded from labels.
 Frame t of an episode stores the state before step t; labels[t] = collective_state(frame t).
-Randomised per episode (all from the caller's Generator): initial layout (flock / mill / split /
-scatter), gains (uniform in the configured ranges, or exactly nominal with nominal_gain_prob),
+Randomised per episode (all from the caller's Generator, episode after episode; or one Generator
+per episode with ``simulate_episodes``): initial layout (flock / mill / split / scatter) with its
+gain scales, gains (uniform in the configured ranges, or exactly nominal with nominal_gain_prob),
 task gain (task's range), targets, the small-world graph, robot dropouts (and rejoins) and
-velocity kicks to a random subset of robots.
+velocity kicks to a random subset of robots. See docs/world.md.
 """
 
 from __future__ import annotations
@@ -22,7 +23,8 @@ from dataclasses import asdict, dataclass, fields
 import numpy as np
 
 from physics_server.collective import collective_state
-from physics_server.flocking import (FlockingGains, arena_containment_acceleration,
+from physics_server.flocking import (A_MAX, L_ARRIVE, L_COH, R_SEP, V_CRUISE, W_SEP_MAX,
+                                     FlockingGains, arena_containment_acceleration,
                                      flocking_acceleration)
 from physics_server.graphs import (KNN_K, MAX_DEGREE, get_graph, mutual_from_nearest,
                                    neighbour_slots, restrict_to_active)
@@ -193,6 +195,112 @@ def advance(pos: np.ndarray, vel: np.ndarray, task_vec: np.ndarray, active: np.n
     return integrate(pos, vel, acc, active, active_next, impulse, dt)
 
 
+def separation_pairs(dx: np.ndarray, dy: np.ndarray, d2: np.ndarray, valid: np.ndarray,
+                     n_avoid: int) -> tuple[np.ndarray, np.ndarray]:
+    """Separation push (unit gain) [E, N] x and y from the pair geometry, summed over pairs only.
+
+    dx, dy, d2: [E, N, N] with dx[e, i, j] = x_j - x_i; valid: [E, N, N] sensed pairs (active,
+    off-diagonal). Equals ``flocking.separation_term`` over each robot's n_avoid nearest robots:
+    the kernel is zero beyond R_SEP, so only pairs closer than R_SEP matter, and a robot with at
+    most n_avoid of those has all of them among its n_avoid nearest. Only robots with more close
+    robots than n_avoid need a partial sort (rare), and the few close pairs are summed with
+    bincount instead of gathering n_avoid slots for every robot.
+    """
+    n_ep, n = d2.shape[:2]
+    if n_avoid <= 0:
+        zero = np.zeros((n_ep, n))
+        return zero, zero
+    close = (d2 < R_SEP * R_SEP) & valid  # [E, N, N]
+    crowded = close.sum(axis=-1) > n_avoid  # [E, N]
+    if crowded.any():  # keep only the n_avoid nearest of the crowded rows
+        ce, ci = np.nonzero(crowded)  # [R]
+        rows = np.where(close[ce, ci], d2[ce, ci], np.inf)  # [R, N]
+        keep = np.zeros(rows.shape, dtype=bool)
+        np.put_along_axis(keep, np.argpartition(rows, n_avoid - 1, axis=-1)[:, :n_avoid],
+                          True, axis=-1)
+        close[ce, ci] &= keep
+    pair = np.flatnonzero(close)  # [P] flat (e, i, j) of the contributing pairs
+    robot = pair // n  # [P] flat e * N + i
+    dist = np.maximum(np.sqrt(d2.ravel()[pair]), 1e-9)  # [P]
+    weight = np.clip(R_SEP / dist - 1.0, 0.0, W_SEP_MAX) / dist  # [P]
+    sep_x = -np.bincount(robot, weights=weight * dx.ravel()[pair], minlength=n_ep * n)  # [E*N]
+    sep_y = -np.bincount(robot, weights=weight * dy.ravel()[pair], minlength=n_ep * n)  # [E*N]
+    return sep_x.reshape(n_ep, n), sep_y.reshape(n_ep, n)
+
+
+def pair_geometry(px: np.ndarray, py: np.ndarray, act: np.ndarray,
+                  work: tuple | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """dx, dy, d2 [E, N, N] (robot j minus robot i) and valid pairs [E, N, N] from px, py [E, N].
+
+    ``work``: optional preallocated (dx, dy, d2, tmp float [E, N, N], valid bool [E, N, N])
+    buffers reused every step. Why: fresh [E, N, N] arrays of a few 100 kB are mmapped and
+    page-faulted on every step, which cost 5x the arithmetic itself.
+    """
+    n_ep, n = px.shape
+    if work is None:
+        work = pair_workspace(n_ep, n)
+    dx, dy, d2, tmp, valid = work
+    np.subtract(px[:, None, :], px[:, :, None], out=dx)  # [E, N, N]
+    np.subtract(py[:, None, :], py[:, :, None], out=dy)  # [E, N, N]
+    np.multiply(dx, dx, out=d2)
+    np.multiply(dy, dy, out=tmp)
+    d2 += tmp
+    np.logical_and(act[:, :, None], act[:, None, :], out=valid)  # [E, N, N]
+    valid &= ~np.eye(n, dtype=bool)
+    return dx, dy, d2, valid
+
+
+def pair_workspace(n_ep: int, n: int) -> tuple[np.ndarray, ...]:
+    """Buffers for ``pair_geometry``: four float [E, N, N] and one bool [E, N, N]."""
+    return tuple(np.empty((n_ep, n, n)) for _ in range(4)) + (np.empty((n_ep, n, n), dtype=bool),)
+
+
+def fast_step(state: np.ndarray, q: np.ndarray, act: np.ndarray, act_next: np.ndarray,
+              nbr_flat: np.ndarray, nbr_mask: np.ndarray, gains: np.ndarray, impulse: np.ndarray,
+              pairs: tuple, dt: float, n_avoid: int) -> np.ndarray:
+    """One model step of every robot (law + walls + integration) on a packed state: -> state'.
+
+    state: [E, N, 4] (x, y, vx, vy); q: [E, N, 2] task vectors; act, act_next: [E, N];
+    nbr_flat: [E*N, K] neighbour slots as flat robot indices e * N + j; nbr_mask: [E*N, K];
+    gains: [E, 1, 5] (alignment, cohesion, separation, cruise, task); impulse: [E, N, 2];
+    pairs: ``pair_geometry`` of the state. Same dynamics as ``advance`` (to float rounding):
+    the law of ``flocking_acceleration`` written out on x / y planes, with the separation summed
+    over close pairs only (``separation_pairs``). Why: ~60 numpy calls per step on [E, N] planes
+    instead of gathers over [E, N, M, 2] slots and generic broadcasting.
+    """
+    n_ep, n = act.shape
+    px, py, vx, vy = state[..., 0], state[..., 1], state[..., 2], state[..., 3]  # [E, N]
+    flat = state.reshape(n_ep * n, 4)  # [E*N, 4]
+    rel = flat[nbr_flat] - flat[:, None, :]  # [E*N, K, 4] neighbour minus own (p, v)
+    weight = nbr_mask / np.maximum(nbr_mask.sum(axis=-1, keepdims=True), 1.0)  # [E*N, K]
+    mean_rel = np.einsum("rk,rkf->rf", weight, rel).reshape(n_ep, n, 4)  # [E, N, 4]
+    sep_x, sep_y = separation_pairs(*pairs, n_avoid)  # [E, N] each
+    k_al, k_co, k_se, k_cr, k_task = (gains[..., k] for k in range(5))  # [E, 1] each
+
+    speed = np.sqrt(vx * vx + vy * vy)  # [E, N]
+    cruise = np.where(speed > 1e-9, k_cr * (V_CRUISE - speed) / np.maximum(speed, 1e-9), 0.0)
+    qx, qy = q[..., 0], q[..., 1]  # [E, N]
+    arrive = V_CRUISE / np.maximum(np.sqrt(qx * qx + qy * qy), L_ARRIVE)  # [E, N]
+    coh = k_co / L_COH  # [E, 1]
+    ax = (k_al * mean_rel[..., 2] + coh * mean_rel[..., 0] + k_se * sep_x + cruise * vx
+          + k_task * (arrive * qx - vx))  # [E, N]
+    ay = (k_al * mean_rel[..., 3] + coh * mean_rel[..., 1] + k_se * sep_y + cruise * vy
+          + k_task * (arrive * qy - vy))  # [E, N]
+    scale = np.minimum(1.0, A_MAX / np.maximum(np.sqrt(ax * ax + ay * ay), 1e-9))  # [E, N]
+    wall = arena_containment_acceleration(state[..., :2])  # [E, N, 2]
+    vx2 = vx + dt * (ax * scale + wall[..., 0]) + impulse[..., 0]  # [E, N]
+    vy2 = vy + dt * (ay * scale + wall[..., 1]) + impulse[..., 1]  # [E, N]
+    limit = np.minimum(1.0, V_MAX / np.maximum(np.sqrt(vx2 * vx2 + vy2 * vy2), 1e-9))
+    limit = np.where(act & act_next, limit, 0.0)  # dropped robots stop
+    out = np.empty_like(state)  # [E, N, 4]
+    out[..., 2], out[..., 3] = vx2 * limit, vy2 * limit
+    out[..., :2] = state[..., :2] + (dt * V_REF) * out[..., 2:]
+    outside = (out[..., :2] < 0.0) | (out[..., :2] > 1.0)  # [E, N, 2]
+    np.clip(out[..., :2], 0.0, 1.0, out=out[..., :2])
+    out[..., 2:][outside] = 0.0  # a robot that hits a wall loses that velocity component
+    return out
+
+
 def _initial_layout(layout: str, n: int, task: str, cfg: PointMassConfig,
                     rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """Initial positions and velocities [N, 2] of one episode."""
@@ -330,40 +438,45 @@ def simulate_episodes(cfg: PointMassConfig, *, task: str, n_robots: int, graph: 
     pos, vel, targets = stacked["pos"], stacked["vel"], stacked["targets"]  # [E, N, 2]
     static_adj = stacked["static_adj"]  # [E, N, N]
     gains_arr = stacked["gains"]  # [E, 4]
-    gains = FlockingGains(*(gains_arr[:, k:k + 1] for k in range(4)),
-                          task=stacked["task_gain"][:, None])  # each [E, 1]
     active = stacked["active"]  # [E, T, N]
     impulse = stacked["impulse"]  # [E, T, N, 2]
 
-    out_pos = np.empty((n_ep, steps, n, 2), dtype=np.float32)
-    out_vel = np.empty((n_ep, steps, n, 2), dtype=np.float32)
+    state = np.concatenate([pos, np.where(active[:, 0, :, None], vel, 0.0)], axis=-1)  # [E, N, 4]
+    out_state = np.empty((n_ep, steps, n, 4), dtype=np.float32)  # frames, cast as stored
     out_task = np.empty((n_ep, steps, n, 2), dtype=np.float32)
-    out_adj = np.empty((n_ep, steps, n, n), dtype=bool)
-    vel = np.where(active[:, 0, :, None], vel, 0.0)
-    ep = np.arange(n_ep)[:, None, None]  # [E, 1, 1]
-    if not graph_kind.dynamic:  # fixed graph: slots once, masked by the active set per step
+    law_gains = np.concatenate([gains_arr, stacked["task_gain"][:, None]], axis=-1)[:, None]  # [E, 1, 5]
+    offset = (np.arange(n_ep) * n)[:, None, None]  # [E, 1, 1] flat robot index of robot 0
+    if graph_kind.dynamic:
+        out_adj = np.empty((n_ep, steps, n, n), dtype=bool)
+    else:  # fixed graph: slots once, masked by the active set per step, frames at the end
         static_idx, static_mask = neighbour_slots(static_adj, MAX_DEGREE)  # [E, N, K]
+        nbr_flat = (static_idx + offset).reshape(n_ep * n, -1)  # [E*N, K]
+        out_adj = (static_adj[:, None] & active[..., :, None] & active[..., None, :])  # [E, T, N, N]
+    constant_q = not task_spec.has_targets  # flocking: q is the same for every frame
+    q_all = task_spec.task_vectors(pos, targets) if constant_q else None  # [E, N, 2]
+    work = pair_workspace(n_ep, n)
     for t in range(steps):
         act = active[:, t]  # [E, N]
-        dist2 = pair_distances2(pos, act)  # [E, N, N]
-        avoid_idx, avoid_mask = nearest_slots(dist2, cfg.n_avoid)  # [E, N, M]
+        pairs = pair_geometry(state[..., 0], state[..., 1], act, work)  # dx, dy, d2, valid [E, N, N]
         if graph_kind.dynamic:  # mutual kNN from the same distances
-            knn_idx, knn_ok = ((avoid_idx, avoid_mask) if cfg.n_avoid == KNN_K
-                               else nearest_slots(dist2, KNN_K))  # [E, N, k]
-            adj, nbr_mask = mutual_from_nearest(knn_idx, knn_ok, n)  # [E, N, N], [E, N, k]
-            nbr_idx = knn_idx
+            knn_idx, knn_ok = nearest_slots(np.where(pairs[3], pairs[2], np.inf), KNN_K)  # [E, N, k]
+            out_adj[:, t], nbr_mask = mutual_from_nearest(knn_idx, knn_ok, n)  # [E, N, N], [E, N, k]
+            nbr_flat = (knn_idx + offset).reshape(n_ep * n, -1)  # [E*N, k]
+            nbr_mask = nbr_mask.reshape(n_ep * n, -1)
         else:
-            adj = restrict_to_active(static_adj, act)  # [E, N, N]
-            nbr_idx = static_idx
-            nbr_mask = static_mask & act[ep, static_idx] & act[..., None]  # [E, N, K]
-        q = np.where(act[..., None], task_spec.task_vectors(pos, targets), 0.0)  # [E, N, 2]
-        out_pos[:, t], out_vel[:, t], out_task[:, t], out_adj[:, t] = pos, vel, q, adj
-        acc = slot_acceleration(pos, vel, q, nbr_idx, nbr_mask, avoid_idx, avoid_mask, gains)
-        pos, vel = integrate(pos, vel, acc, act, active[:, min(t + 1, steps - 1)],
-                             impulse[:, t], cfg.dt)
+            act_flat = act.reshape(-1)  # [E*N]
+            nbr_mask = (static_mask.reshape(n_ep * n, -1) & act_flat[nbr_flat]
+                        & act_flat[:, None])  # [E*N, K]
+        q = q_all if constant_q else task_spec.task_vectors(state[..., :2], targets)  # [E, N, 2]
+        q = np.where(act[..., None], q, 0.0)  # [E, N, 2]
+        out_state[:, t], out_task[:, t] = state, q
+        state = fast_step(state, q, act, active[:, min(t + 1, steps - 1)], nbr_flat, nbr_mask,
+                          law_gains, impulse[:, t], pairs, cfg.dt, cfg.n_avoid)
 
+    out_pos, out_vel = out_state[..., :2], out_state[..., 2:]  # [E, T, N, 2] views
     labels = collective_state(out_pos, out_vel, active, out_task, task)  # [E, T, 10]
-    return EpisodeBatch(positions=out_pos, velocities=out_vel, task_vectors=out_task,
+    return EpisodeBatch(positions=np.ascontiguousarray(out_pos),
+                        velocities=np.ascontiguousarray(out_vel), task_vectors=out_task,
                         active=active, adjacency=out_adj,
                         targets=targets.astype(np.float32), labels=labels,
                         gains=gains_arr.astype(np.float32))

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import zipfile
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -162,12 +163,19 @@ class EngineRecord:
 
     @classmethod
     def load(cls, path: str | Path) -> "EngineRecord":
-        """Read a record written by ``save``; a file without the record's arrays -> ValueError."""
-        with np.load(path) as data:
-            missing = [name for name in _RECORD_FIELDS if name not in data]
-            if missing:
-                raise ValueError(f"{path}: not an engine record (missing {missing})")
-            return cls(**{name: data[name] for name in _RECORD_FIELDS})
+        """Read a record written by ``save``; unreadable file or missing arrays -> ValueError."""
+        try:
+            data = np.load(path, allow_pickle=False)
+            if not isinstance(data, np.lib.npyio.NpzFile):
+                raise ValueError("not an .npz archive")
+            with data:
+                arrays = {name: data[name] for name in data.files}
+        except (OSError, EOFError, ValueError, zipfile.BadZipFile) as exc:
+            raise ValueError(f"{path}: cannot read engine record ({exc})") from None
+        missing = [name for name in _RECORD_FIELDS if name not in arrays]
+        if missing:
+            raise ValueError(f"{path}: not an engine record (missing {missing})")
+        return cls(**{name: arrays[name] for name in _RECORD_FIELDS})
 
 
 def spread_layout(n: int, task: str, rng: np.random.Generator, spacing: float = LAYOUT_SPACING) -> np.ndarray:

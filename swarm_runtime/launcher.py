@@ -31,6 +31,7 @@ import msgpack
 
 _T_IMPORT = time.monotonic()  # swarm-run start (this module is imported first)
 
+from agents.checkpoint import CheckpointError
 from swarm_runtime.config import CLOCKS, CONTROLLERS, FAULT_PRESETS, FaultConfig, RunConfig
 
 
@@ -132,8 +133,8 @@ def total_pss(pids: list[int]) -> dict:
 class Launcher:
     """One `swarm-run` invocation."""
 
-    def __init__(self, cfg: RunConfig, run_dir: Path, quiet: bool = False):
-        self.cfg, self.run_dir, self.quiet = cfg, run_dir, quiet
+    def __init__(self, cfg: RunConfig, run_dir: Path, quiet: bool = False, auto_port: bool = True):
+        self.cfg, self.run_dir, self.quiet, self.auto_port = cfg, run_dir, quiet, auto_port
         self.procs: list = []
         self.pred_lock = threading.Lock()
         self.progress: dict = {}
@@ -165,14 +166,8 @@ class Launcher:
         agent = self._prepare_agent()
         env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
         self.logs = [open(run_dir / "router.log", "ab"), open(run_dir / "server.log", "ab")]
-        router = subprocess.Popen([sys.executable, "-m", "swarm_runtime.bus", "--router", str(cfg.port)], env=env,
-                                  stdout=self.logs[0], stderr=subprocess.STDOUT)
-        self.procs.append(router)
-        deadline = time.monotonic() + 10.0
-        while not _port_open(cfg.port):
-            if router.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"the Zenoh router did not start on port {cfg.port}")
-            time.sleep(0.05)
+        router = self._start_router(env)
+        cfg = self.cfg  # the port may have changed
         server = subprocess.Popen([sys.executable, "-m", "swarm_runtime.server_node", str(run_dir), str(cfg.port)],
                                   env=env, stdout=self.logs[1], stderr=subprocess.STDOUT)
         self.procs.append(server)
@@ -201,6 +196,28 @@ class Launcher:
                   f"see {run_dir / 'server.log'}", file=sys.stderr)
             return 1
         return 0
+
+    def _start_router(self, env: dict) -> subprocess.Popen:
+        """Start the router; with an auto-picked port, retry on another one if it was taken meanwhile."""
+        from swarm_runtime.bus import free_port
+
+        for attempt in range(3):
+            port = self.cfg.port
+            router = subprocess.Popen([sys.executable, "-m", "swarm_runtime.bus", "--router", str(port)], env=env,
+                                      stdout=self.logs[0], stderr=subprocess.STDOUT)
+            self.procs.append(router)
+            deadline = time.monotonic() + 10.0
+            while not _port_open(port) and router.poll() is None and time.monotonic() < deadline:
+                time.sleep(0.05)
+            time.sleep(0.2)  # an open port could belong to someone else: our router must still run
+            if router.poll() is None and _port_open(port):
+                return router
+            stop_processes([router])
+            if not self.auto_port or attempt == 2:
+                break
+            self.cfg = self.cfg.with_(port=free_port())
+            (self.run_dir / "config.json").write_text(json.dumps(self.cfg.to_dict(), indent=1))
+        raise RuntimeError(f"the Zenoh router did not start on port {self.cfg.port}")
 
     def _monitor(self, server: subprocess.Popen, router: subprocess.Popen, t_fork: float, fork_s: float) -> None:
         from swarm_runtime.bus import Keys, closing, open_client
@@ -277,6 +294,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = config_from_args(args)
         if args.agent is not None and not args.agent.is_file():
             raise ValueError(f"--agent {args.agent}: no such file")
+        _check_engine_config(cfg)
     except ValueError as exc:
         print(f"swarm-run: error: {exc}", file=sys.stderr)
         return 2
@@ -294,19 +312,30 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM cleans up like Ctrl-C
-    launcher = Launcher(cfg, run_dir, quiet=args.quiet)
+    launcher = Launcher(cfg, run_dir, quiet=args.quiet, auto_port=args.port == 0)
     code = 1
     try:
         code = launcher.run()
     except KeyboardInterrupt:
         print("\nswarm-run: interrupted, stopping every process", file=sys.stderr)
         code = 130
+    except CheckpointError as exc:
+        print(f"swarm-run: error: {exc}", file=sys.stderr)
+        return 2
     except Exception as exc:  # a failure of the run itself: one line, then clean up
         print(f"swarm-run: error: {type(exc).__name__}: {exc}", file=sys.stderr)
         code = 1
     finally:
         stop_processes(launcher.procs)
     return _finish(run_dir, code)
+
+
+def _check_engine_config(cfg: RunConfig) -> None:
+    """Reject settings the world engine would refuse (unknown task/graph, too few robots) up front."""
+    from physics_server.server import EngineConfig
+
+    EngineConfig(n_robots=cfg.robots, task=cfg.task, graph=cfg.graph, seed=cfg.seed,
+                 control_hz=int(round(cfg.ticks_per_step / 0.1)), gui=cfg.gui)
 
 
 def _finish(run_dir: Path, code: int) -> int:

@@ -56,6 +56,11 @@ class RunRecord:
         """[E, T, N] bool: whether robot n published a prediction at step t."""
         return ~np.isnan(self.pred_h[..., 0])
 
+    @property
+    def predicted_active(self) -> np.ndarray:
+        """[E, T, N] bool: robot n predicted at step t while active (its observation's active bit)."""
+        return self.predicted & (np.nan_to_num(self.pred_obs[..., 6]) > 0.5)
+
 
 def read_json(path: Path) -> dict:
     """A JSON file as a dict, {} if it is missing or half written."""

@@ -52,7 +52,7 @@ def plot_record(run_dir: Path, out: Path, episode: int = 0) -> Path:
                     f"faults {rec.config.faults}, {rec.config.clock}")
     t = np.arange(pos.shape[0]) * 0.1  # s
     ax_t.plot(t, ep["utility"], label="utility")
-    disp = [prediction_dispersion(rec.z_hat[episode, s:s + 1], rec.predicted[episode, s:s + 1])
+    disp = [prediction_dispersion(rec.z_hat[episode, s:s + 1], rec.predicted_active[episode, s:s + 1])
             for s in range(rec.z_hat.shape[1])]
     ax_t2 = ax_t.twinx()
     ax_t2.plot(np.arange(len(disp)) * 0.1, disp, color="tab:orange", label="prediction dispersion")

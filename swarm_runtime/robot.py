@@ -218,6 +218,10 @@ class RobotNode:
         anyone sends (the server starts tick 0 after every robot answered tick -1); one made later,
         at model step s, ignores messages of steps <= s (they may or may not have raced in)."""
         after = -1 if tick < 0 else tick // self.cfg.ticks_per_step
+        if tick < 0:  # new episode, new graph: drop the senders nobody asked us to listen to
+            for j in [j for j in self.subscribers if j not in listen]:
+                self.subscribers.pop(j).undeclare()
+                self.inbox.subscribed_after.pop(j, None)
         for j in listen:
             if j != self.me and j not in self.subscribers:
                 self.subscribers[j] = self.session.declare_subscriber(self.keys.mem(j), self._on_mem)

@@ -194,9 +194,10 @@ class ServerNode:
             live = sorted(self.alive)
             self.expected_commands += len(live)
             self.missing_commands += sum(1 for i in live if i not in commands)
+            active = engine.active  # [N] bool
             for i in range(cfg.robots):
-                if i not in self.alive and engine.active[i]:
-                    engine.deactivate(i)
+                if i not in self.alive and active[i]:
+                    engine.deactivate(i)  # died (liveliness token gone): inactive from now on
             engine.apply({i: commands.get(i) for i in range(cfg.robots)})
             engine.advance_control_tick()
             self.physics_s += time.monotonic() - t_phys

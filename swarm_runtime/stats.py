@@ -47,7 +47,7 @@ def summarize(rec: RunRecord) -> dict:
             "collision_fraction": float(np.mean(q[:, _Q["collision_fraction"]])),
             "collision_frames": int(np.sum(q[:, _Q["collision_fraction"]] > 0)),
             "inactive_robots_at_end": np.flatnonzero(~active[-1]).tolist(),
-            "prediction_dispersion": prediction_dispersion(rec.z_hat[e], rec.predicted[e]),
+            "prediction_dispersion": prediction_dispersion(rec.z_hat[e], rec.predicted_active[e]),
         })
     totals = {k: 0 for k in ("received", "delivered", "dropped", "late", "used", "ignored")}
     sent = 0
@@ -88,7 +88,7 @@ def summarize(rec: RunRecord) -> dict:
         "late_command_share": srv.get("missing_commands", 0) / expected if expected else None,
         "tick_overruns": srv.get("tick_overruns"),
         "dead_robots": srv.get("deaths", {}), "never_started": srv.get("never_started", []),
-        "robots_without_stats": silent,
+        "robots_without_stats": silent, "aborted": srv.get("aborted", ""),
     }
     return summary
 
@@ -117,6 +117,8 @@ def format_summary(s: dict) -> str:
     else:
         rtf = s["real_time_factor"]
         lines.append(f"  lockstep speed {rtf or 0:.2f}x real time, wait timeouts {s['lockstep_wait_timeouts']}")
+    if s["aborted"]:
+        lines.append(f"  run aborted: {s['aborted']}")
     if s["dead_robots"]:
         lines.append(f"  robots that died (inactive from then on): {s['dead_robots']}")
     if s["never_started"]:

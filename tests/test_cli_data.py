@@ -55,6 +55,7 @@ def test_bad_flags_exit_2_with_one_line(capsys, args, fragment):
     (["--ring-graph", "hypercube"], "unknown graph 'hypercube'"),
     (["--pointmass", "warp=9"], "unknown PointMassConfig field 'warp'"),
     (["--pointmass", "rejoin_prob=3"], "invalid PointMassConfig override"),
+    (["--size-ood-sizes", "3", "--size-ood-episodes", "3"], "simulator rejects task=flocking, N=3"),
 ])
 def test_bad_values_exit_2_with_one_line_before_writing(tmp_path, capsys, args, fragment):
     out = tmp_path / "ds"

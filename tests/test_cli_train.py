@@ -44,7 +44,8 @@ def test_user_errors_are_one_line_with_exit_2(capsys, data_dir, tmp_path):
     _one_line_error(capsys, [*stage1, "--stage0", str(junk)], "cannot read checkpoint")
     _one_line_error(capsys, [*stage1, "--stage0", str(tmp_path / "missing.pt")], "not found")
     _one_line_error(capsys, [*stage1, "--stage0", str(junk), "--set", "seed=4"], "conflicts with the --seed flag")
-    _one_line_error(capsys, [*stage1[:5], "byol", *stage1[6:], "--stage0", str(junk)], "invalid choice")
+    with_byol = [("byol" if arg == "cs-jepa" else arg) for arg in stage1]
+    _one_line_error(capsys, [*with_byol, "--stage0", str(junk)], "invalid choice")
 
 
 def test_describe_prints_parameter_counts_for_both_methods(capsys):

@@ -29,7 +29,6 @@ def test_names_and_scales():
 
 
 def test_aligned_flock():
-    rng = np.random.default_rng(0)
     pos = 0.4 + 0.05 * np.stack(np.meshgrid(np.arange(4), np.arange(4)), -1).reshape(-1, 2)
     vel = np.tile([1.0, 0.0], (16, 1))
     q = collective_state(pos, vel, np.ones(16, bool), _flock_q(16), "flocking")
@@ -46,7 +45,6 @@ def test_aligned_flock():
     back = collective_state(pos, -vel, np.ones(16, bool), _flock_q(16), "flocking")
     assert back[Q["polarization"]] == pytest.approx(1.0) and back[Q["target_alignment"]] == pytest.approx(0.0)
     assert back[Q["task_score"]] == 0.0
-    del rng
 
 
 def test_rotating_ring():

@@ -129,3 +129,30 @@ def test_rotation_helpers_match_scipy():
     assert np.allclose(quat_to_matrix(3.0 * quat), rot.as_matrix(), atol=1e-12)  # normalises
     small = Rotation.from_euler("xyz", np.random.default_rng(5).uniform(-1.2, 1.2, size=(50, 3)))
     assert np.allclose(matrix_to_rpy(small.as_matrix()), small.as_euler("xyz"), atol=1e-10)
+
+
+def _max_body_rate(world, attitude_every_physics_step: bool) -> float:
+    """Fly 2 s at 0.3 m/s diagonally with the outer loop at 40 Hz; max |body rate| of the last second."""
+    world.reset(np.array([[0.0, 0.0, 1.0]]))
+    pid = VectorDSLPID(1, 1 / 40)
+    s, rates = world.states, []
+    target_vel = np.array([[0.24, -0.18, 0.0]])
+    for tick in range(80):
+        target_pos = np.array([[s.pos[0, 0], s.pos[0, 1], 1.0]])  # velocity mode
+        if attitude_every_physics_step:
+            thrust, target_r = pid.position_control(s.pos, s.rotation, s.vel, target_pos, target_vel)
+        else:
+            rpm = pid.compute(s.pos, s.quat, s.vel, target_pos, target_vel)
+        for _ in range(6):
+            if attitude_every_physics_step:
+                rpm = pid.attitude_control(world.states.rotation, thrust, target_r, 1 / 240)
+            s = world.step(rpm)
+            if tick >= 40:
+                rates.append(np.abs(s.ang_vel[0]).max())
+    return max(rates)
+
+
+def test_attitude_loop_at_physics_rate_removes_the_40hz_limit_cycle(world):
+    # Why the engine closes the attitude loop at 240 Hz: at 40 Hz the DSL gains limit-cycle.
+    assert _max_body_rate(world, attitude_every_physics_step=True) < 0.1
+    assert _max_body_rate(world, attitude_every_physics_step=False) > 0.5

@@ -137,6 +137,12 @@ def test_strict_load_rejects_mismatched_content(tmp_path, good_payload, mutate, 
     _assert_one_line_error(path, match)
 
 
+def test_export_rejects_non_plain_meta(tmp_path):
+    with pytest.raises(TypeError, match="plain JSON"):
+        Agent(seed=0).export(tmp_path / "x.pt", {"path": tmp_path})
+    assert not list(tmp_path.iterdir())
+
+
 def test_load_accepts_non_default_config(tmp_path):
     agent = Agent(AgentConfig(hidden=32), seed=2)
     agent.export(tmp_path / "small.pt", {})

@@ -2,6 +2,7 @@
 
 import importlib.util
 import json
+import resource
 import shutil
 import subprocess
 import sys
@@ -20,17 +21,20 @@ def experiment(tmp_path_factory):
     root = tmp_path_factory.mktemp("experiment")
     cmd = [sys.executable, "-m", "training.cli_experiment", "label-efficiency", "--seeds", "2",
            "--preset", "smoke", "--out", str(root), "--no-progress"]
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), resource.getrusage(resource.RUSAGE_CHILDREN)
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     first_s = time.perf_counter() - start
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    # Wall time depends on machine load; CPU seconds say what CI (2 free cores) will need.
+    print(f"smoke experiment: {first_s:.1f} s wall, "
+          f"{after.ru_utime + after.ru_stime - cpu.ru_utime - cpu.ru_stime:.1f} s CPU")
     assert done.returncode == 0, done.stderr[-3000:]
     return root, cmd, first_s
 
 
 @pytest.mark.timeout(1200)
 def test_smoke_experiment_runs_end_to_end_and_resumes(experiment):
-    root, cmd, first_s = experiment
-    print(f"smoke experiment: {first_s:.1f} s")
+    root, cmd, _ = experiment
     eval_dir = root / "eval"
     results = json.loads((eval_dir / "results.json").read_text())
     assert sorted(results["runs"]) == ["cs-jepa-seed0", "cs-jepa-seed1", "future-recon-seed0", "future-recon-seed1"]

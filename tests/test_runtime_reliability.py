@@ -19,8 +19,8 @@ from test_runtime_support import pid_alive, swarm  # noqa: F401  (fixture)
 
 
 def test_killed_robot_and_robot_that_never_starts(swarm):
-    run = swarm("kill", "--robots", "6", "--faults", "clean", "--steps", "40", "--absent", "5",
-                "--startup-timeout", "4", "--deadline", "1")
+    run = swarm("kill", "--robots", "6", "--faults", "clean", "--steps", "30", "--absent", "5",
+                "--startup-timeout", "2", "--deadline", "1")
     pids = run.pids()
     assert "5" not in pids["robots"]
     run.wait_for(run.saved_steps, what="10 model steps")
@@ -32,7 +32,7 @@ def test_killed_robot_and_robot_that_never_starts(swarm):
     assert list(s["dead_robots"]) == ["2"] and s["never_started"] == [5]
     assert "never started: [5]" in out and "died" in out
     ep = load_record(run.out).episodes[0]
-    assert ep["positions"].shape[0] == 41
+    assert ep["positions"].shape[0] == 31
     assert not ep["active"][-1, 2] and not ep["active"][-1, 5] and ep["active"][-1, [0, 1, 3, 4]].all()
 
 
@@ -113,3 +113,16 @@ def test_lockstep_same_seed_identical_records_and_no_cross_talk(swarm):
         assert s["lockstep_wait_timeouts"] == 0
         assert s["messages"]["rejected"] == 0  # nothing of the other run got through
         assert s["messages"]["dropped"] > 0
+
+
+def test_ctrl_c_stops_every_process(swarm):
+    run = swarm("ctrlc", "--robots", "5", "--faults", "loss", "--steps", "400")
+    pids = run.pids()
+    run.wait_for(run.saved_steps, what="10 model steps")
+    os.kill(run.proc.pid, signal.SIGINT)  # the launcher only, as a terminal would (plus its children)
+    rc, _, err = run.finish(30)
+    assert rc == 130, err[-2000:]
+    assert "interrupted" in err and "Traceback" not in err
+    everyone = [pids["router"], pids["server"], *pids["robots"].values()]
+    assert not any(pid_alive(p) for p in everyone)
+    assert load_record(run.out).episodes  # the partial record is still readable

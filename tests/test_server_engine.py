@@ -183,6 +183,11 @@ def test_deactivated_robot_lands_and_leaves_the_swarm(engine_factory, tmp_path):
     np.savez(tmp_path / "other.npz", x=np.zeros(1))
     with pytest.raises(ValueError, match="not an engine record"):
         EngineRecord.load(tmp_path / "other.npz")
+    (tmp_path / "junk.npz").write_bytes(b"not a zip")
+    np.save(tmp_path / "plain.npy", np.zeros(3))
+    for bad in (tmp_path / "junk.npz", tmp_path / "missing.npz", tmp_path / "plain.npy"):
+        with pytest.raises(ValueError, match="cannot read engine record"):
+            EngineRecord.load(bad)
 
 
 def test_formation_task_vectors_point_to_targets(engine_factory):

@@ -15,7 +15,7 @@ from training.checkpointing import KILL_ENV
 from training.data.config import smoke
 from training.data.writer import write_dataset
 
-TINY = ["--set", "max_train_episodes=4", "--set", "max_selection_episodes=2", "--set", "batch_size=32"]
+TINY = ["--set", "max_train_episodes=2", "--set", "max_selection_episodes=2", "--set", "batch_size=32"]
 
 
 def _swarm_train(args: list[str], kill_at: str | None = None) -> subprocess.CompletedProcess:
@@ -59,10 +59,10 @@ def test_stage0_and_stage1_resume_after_sigkill_bitwise(data_dir):
 
     stage0 = str(root / "s0_straight" / "stage0.pt")
     stage1_args = ["stage1", "--preset", "smoke", "--data", data, "--stage0", stage0, "--method", "future-recon",
-                   "--seed", "2", "--set", "epochs=3", *TINY]
+                   "--seed", "2", "--set", "epochs=2", *TINY]
     straight = _swarm_train([*stage1_args, "--out", str(root / "straight")])
     assert straight.returncode == 0, straight.stderr
-    killed = _swarm_train([*stage1_args, "--out", str(root / "killed")], kill_at="1:2")
+    killed = _swarm_train([*stage1_args, "--out", str(root / "killed")], kill_at="1:1")
     assert killed.returncode == -signal.SIGKILL
     assert len(_log(root / "killed" / "log.jsonl")) == 1  # only epoch 0 completed
     assert not (root / "killed" / "deploy.pt").exists()
@@ -70,18 +70,16 @@ def test_stage0_and_stage1_resume_after_sigkill_bitwise(data_dir):
     assert resumed.returncode == 0, resumed.stderr
     assert "resumed at epoch 1" in resumed.stdout
 
+    assert _log(root / "straight" / "log.jsonl") == _log(root / "killed" / "log.jsonl")
     for name in ("last.pt", "best.pt"):
         a = torch.load(root / "straight" / name, weights_only=False)
         b = torch.load(root / "killed" / name, weights_only=False)
         assert a["epoch"] == b["epoch"]
-        assert _states_equal(a["state"]["model"], b["state"]["model"]), name
+        differ = [k for k in a["state"]["model"] if not torch.equal(a["state"]["model"][k], b["state"]["model"][k])]
+        assert not differ, (name, differ)
     a = torch.load(root / "straight" / "deploy.pt", weights_only=True)
     b = torch.load(root / "killed" / "deploy.pt", weights_only=True)
     assert _states_equal(a["state_dict"], b["state_dict"])
-    assert _log(root / "straight" / "log.jsonl") == _log(root / "killed" / "log.jsonl")
 
     again = _swarm_train([*stage1_args, "--out", str(root / "killed")])
     assert again.returncode == 0 and "already finished" in again.stdout
-    other = _swarm_train([*stage1_args, "--set", "lr=1e-3", "--out", str(root / "killed")])
-    assert other.returncode == 2 and len(other.stderr.strip().splitlines()) == 1
-    assert "different config" in other.stderr

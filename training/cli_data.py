@@ -71,22 +71,25 @@ def build_parser() -> argparse.ArgumentParser:
     """The swarm-data argument parser (every DataConfig field is a flag; None = keep preset)."""
     p = _OneLineParser(prog=PROG, description="Generate a CS-JEPA swarm dataset family (atomic write).")
     p.add_argument("--preset", choices=sorted(PRESETS), default="paper", help="base config (default: paper)")
-    p.add_argument("--out", help="output folder (refused if it exists, unless --force)")
+    p.add_argument("--out", metavar="DIR", help="output folder (refused if it exists, unless --force)")
     p.add_argument("--force", action="store_true", help="replace an existing dataset once the new one is complete")
     p.add_argument("--dry-run", action="store_true", help="print the episode plan and exit without simulating")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
-    p.add_argument("--seed", type=int, help="base seed of every episode seed")
-    p.add_argument("--tasks", type=_name_list, help="comma-separated task names")
-    p.add_argument("--steps", type=int, help="frames per episode (>= 20)")
-    p.add_argument("--process-noise", "--noise", dest="process_noise", type=float, help="process noise std")
-    p.add_argument("--splits", type=_name_list, help="generate only these splits (comma-separated)")
+    p.add_argument("--seed", type=int, metavar="S", help="base seed of every episode seed")
+    p.add_argument("--tasks", type=_name_list, metavar="A,B", help="comma-separated task names")
+    p.add_argument("--steps", type=int, metavar="T", help="frames per episode (>= 20)")
+    p.add_argument("--process-noise", "--noise", dest="process_noise", type=float, metavar="X",
+                   help="process noise std")
+    p.add_argument("--splits", type=_name_list, metavar="A,B", help="generate only these splits (comma-separated)")
     p.add_argument("--pointmass", type=_key_value, action="append", default=[], metavar="KEY=VALUE",
                    help="override a PointMassConfig field (repeatable; VALUE parsed as JSON)")
     for split in SPLIT_NAMES:
         f = _flag(split)
-        p.add_argument(f"--{f}-episodes", dest=f"{split}__episodes", type=int, help=f"episodes in {split}")
-        p.add_argument(f"--{f}-sizes", dest=f"{split}__sizes", type=_int_list, help=f"swarm sizes of {split}")
-        p.add_argument(f"--{f}-graph", dest=f"{split}__graph", help=f"graph of {split}")
+        p.add_argument(f"--{f}-episodes", dest=f"{split}__episodes", type=int, metavar="E",
+                       help=f"episodes in {split}")
+        p.add_argument(f"--{f}-sizes", dest=f"{split}__sizes", type=_int_list, metavar="N,N",
+                       help=f"swarm sizes of {split}")
+        p.add_argument(f"--{f}-graph", dest=f"{split}__graph", metavar="GRAPH", help=f"graph of {split}")
     return p
 
 
@@ -157,6 +160,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ConfigError, DestinationError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # an I/O failure while writing (disk full, ...): nothing was published
+        print(f"{PROG}: error: writing {args.out} failed: {exc}", file=sys.stderr)
+        return 1
     except (KeyboardInterrupt, _Terminated):
         print(f"{PROG}: interrupted; {args.out} was not created or changed", file=sys.stderr)
         return 130

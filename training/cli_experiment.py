@@ -61,17 +61,20 @@ def _run_finished(path: Path) -> bool:
     return (path / "deploy.pt").is_file() and (path / "config.json").is_file()
 
 
-def _eval_up_to_date(eval_dir: Path, runs: Sequence[Path]) -> bool:
-    """True when ``results.json`` covers exactly these runs with their current ``deploy.pt``."""
+def _eval_up_to_date(eval_dir: Path, runs: Sequence[Path], preset_name: str) -> bool:
+    """True when ``results.json`` covers exactly these runs (current ``deploy.pt``) under this preset."""
     from training.checkpointing import file_sha256
+    from training.eval.pipeline import preset
 
     try:
         results = json.loads((eval_dir / "results.json").read_text())
         recorded = {meta["path"]: meta["deploy_sha256"] for meta in results["runs"].values()}
+        same_config = results["config"] == preset(preset_name).to_dict()
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return False
     current = {str(p.resolve()): file_sha256(p / "deploy.pt") for p in runs}
-    return recorded == current and all((eval_dir / name).is_file() for name in ("table.md",))
+    reports = ("table.md", "learning_curve.png", "auc_reduction.png", "seed_effects.png")
+    return same_config and recorded == current and all((eval_dir / name).is_file() for name in reports)
 
 
 def label_efficiency(args: argparse.Namespace, say: Callable[[str], None]) -> int:
@@ -118,7 +121,7 @@ def label_efficiency(args: argparse.Namespace, say: Callable[[str], None]) -> in
                              f"(fix it and rerun; finished steps are kept)", code=code)
         timings.append({"step": name, "seconds": round(elapsed, 2)})
         say(f"[{i}/{total}] {name}: finished in {elapsed:.1f} s")
-    if _eval_up_to_date(eval_dir, runs):
+    if _eval_up_to_date(eval_dir, runs, args.preset):
         say(f"[{total}/{total}] evaluation: up to date, skipped")
     else:
         say(f"[{total}/{total}] evaluation: running")

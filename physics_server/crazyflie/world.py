@@ -110,14 +110,14 @@ class CrazyflieWorld:
     def read_states(self) -> DroneStates:
         """Read pose and velocity of every drone (two PyBullet calls per drone) into ``self.states``."""
         cid = self.client
-        # One flat row per drone and one np.array call per read kind keeps the per-drone overhead
-        # down to the two unavoidable PyBullet calls.
-        poses = np.array([xyz + quat for xyz, quat in
-                          (p.getBasePositionAndOrientation(b, physicsClientId=cid) for b in self.drone_ids)])  # [N, 7]
-        vels = np.array([lin + ang for lin, ang in
-                         (p.getBaseVelocity(b, physicsClientId=cid) for b in self.drone_ids)])  # [N, 6]
-        quat = poses[:, 3:]  # [N, 4]
-        self.states = DroneStates(pos=poses[:, :3], quat=quat, vel=vels[:, :3], ang_vel=vels[:, 3:],
+        # Two PyBullet calls per drone (unavoidable), then one flat row per drone and a single
+        # np.array call for all of them.
+        get_pose, get_vel = p.getBasePositionAndOrientation, p.getBaseVelocity
+        poses = [get_pose(b, physicsClientId=cid) for b in self.drone_ids]
+        vels = [get_vel(b, physicsClientId=cid) for b in self.drone_ids]
+        flat = np.array([pq[0] + pq[1] + v[0] + v[1] for pq, v in zip(poses, vels)])  # [N, 13]
+        quat = flat[:, 3:7]  # [N, 4]
+        self.states = DroneStates(pos=flat[:, :3], quat=quat, vel=flat[:, 7:10], ang_vel=flat[:, 10:],
                                   rotation=quat_to_matrix(quat))
         return self.states
 
@@ -131,12 +131,13 @@ class CrazyflieWorld:
         wrench_body[:, 0] = drag_body(np.einsum("nji,nj->ni", rotation, s.vel), rpm) if self.drag else 0.0
         wrench_body[:, 0, 2] += thrust  # thrust along body z
         wrench_body[:, 1] = torque_body
-        wrench = np.einsum("nij,nkj->nki", rotation, wrench_body)  # [N, 2, 3], world frame
+        wrench = wrench_body @ np.swapaxes(rotation, 1, 2)  # [N, 2, 3], world frame (rows R w)
         force, torque = wrench[:, 0], wrench[:, 1]
+        apply_force, apply_torque, world_frame = p.applyExternalForce, p.applyExternalTorque, p.WORLD_FRAME
         for body, f, pos, tau in zip(self.drone_ids, force.tolist(), s.pos.tolist(), torque.tolist()):
             # At the centre of mass, so the force adds no moment of its own.
-            p.applyExternalForce(body, -1, f, pos, p.WORLD_FRAME, physicsClientId=cid)
-            p.applyExternalTorque(body, -1, tau, p.WORLD_FRAME, physicsClientId=cid)
+            apply_force(body, -1, f, pos, world_frame, physicsClientId=cid)
+            apply_torque(body, -1, tau, world_frame, physicsClientId=cid)
         p.stepSimulation(physicsClientId=cid)
         return self.read_states()
 

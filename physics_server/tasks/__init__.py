@@ -45,8 +45,3 @@ def get_task(name: str) -> Task:
     except KeyError:
         raise ValueError(f"unknown task {name!r}; known tasks: {', '.join(TASK_NAMES)}") from None
 
-
-def masked_mean(values: np.ndarray, weight: np.ndarray) -> np.ndarray:
-    """Mean of values [..., N] over robots with weight [..., N] (0/1); 0 where no robot counts."""
-    weight = np.asarray(weight, dtype=np.float64)
-    return (values * weight).sum(axis=-1) / np.maximum(weight.sum(axis=-1), 1.0)

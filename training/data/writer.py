@@ -146,16 +146,22 @@ def write_dataset(
     depend on which others are generated or in what order.
     """
     cfg.validate()
-    out = Path(out)
+    out = Path(os.path.abspath(out))  # "." or "a/.." must have a real name and parent
+    if not out.name:
+        raise DestinationError(f"output path {out} has no folder name; pick a folder like {out / 'data'}")
     check_destination(out, force)  # fail fast, before spending time simulating
     check_registries(cfg)
     pm_cfg = resolve_pointmass_config(cfg)
     if simulate is None:
         from physics_server.pointmass import simulate
     plan = plan_splits(cfg)
+    _preflight(pm_cfg, plan, simulate)
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f"{out.name}.tmp-", dir=out.parent))
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f"{out.name}.tmp-", dir=out.parent))
+    except OSError as exc:
+        raise DestinationError(f"cannot create a folder in {out.parent}: {exc.strerror}") from None
     try:
         manifest = _generate_into(tmp, cfg, pm_cfg, plan, simulate, progress)
         _commit(tmp, out, force)
@@ -163,6 +169,26 @@ def write_dataset(
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return manifest
+
+
+def _preflight(pm_cfg: Any, plan: dict[str, list[PlannedGroup]], simulate: SimulateFn) -> None:
+    """Let the simulator reject a (task, N, graph) combination before any real work (~0.1 s).
+
+    E.g. small_world needs N >= 5: better one line now than a failure after minutes of generation.
+    """
+    tiny = dataclasses.replace(pm_cfg, steps=2)
+    seen: set[tuple[str, int, str]] = set()
+    for groups in plan.values():
+        for g in groups:
+            if (g.task, g.n_robots, g.graph) in seen:
+                continue
+            seen.add((g.task, g.n_robots, g.graph))
+            try:
+                simulate(tiny, task=g.task, n_robots=g.n_robots, graph=g.graph, n_episodes=1,
+                         rng=np.random.default_rng(0))
+            except ValueError as exc:
+                raise ConfigError(f"split {g.split}: the simulator rejects task={g.task}, N={g.n_robots}, "
+                                  f"graph={g.graph}: {exc}") from None
 
 
 def _generate_into(tmp: Path, cfg: DataConfig, pm_cfg: Any, plan: dict[str, list[PlannedGroup]],

@@ -199,7 +199,7 @@ def score_run(source: PredictionSource, cfg: EvalConfig, scales: np.ndarray,
                 kind_agr.append(e_agr)
             fam_acc.append(np.stack(kind_acc))  # [F, K, Dr, Q]
             fam_agr.append(np.stack(kind_agr))
-            fam_tasks.append(str(pred.task))
+            fam_tasks.append(str(metas[pos].task))  # the manifest's task is authoritative
             if progress:
                 progress(f"{family} episode {pos + 1}/{len(metas)}")
         tasks[family] = fam_tasks

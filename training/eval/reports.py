@@ -118,7 +118,8 @@ def plot_auc_reduction(results: dict[str, Any], path: Path, kind: str = "z") -> 
     fig, axes = plt.subplots(1, 2, figsize=(8.0, 3.4))
     for ax, metric, title in zip(axes, ("acc", "agr"), ("Accuracy-AUC reduction", "Agreement-AUC reduction")):
         values = [results["relative_auc_reduction_pct"][kind][metric][f] for f in families]
-        bars = ax.bar([FAMILY_LABELS.get(f, f) for f in families], values, color=METHOD_COLOURS["cs-jepa"], alpha=0.8)
+        ticks = [FAMILY_LABELS.get(f, f).replace(" ", "\n").replace("-", "-\n") for f in families]  # fit 4 bars
+        bars = ax.bar(ticks, values, color=METHOD_COLOURS["cs-jepa"], alpha=0.8)
         ax.bar_label(bars, fmt="%.1f", fontsize=8)
         ax.axhline(0.0, color="grey", lw=0.8)
         ax.set_title(title)
