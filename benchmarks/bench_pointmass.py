@@ -27,8 +27,9 @@ import numpy as np
 from physics_server.collective import format_regime_spread, regime_spread
 from physics_server.flocking import (A_MAX, K_WALL, L_ARRIVE, L_COH, R_SEP, V_CRUISE, W_SEP_MAX,
                                      WALL_MARGIN, FlockingGains, flocking_acceleration)
-from physics_server.graphs import restrict_to_active, small_world_adjacency
-from physics_server.pointmass import PointMassConfig, advance, integrate, simulate
+from physics_server.graphs import neighbour_slots, restrict_to_active, small_world_adjacency
+from physics_server.pointmass import (PointMassConfig, advance, fast_step, integrate, pack_gains,
+                                      pair_geometry, pair_workspace, simulate, simulate_episodes)
 from physics_server.units import V_MAX, V_REF
 
 # Paper split family (Table "Label-efficiency data family"): (split, graph, sizes, episodes).
@@ -128,48 +129,68 @@ def reference_step_numpy(pos, vel, q, act, act_next, adj, gains_arr, impulse, dt
     return new_pos, new_vel
 
 
-def bench_step(n_ep: int, n: int, steps: int, repeats: int, seed: int, sim_episodes: int) -> None:
-    """Batched vs per-robot loop on the same small-world states, flocking task."""
+def bench_step(n_ep_loop: int, n_ep_batch: int, n: int, steps: int, repeats: int, seed: int,
+               sim_episodes: int) -> None:
+    """Batched vs per-robot loop on the same small-world states, flocking task.
+
+    The loops' rate does not depend on the batch size (they visit robot after robot), so they
+    run n_ep_loop episodes; the batched step runs a realistic batch of n_ep_batch episodes whose
+    first n_ep_loop episodes are the loops' ones (agreement is checked on those).
+    """
     rng = np.random.default_rng(seed)
-    pos0 = rng.uniform(0.3, 0.6, size=(n_ep, n, 2))
-    vel0 = rng.normal(0.0, 1.0, size=(n_ep, n, 2))
-    act = np.ones((n_ep, n), dtype=bool)
-    adj = restrict_to_active(np.stack([small_world_adjacency(n, rng) for _ in range(n_ep)]), act)
-    gains_arr = np.tile([0.9, 0.12, 1.8, 0.55, 0.3], (n_ep, 1))
+    pos0 = rng.uniform(0.3, 0.6, size=(n_ep_batch, n, 2))
+    vel0 = rng.normal(0.0, 1.0, size=(n_ep_batch, n, 2))
+    act = np.ones((n_ep_batch, n), dtype=bool)
+    adj = restrict_to_active(np.stack([small_world_adjacency(n, rng) for _ in range(n_ep_batch)]), act)
+    gains_arr = np.tile([0.9, 0.12, 1.8, 0.55, 0.3], (n_ep_batch, 1))
     gains = FlockingGains(*(gains_arr[:, k:k + 1] for k in range(5)))
     q = np.broadcast_to([1.0, 0.0], pos0.shape).copy()
-    noise = rng.normal(0.0, 0.02, size=(steps, n_ep, n, 2))
+    noise = rng.normal(0.0, 0.02, size=(steps, n_ep_batch, n, 2))
+    el = slice(0, n_ep_loop)  # the loops' episodes
 
-    def run_batched():
+    def run_advance():  # public one-step API: neighbour slots from the adjacency every call
         pos, vel = pos0, vel0
         for t in range(steps):
             pos, vel = advance(pos, vel, q, act, act, adj, gains, noise[t], 0.1, 4)
         return pos, vel
 
-    def run_loop():
-        pos, vel = pos0.tolist(), vel0.tolist()
-        a, g, ql, ad = act.tolist(), gains_arr.tolist(), q.tolist(), adj.tolist()
+    def run_simulator_step():  # the simulator's inner loop: slots once, buffers reused
+        idx, mask = neighbour_slots(adj)  # [E, N, K]
+        nbr_flat = (idx + (np.arange(n_ep_batch) * n)[:, None, None]).reshape(n_ep_batch * n, -1)
+        mask = mask.reshape(n_ep_batch * n, -1)
+        law_gains, work = pack_gains(gains), pair_workspace(n_ep_batch, n)
+        state = np.concatenate([pos0, vel0], axis=-1)  # [E, N, 4]
         for t in range(steps):
-            pos, vel = reference_step(pos, vel, ql, a, a, ad, g, noise[t].tolist(), 0.1, 4)
+            pairs = pair_geometry(state[..., 0], state[..., 1], act, work)
+            state = fast_step(state, q, act, act, nbr_flat, mask, law_gains, noise[t], pairs, 0.1, 4)
+        return state[..., :2], state[..., 2:]
+
+    def run_loop():
+        pos, vel = pos0[el].tolist(), vel0[el].tolist()
+        a, g, ql, ad = act[el].tolist(), gains_arr[el].tolist(), q[el].tolist(), adj[el].tolist()
+        for t in range(steps):
+            pos, vel = reference_step(pos, vel, ql, a, a, ad, g, noise[t, el].tolist(), 0.1, 4)
         return np.array(pos), np.array(vel)
 
     def run_numpy_loop():
-        pos, vel = pos0, vel0
+        pos, vel = pos0[el], vel0[el]
         for t in range(steps):
-            pos, vel = reference_step_numpy(pos, vel, q, act, act, adj, gains_arr, noise[t], 0.1, 4)
+            pos, vel = reference_step_numpy(pos, vel, q[el], act[el], act[el], adj[el],
+                                            gains_arr[el], noise[t, el], 0.1, 4)
         return pos, vel
 
     def sim():
-        simulate(PointMassConfig(), task="flocking", n_robots=n, graph="small_world",
-                 n_episodes=sim_episodes, rng=np.random.default_rng(seed))
+        simulate_episodes(PointMassConfig(), task="flocking", n_robots=n, graph="small_world",
+                          rngs=[np.random.default_rng([seed, e]) for e in range(sim_episodes)])
         return None, None
 
-    robot_steps = n_ep * n * steps
+    loop_steps, batch_steps = n_ep_loop * n * steps, n_ep_batch * n * steps
     sim_steps = sim_episodes * n * PointMassConfig().steps
     rows = {}
-    for name, fn, work in (("python_loop", run_loop, robot_steps),
-                           ("numpy_per_robot_loop", run_numpy_loop, robot_steps),
-                           ("batched_advance", run_batched, robot_steps),
+    for name, fn, work in (("python_loop", run_loop, loop_steps),
+                           ("numpy_per_robot_loop", run_numpy_loop, loop_steps),
+                           ("batched_advance", run_advance, batch_steps),
+                           ("batched_simulator_step", run_simulator_step, batch_steps),
                            ("simulate_with_labels", sim, sim_steps)):
         wall, cpu = [], []
         for _ in range(repeats):
@@ -179,19 +200,21 @@ def bench_step(n_ep: int, n: int, steps: int, repeats: int, seed: int, sim_episo
             cpu.append(time.process_time() - c0)
         rows[name] = (work / float(np.median(wall)), work / float(np.median(cpu)), result)
     base_wall, base_cpu = rows["python_loop"][:2]
-    print(f"[dynamics] N={n}, small world, median of {repeats}; loops and advance(): E={n_ep}, "
-          f"{steps} steps; simulate(): E={sim_episodes}, 200 steps. Rates in robot-steps/s; the "
-          f"machine is shared, so CPU-time rates are the steadier figure.")
+    print(f"[dynamics] N={n}, small world, median of {repeats}; loops: E={n_ep_loop}, batched "
+          f"steps: E={n_ep_batch}, {steps} steps; simulate_episodes(): E={sim_episodes}, 200 steps "
+          f"incl. per-episode draws and labels. Rates in robot-steps/s; the machine is shared, so "
+          f"CPU-time rates are the steadier figure.")
     print(f"  {'':24} {'wall rate':>12} {'cpu rate':>12} {'x loop (wall)':>14} {'x loop (cpu)':>13}")
     for name, (rate_wall, rate_cpu, _) in rows.items():
         print(f"  {name:24} {rate_wall:12,.0f} {rate_cpu:12,.0f} {rate_wall / base_wall:14.1f} "
               f"{rate_cpu / base_cpu:13.1f}")
-    pb, vb = rows["batched_advance"][2]
-    for name in ("python_loop", "numpy_per_robot_loop"):
-        pl, vl = rows[name][2]
-        dev = max(np.abs(pb - np.asarray(pl)).max(), np.abs(vb - np.asarray(vl)).max())
-        print(f"  max |advance - {name}| after {steps} steps: {dev:.2e} (same dynamics)")
-    print("  target: simulate >= 50x the per-robot loop")
+    for batched in ("batched_advance", "batched_simulator_step"):
+        pb, vb = rows[batched][2]
+        for name in ("python_loop", "numpy_per_robot_loop"):
+            pl, vl = rows[name][2]
+            dev = max(np.abs(pb[el] - np.asarray(pl)).max(), np.abs(vb[el] - np.asarray(vl)).max())
+            print(f"  max |{batched} - {name}| after {steps} steps: {dev:.2e} (same dynamics)")
+    print("  target: batched step >= 50x the per-robot pure-Python loop")
 
 
 def bench_split_family(episode_scale: float, seed: int, repeats: int) -> None:
@@ -262,11 +285,13 @@ def main(argv: list[str] | None = None) -> int:
     if repeats < 1:
         parser.error("--repeats must be >= 1")
     if args.quick:
-        bench_step(n_ep=2, n=18, steps=10, repeats=repeats, seed=args.seed, sim_episodes=20)
+        bench_step(n_ep_loop=2, n_ep_batch=32, n=18, steps=10, repeats=repeats, seed=args.seed,
+                   sim_episodes=32)
         bench_split_family(episode_scale=0.1, seed=args.seed, repeats=repeats)
         print("[swarm-data] skipped: --quick")
     else:
-        bench_step(n_ep=20, n=18, steps=20, repeats=repeats, seed=args.seed, sim_episodes=60)
+        bench_step(n_ep_loop=20, n_ep_batch=256, n=18, steps=20, repeats=repeats, seed=args.seed,
+                   sim_episodes=256)
         bench_split_family(episode_scale=1.0, seed=args.seed, repeats=repeats)
         bench_swarm_data(timeout_s=600)
     return 0

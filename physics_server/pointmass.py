@@ -190,9 +190,28 @@ def integrate(pos: np.ndarray, vel: np.ndarray, acc: np.ndarray, active: np.ndar
 def advance(pos: np.ndarray, vel: np.ndarray, task_vec: np.ndarray, active: np.ndarray,
             active_next: np.ndarray, adjacency: np.ndarray, gains: FlockingGains,
             impulse: np.ndarray, dt: float, n_avoid: int) -> tuple[np.ndarray, np.ndarray]:
-    """One model step of every robot from an adjacency [E, N, N]: returns (pos', vel') [E, N, 2]."""
-    acc = swarm_acceleration(pos, vel, task_vec, active, adjacency, gains, n_avoid)  # [E, N, 2]
-    return integrate(pos, vel, acc, active, active_next, impulse, dt)
+    """One model step of every robot from an adjacency [E, N, N]: returns (pos', vel') [E, N, 2].
+
+    Runs the simulator's ``fast_step``; equals ``integrate(swarm_acceleration(...))`` (the
+    slot formulation of the law) to float rounding.
+    """
+    n_ep, n = active.shape
+    idx, mask = neighbour_slots(adjacency, MAX_DEGREE)  # [E, N, K]
+    nbr_flat = (idx + (np.arange(n_ep) * n)[:, None, None]).reshape(n_ep * n, -1)  # [E*N, K]
+    state = np.concatenate([pos, vel], axis=-1).astype(np.float64)  # [E, N, 4]
+    pairs = pair_geometry(state[..., 0], state[..., 1], active)
+    out = fast_step(state, task_vec, active, active_next, nbr_flat, mask.reshape(n_ep * n, -1),
+                    pack_gains(gains), impulse, pairs, dt, n_avoid)
+    return out[..., :2], out[..., 2:]
+
+
+def pack_gains(gains: FlockingGains) -> np.ndarray:
+    """The five law gains (alignment, cohesion, separation, cruise, task) stacked on a last axis
+    [..., 5], each gain broadcast to the others' shape (e.g. [E, 1] -> [E, 1, 5])."""
+    parts = np.broadcast_arrays(*(np.asarray(g, dtype=np.float64) for g in
+                                  (gains.alignment, gains.cohesion, gains.separation,
+                                   gains.cruise, gains.task)))
+    return np.stack(parts, axis=-1)
 
 
 def separation_pairs(dx: np.ndarray, dy: np.ndarray, d2: np.ndarray, valid: np.ndarray,
@@ -211,7 +230,7 @@ def separation_pairs(dx: np.ndarray, dy: np.ndarray, d2: np.ndarray, valid: np.n
         zero = np.zeros((n_ep, n))
         return zero, zero
     close = (d2 < R_SEP * R_SEP) & valid  # [E, N, N]
-    crowded = close.sum(axis=-1) > n_avoid  # [E, N]
+    crowded = np.add.reduce(close.view(np.uint8), axis=-1, dtype=np.uint8) > n_avoid  # [E, N]
     if crowded.any():  # keep only the n_avoid nearest of the crowded rows
         ce, ci = np.nonzero(crowded)  # [R]
         rows = np.where(close[ce, ci], d2[ce, ci], np.inf)  # [R, N]
@@ -221,10 +240,10 @@ def separation_pairs(dx: np.ndarray, dy: np.ndarray, d2: np.ndarray, valid: np.n
         close[ce, ci] &= keep
     pair = np.flatnonzero(close)  # [P] flat (e, i, j) of the contributing pairs
     robot = pair // n  # [P] flat e * N + i
-    dist = np.maximum(np.sqrt(d2.ravel()[pair]), 1e-9)  # [P]
+    dist = np.maximum(np.sqrt(np.take(d2, pair)), 1e-9)  # [P]
     weight = np.clip(R_SEP / dist - 1.0, 0.0, W_SEP_MAX) / dist  # [P]
-    sep_x = -np.bincount(robot, weights=weight * dx.ravel()[pair], minlength=n_ep * n)  # [E*N]
-    sep_y = -np.bincount(robot, weights=weight * dy.ravel()[pair], minlength=n_ep * n)  # [E*N]
+    sep_x = -np.bincount(robot, weights=weight * np.take(dx, pair), minlength=n_ep * n)  # [E*N]
+    sep_y = -np.bincount(robot, weights=weight * np.take(dy, pair), minlength=n_ep * n)  # [E*N]
     return sep_x.reshape(n_ep, n), sep_y.reshape(n_ep, n)
 
 
@@ -271,7 +290,8 @@ def fast_step(state: np.ndarray, q: np.ndarray, act: np.ndarray, act_next: np.nd
     n_ep, n = act.shape
     px, py, vx, vy = state[..., 0], state[..., 1], state[..., 2], state[..., 3]  # [E, N]
     flat = state.reshape(n_ep * n, 4)  # [E*N, 4]
-    rel = flat[nbr_flat] - flat[:, None, :]  # [E*N, K, 4] neighbour minus own (p, v)
+    rel = np.take(flat, nbr_flat, axis=0)  # [E*N, K, 4]; take: ~10x cheaper than fancy indexing
+    rel -= flat[:, None, :]  # neighbour minus own (p, v), in place
     weight = nbr_mask / np.maximum(nbr_mask.sum(axis=-1, keepdims=True), 1.0)  # [E*N, K]
     mean_rel = np.einsum("rk,rkf->rf", weight, rel).reshape(n_ep, n, 4)  # [E, N, 4]
     sep_x, sep_y = separation_pairs(*pairs, n_avoid)  # [E, N] each

@@ -144,8 +144,13 @@ class DataConfig:
         if unknown:
             raise ConfigError(f"unknown DataConfig key(s): {', '.join(unknown)}")
         kwargs: dict[str, Any] = dict(data)
+        for key in ("tasks", "splits"):
+            if key in kwargs and not isinstance(kwargs[key], (list, tuple)):
+                raise ConfigError(f"{key} must be a list, got {type(kwargs[key]).__name__}")
         if "tasks" in kwargs:
             kwargs["tasks"] = tuple(kwargs["tasks"])
+            if not all(isinstance(t, str) for t in kwargs["tasks"]):
+                raise ConfigError(f"tasks must be names, got {list(kwargs['tasks'])}")
         if "splits" in kwargs:
             kwargs["splits"] = tuple(_split_from_dict(s) for s in kwargs["splits"])
         if "pointmass" in kwargs:
@@ -167,6 +172,8 @@ def _split_from_dict(data: Any) -> SplitSpec:
     missing = sorted(known - set(data))
     if missing:
         raise ConfigError(f"split is missing key(s): {', '.join(missing)}")
+    if not isinstance(data["sizes"], (list, tuple)):
+        raise ConfigError(f"split sizes must be a list, got {data['sizes']!r}")
     return SplitSpec(name=data["name"], graph=data["graph"], sizes=tuple(data["sizes"]), episodes=data["episodes"])
 
 
