@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import torch
 from torch import nn
-from torch.nn import functional as F
 
 from agents.config import AgentConfig
 
@@ -13,7 +12,9 @@ class CollectivePredictor(nn.Module):
 
     First layer for token role k at horizon step s:
         u = W_h h + b + role[k] + horizon[s] (+ W_z sg(z_{s-1,k}) for s > 0)
-    then GELU -> Linear(hidden, hidden) -> GELU -> Linear(hidden, hidden) -> GELU -> Linear(hidden, 65).
+    then ReLU -> Linear(hidden, hidden) -> ReLU -> Linear(hidden, hidden) -> ReLU -> Linear(hidden, 65).
+    ReLU rather than GELU because this MLP runs on 2 x 17 tokens per robot and dominates the cost
+    of a training step; its activation passes are about a quarter cheaper than GELU's on CPU.
     The role and horizon embeddings enter as additive biases, so W_h h is computed once per robot
     and all 17 roles share one batched matmul per layer. The t+4 step reads the detached t+2 token
     of the same role (stop-gradient through the first prediction).
@@ -30,11 +31,11 @@ class CollectivePredictor(nn.Module):
         self.horizon_embedding = nn.Parameter(torch.zeros(cfg.n_horizons, cfg.hidden))  # [2, 128]
         self.in_previous = nn.Linear(cfg.token_dim, cfg.hidden, bias=False)
         self.trunk = nn.Sequential(
-            nn.GELU(),
+            nn.ReLU(),
             nn.Linear(cfg.hidden, cfg.hidden),
-            nn.GELU(),
+            nn.ReLU(),
             nn.Linear(cfg.hidden, cfg.hidden),
-            nn.GELU(),
+            nn.ReLU(),
             nn.Linear(cfg.hidden, cfg.token_dim),
         )
 

@@ -1,11 +1,12 @@
 """Benchmark of the batched point-mass simulator.
 
 Prints, in one run:
-1. robot-steps per second of the batched dynamics (``pointmass.advance``) and of a plain
-   per-robot Python loop of the same dynamics (written below), the loop's agreement with the
-   batched step, and the speed-up ratio (target >= 50x);
+1. robot-steps per second of a plain per-robot Python loop of the dynamics (written below), of
+   the batched dynamics (``advance`` and the simulator's inner step ``fast_step`` on a batch of
+   256 episodes) and of ``simulate_episodes`` with draws and labels (256 episodes), the loops'
+   agreement with the batched step, and the speed-up ratios (target >= 50x);
 2. the wall time of the paper split family through ``simulate`` (labels every frame included;
-   target < 60 s) and the regime spread over the generated splits;
+   target < 60 s), once per (split, task, N) group and once per episode, and the regime spread;
 3. the wall time of ``swarm-data --preset paper --out <tmpdir>`` when that command works.
 
 Usage: python benchmarks/bench_pointmass.py [--quick] [--repeats R] [--seed S]
@@ -28,8 +29,9 @@ from physics_server.collective import format_regime_spread, regime_spread
 from physics_server.flocking import (A_MAX, K_WALL, L_ARRIVE, L_COH, R_SEP, V_CRUISE, W_SEP_MAX,
                                      WALL_MARGIN, FlockingGains, flocking_acceleration)
 from physics_server.graphs import neighbour_slots, restrict_to_active, small_world_adjacency
-from physics_server.pointmass import (PointMassConfig, advance, fast_step, integrate, pack_gains,
-                                      pair_geometry, pair_workspace, simulate, simulate_episodes)
+from physics_server.pointmass import (PointMassConfig, advance, fast_step, integrate, neighbour_mean,
+                                      pack_gains, pair_geometry, pair_workspace, simulate,
+                                      simulate_episodes)
 from physics_server.units import V_MAX, V_REF
 
 # Paper split family (Table "Label-efficiency data family"): (split, graph, sizes, episodes).
@@ -154,16 +156,18 @@ def bench_step(n_ep_loop: int, n_ep_batch: int, n: int, steps: int, repeats: int
             pos, vel = advance(pos, vel, q, act, act, adj, gains, noise[t], 0.1, 4)
         return pos, vel
 
-    def run_simulator_step():  # the simulator's inner loop: slots once, buffers reused
+    def run_simulator_step():  # the simulator's inner loop: graph operator once, buffers reused
         idx, mask = neighbour_slots(adj)  # [E, N, K]
         nbr_flat = (idx + (np.arange(n_ep_batch) * n)[:, None, None]).reshape(n_ep_batch * n, -1)
-        mask = mask.reshape(n_ep_batch * n, -1)
+        nbr_op = neighbour_mean(nbr_flat, mask.reshape(n_ep_batch * n, -1))
         law_gains, work = pack_gains(gains), pair_workspace(n_ep_batch, n)
-        state = np.concatenate([pos0, vel0], axis=-1)  # [E, N, 4]
-        for t in range(steps):
-            pairs = pair_geometry(state[..., 0], state[..., 1], act, work)
-            state = fast_step(state, q, act, act, nbr_flat, mask, law_gains, noise[t], pairs, 0.1, 4)
-        return state[..., :2], state[..., 2:]
+        q_planes, noise_planes = np.moveaxis(q, -1, 0), np.ascontiguousarray(np.moveaxis(noise, -1, 1))
+        state = np.ascontiguousarray(np.moveaxis(np.concatenate([pos0, vel0], axis=-1), -1, 0))
+        for t in range(steps):  # state [4, E, N]
+            pairs = pair_geometry(state[0], state[1], act, work)
+            state = fast_step(state, q_planes, act, act, nbr_op, law_gains, noise_planes[t], pairs,
+                              0.1, 4)
+        return np.moveaxis(state[:2], 0, -1), np.moveaxis(state[2:], 0, -1)
 
     def run_loop():
         pos, vel = pos0[el].tolist(), vel0[el].tolist()
@@ -217,8 +221,14 @@ def bench_step(n_ep_loop: int, n_ep_batch: int, n: int, steps: int, repeats: int
     print("  target: batched step >= 50x the per-robot pure-Python loop")
 
 
-def bench_split_family(episode_scale: float, seed: int, repeats: int) -> None:
-    """Simulate the paper split family (labels included), print wall time and regime spread."""
+def bench_split_family(episode_scale: float, seed: int, repeats: int,
+                       per_episode: bool = False) -> None:
+    """Simulate the paper split family (labels included), print wall time and regime spread.
+
+    per_episode: one ``simulate(n_episodes=1)`` call per episode, each with its own seed (what a
+    dataset writer that seeds every episode does without ``simulate_episodes``); otherwise one
+    ``simulate`` call per (split, task, N) group. The regime spread is printed for groups only.
+    """
     cfg = PointMassConfig()
     times, cpu_times, all_labels, robot_steps = [], [], [], 0
     for rep in range(repeats):
@@ -233,17 +243,26 @@ def bench_split_family(episode_scale: float, seed: int, repeats: int) -> None:
             for (task, n), e in zip(combos, per_combo):
                 if e == 0:
                     continue
-                batch = simulate(cfg, task=task, n_robots=n, graph=graph, n_episodes=int(e), rng=rng)
-                per_split.setdefault(split, []).append(batch.labels)
+                if per_episode:
+                    for k in range(int(e)):
+                        simulate(cfg, task=task, n_robots=n, graph=graph, n_episodes=1,
+                                 rng=np.random.default_rng([seed, n, k]))
+                else:
+                    batch = simulate(cfg, task=task, n_robots=n, graph=graph, n_episodes=int(e),
+                                     rng=rng)
+                    per_split.setdefault(split, []).append(batch.labels)
                 if rep == 0:
                     robot_steps += int(e) * n * cfg.steps
         times.append(time.perf_counter() - t0)
         cpu_times.append(time.process_time() - c0)
         all_labels = per_split
     wall, cpu = float(np.median(times)), float(np.median(cpu_times))
-    print(f"[split family] episode scale {episode_scale:g}, one simulate() call per (split, task, N), "
+    mode = "one simulate() call per episode" if per_episode else "one simulate() call per (split, task, N)"
+    print(f"[split family] episode scale {episode_scale:g}, {mode}, "
           f"median of {repeats}: {wall:.2f} s wall, {cpu:.2f} s CPU for {robot_steps:,} robot-steps "
           f"with labels ({robot_steps / wall:,.0f} robot-steps/s wall; target < 60 s at scale 1)")
+    if per_episode:
+        return
     for split in ("train", "size_ood", "mutual_knn"):
         labels = np.concatenate(all_labels[split])
         print(f"regime spread, split {split}:")
@@ -293,6 +312,7 @@ def main(argv: list[str] | None = None) -> int:
         bench_step(n_ep_loop=20, n_ep_batch=256, n=18, steps=20, repeats=repeats, seed=args.seed,
                    sim_episodes=256)
         bench_split_family(episode_scale=1.0, seed=args.seed, repeats=repeats)
+        bench_split_family(episode_scale=1.0, seed=args.seed, repeats=1, per_episode=True)
         bench_swarm_data(timeout_s=600)
     return 0
 

@@ -58,7 +58,10 @@ R_COLLIDE: float = 0.02
 """Collision radius (arena units, 0.2 m): two robots closer than this are in contact."""
 
 _EPS = 1e-9
-_MAX_PAIRS_PER_CHUNK = 2_000_000  # frames are processed in chunks of about this many pairs
+_MAX_PAIRS_PER_CHUNK = 2**18  # frames are processed in chunks of about this many pairs
+# Why small chunks + reused buffers: [F, N] temporaries stay below malloc's mmap threshold and
+# the [F, N, N] ones are preallocated; fresh large arrays are page-faulted on every use, which
+# cost more than the arithmetic.
 
 
 def _unit(vec: np.ndarray) -> np.ndarray:
@@ -85,13 +88,13 @@ _FAR = 1.0e3  # inactive robots are parked this far apart: never near, never nea
 def _components(close: np.ndarray, active: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Largest component size and component count per frame over active robots.
 
-    close: [F, N, N] bool symmetric proximity graph (only between active robots); active: [F, N].
-    One block-diagonal sparse graph holds all frames (upper-triangle edges; scipy treats them as
-    undirected), built directly in CSR form, so scipy labels every frame in one call.
+    close: [F, N, N] bool proximity edges (only between active robots; one direction suffices,
+    e.g. the upper triangle: scipy treats them as undirected); active: [F, N]. One block-diagonal
+    sparse graph holds all frames, built directly in CSR form, so scipy labels them in one call.
     """
     n_frames, n = active.shape
     size = n_frames * n
-    upper = np.flatnonzero(close & np.triu(np.ones((n, n), dtype=bool), 1))  # flat (f, i, j), i < j
+    upper = np.flatnonzero(close)  # flat (f, i, j) of the edges
     row = upper // n  # [P] node f * N + i (sorted, as flatnonzero is)
     col = row - row % n + upper % n  # [P] node f * N + j
     indptr = np.zeros(size + 1, dtype=np.int64)
@@ -124,20 +127,24 @@ def _task_scores(vel: np.ndarray, task_vec: np.ndarray, weight: np.ndarray,
 
 
 def _frames(pos: np.ndarray, vel: np.ndarray, active: np.ndarray, task_vec: np.ndarray,
-            task: str | None) -> np.ndarray:
-    """Collective state of F frames: pos/vel/task_vec [F, N, 2], active [F, N] -> [F, 10]."""
+            task: str | None, work: tuple[np.ndarray, ...]) -> np.ndarray:
+    """Collective state of F frames: pos/vel/task_vec [F, N, 2], active [F, N] -> [F, 10].
+
+    work: (float, float, bool, bool) buffers of at least [F, N, N] reused across chunks.
+    """
     n_frames, n = active.shape
+    d2, dy, close, upper = (buf[:n_frames] for buf in work)
     w = active.astype(np.float64)  # [F, N]
     count = w.sum(axis=-1)  # [F]
     inv = 1.0 / np.maximum(count, 1.0)  # [F]
     heading = _unit(vel)  # [F, N, 2]
     out = np.zeros((n_frames, len(QUANTITY_NAMES)))
 
-    out[:, 0] = np.linalg.norm((heading * w[..., None]).sum(axis=1), axis=-1) * inv
+    out[:, 0] = np.linalg.norm(np.einsum("fn,fnd->fd", w, heading), axis=-1) * inv
     cos_task = (heading * _unit(task_vec)).sum(axis=-1)  # [F, N]
     out[:, 1] = 0.5 * (1.0 + (cos_task * w).sum(axis=-1) * inv)
 
-    centroid = (pos * w[..., None]).sum(axis=1) * inv[:, None]  # [F, 2]
+    centroid = np.einsum("fn,fnd->fd", w, pos) * inv[:, None]  # [F, 2]
     rel = pos - centroid[:, None, :]  # [F, N, 2]
     out[:, 3] = np.sqrt((np.einsum("fnd,fnd->fn", rel, rel) * w).sum(axis=-1) * inv)
     rel_unit = _unit(rel)  # [F, N, 2]
@@ -149,16 +156,18 @@ def _frames(pos: np.ndarray, vel: np.ndarray, active: np.ndarray, task_vec: np.n
     park = _FAR * (1.0 + np.arange(n, dtype=np.float64))  # [N] distinct far x positions
     px = np.where(active, pos[..., 0], park)  # [F, N]
     py = np.where(active, pos[..., 1], 0.0)  # [F, N]
-    d2 = px[:, None, :] - px[:, :, None]  # [F, N, N]
+    np.subtract(px[:, None, :], px[:, :, None], out=d2)  # [F, N, N]
     d2 *= d2
-    dy = py[:, None, :] - py[:, :, None]  # [F, N, N]
+    np.subtract(py[:, None, :], py[:, :, None], out=dy)  # [F, N, N]
     dy *= dy
     d2 += dy
     d2.reshape(n_frames, n * n)[:, ::n + 1] = np.inf  # no self pairs
-    nearest = np.sqrt(d2.min(axis=-1))  # [F, N]
+    nearest = np.sqrt(d2.min(axis=1))  # [F, N]; d2 is symmetric, and the middle axis reduces faster
     nearest = np.where(count[:, None] > 1, nearest, np.inf)  # alone: nobody is nearest
     out[:, 2] = (np.clip(1.0 - nearest / R_PROX, 0.0, 1.0) * w).sum(axis=-1) * inv
-    largest, n_comp = _components(d2 < _PROX_D2, active)
+    np.less(d2, _PROX_D2, out=close)  # [F, N, N] proximity graph
+    np.logical_and(close, np.triu(np.ones((n, n), dtype=bool), 1), out=upper)  # edges i < j
+    largest, n_comp = _components(upper, active)
     out[:, 5] = largest * inv
     out[:, 6] = np.where(count > 1, (n_comp - 1.0) / np.maximum(count - 1.0, 1.0), 0.0)
     out[:, 7] = ((nearest < R_COLLIDE) * w).sum(axis=-1) * inv
@@ -177,9 +186,8 @@ def collective_state(positions: np.ndarray, velocities: np.ndarray, active: np.n
     task score (see physics_server.tasks); None infers per frame: flocking when every active
     task vector is (1, 0), the target-distance score otherwise. Definitions: module docstring.
     """
-    pos = np.asarray(positions, dtype=np.float64)
-    vel = np.asarray(velocities, dtype=np.float64)
-    q = np.asarray(task_vectors, dtype=np.float64)
+    # Converted to float64 chunk by chunk below (no full-size float64 copies of the inputs).
+    pos, vel, q = (np.asarray(a) for a in (positions, velocities, task_vectors))
     act = np.asarray(active, dtype=bool)
     lead, n = act.shape[:-1], act.shape[-1]
     if pos.shape != lead + (n, 2) or vel.shape != pos.shape or q.shape != pos.shape:
@@ -187,11 +195,14 @@ def collective_state(positions: np.ndarray, velocities: np.ndarray, active: np.n
                          f"task_vectors {q.shape}, active {act.shape}")
     n_frames = int(np.prod(lead))
     pos, vel, q, act = (a.reshape((n_frames,) + a.shape[len(lead):]) for a in (pos, vel, q, act))
-    chunk = max(1, _MAX_PAIRS_PER_CHUNK // max(n * n, 1))
+    chunk = min(max(1, _MAX_PAIRS_PER_CHUNK // max(n * n, 1)), max(n_frames, 1))
+    work = (np.empty((chunk, n, n)), np.empty((chunk, n, n)), np.empty((chunk, n, n), dtype=bool),
+            np.empty((chunk, n, n), dtype=bool))
     out = np.empty((n_frames, len(QUANTITY_NAMES)), dtype=np.float32)
     for start in range(0, n_frames, chunk):
         sl = slice(start, start + chunk)
-        out[sl] = _frames(pos[sl], vel[sl], act[sl], q[sl], task)
+        out[sl] = _frames(pos[sl].astype(np.float64), vel[sl].astype(np.float64), act[sl],
+                          q[sl].astype(np.float64), task, work)
     return out.reshape(lead + (len(QUANTITY_NAMES),))
 
 

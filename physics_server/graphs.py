@@ -51,12 +51,19 @@ def small_world_adjacency(n: int, rng: np.random.Generator) -> np.ndarray:
     (degree preserving), seeded from ``rng``.
     """
     lattice = ring_lattice(n, MAX_DEGREE // 2)  # [N, N]
-    graph = nx.from_numpy_array(lattice.astype(np.int8))
+    # Built directly (nodes 0..N-1, edges in row-major order, as nx.from_numpy_array would):
+    # the converters cost more than the swaps themselves.
+    graph = nx.Graph()
+    graph.add_nodes_from(range(n))
+    graph.add_edges_from(zip(*np.nonzero(lattice)))
     n_swaps = max(1, int(SMALL_WORLD_SWAP_FRACTION * graph.number_of_edges()))
     seed = int(rng.integers(0, 2**31 - 1))
     if n > MAX_DEGREE + 1:  # the complete graph K5 admits no swap
         nx.connected_double_edge_swap(graph, nswap=n_swaps, seed=seed)
-    return nx.to_numpy_array(graph, nodelist=range(n), dtype=bool)
+    adjacency = np.zeros((n, n), dtype=bool)
+    edges = np.array(graph.edges(), dtype=np.int64).reshape(-1, 2)  # [|E|, 2]
+    adjacency[edges[:, 0], edges[:, 1]] = adjacency[edges[:, 1], edges[:, 0]] = True
+    return adjacency
 
 
 def mutual_knn_adjacency(pos: np.ndarray, active: np.ndarray, k: int = KNN_K) -> np.ndarray:

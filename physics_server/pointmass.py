@@ -21,13 +21,13 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields
 
 import numpy as np
+from scipy.sparse import csr_matrix
 
 from physics_server.collective import collective_state
 from physics_server.flocking import (A_MAX, L_ARRIVE, L_COH, R_SEP, V_CRUISE, W_SEP_MAX,
                                      FlockingGains, arena_containment_acceleration,
                                      flocking_acceleration)
-from physics_server.graphs import (KNN_K, MAX_DEGREE, get_graph, mutual_from_nearest,
-                                   neighbour_slots, restrict_to_active)
+from physics_server.graphs import KNN_K, MAX_DEGREE, get_graph, mutual_from_nearest, neighbour_slots
 from physics_server.observation import build_observation
 from physics_server.tasks import get_task
 from physics_server.units import DT, EPISODE_STEPS, V_MAX, V_REF
@@ -198,48 +198,78 @@ def advance(pos: np.ndarray, vel: np.ndarray, task_vec: np.ndarray, active: np.n
     n_ep, n = active.shape
     idx, mask = neighbour_slots(adjacency, MAX_DEGREE)  # [E, N, K]
     nbr_flat = (idx + (np.arange(n_ep) * n)[:, None, None]).reshape(n_ep * n, -1)  # [E*N, K]
-    state = np.concatenate([pos, vel], axis=-1).astype(np.float64)  # [E, N, 4]
-    pairs = pair_geometry(state[..., 0], state[..., 1], active)
-    out = fast_step(state, task_vec, active, active_next, nbr_flat, mask.reshape(n_ep * n, -1),
-                    pack_gains(gains), impulse, pairs, dt, n_avoid)
-    return out[..., :2], out[..., 2:]
+    state = np.ascontiguousarray(np.moveaxis(np.concatenate([pos, vel], axis=-1), -1, 0),
+                                 dtype=np.float64)  # [4, E, N]
+    pairs = pair_geometry(state[0], state[1], active)
+    out = fast_step(state, np.moveaxis(task_vec, -1, 0), active, active_next,
+                    neighbour_mean(nbr_flat, mask.reshape(n_ep * n, -1)), pack_gains(gains),
+                    np.moveaxis(impulse, -1, 0), pairs, dt, n_avoid)  # [4, E, N]
+    return np.moveaxis(out[:2], 0, -1), np.moveaxis(out[2:], 0, -1)
 
 
 def pack_gains(gains: FlockingGains) -> np.ndarray:
-    """The five law gains (alignment, cohesion, separation, cruise, task) stacked on a last axis
-    [..., 5], each gain broadcast to the others' shape (e.g. [E, 1] -> [E, 1, 5])."""
-    parts = np.broadcast_arrays(*(np.asarray(g, dtype=np.float64) for g in
-                                  (gains.alignment, gains.cohesion, gains.separation,
-                                   gains.cruise, gains.task)))
-    return np.stack(parts, axis=-1)
+    """The five law gains (alignment, cohesion, separation, cruise, task) stacked on a first axis
+    [5, ...], each gain broadcast to the others' shape (e.g. [E, 1] -> [5, E, 1])."""
+    return np.stack(np.broadcast_arrays(*(np.asarray(g, dtype=np.float64) for g in
+                                          (gains.alignment, gains.cohesion, gains.separation,
+                                           gains.cruise, gains.task))))
 
 
-def separation_pairs(dx: np.ndarray, dy: np.ndarray, d2: np.ndarray, valid: np.ndarray,
+_FAR = 1.0e3   # inactive robots are parked this far apart: never close, never anyone's nearest
+_SENSED_D2 = 100.0  # squared distances below this are between two active robots (arena is 1x1)
+
+
+def pair_workspace(n_ep: int, n: int) -> tuple[np.ndarray, ...]:
+    """Buffers for ``pair_geometry``: three float [E, N, N] and one float [E, N]."""
+    return tuple(np.empty((n_ep, n, n)) for _ in range(3)) + (np.empty((n_ep, n)),)
+
+
+def pair_geometry(px: np.ndarray, py: np.ndarray, act: np.ndarray,
+                  work: tuple | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """dx, dy, d2 [E, N, N] (robot j minus robot i) from px, py, act [E, N].
+
+    Inactive robots are parked far apart (x = _FAR * (1 + index)) and the diagonal of d2 is inf,
+    so ``d2 < r^2`` with r < 1 only holds between two different active robots and no pair mask
+    is needed. ``work``: optional ``pair_workspace`` buffers reused every step. Why: fresh
+    [E, N, N] arrays of a few 100 kB are mmapped and page-faulted on every step, which cost
+    about 5x the arithmetic itself.
+    """
+    n_ep, n = px.shape
+    dx, dy, d2, parked = work if work is not None else pair_workspace(n_ep, n)
+    np.copyto(parked, px)
+    if not act.all():
+        np.copyto(parked, np.broadcast_to(_FAR * (1.0 + np.arange(n)), px.shape), where=~act)
+    np.subtract(parked[:, None, :], parked[:, :, None], out=dx)  # [E, N, N]
+    np.subtract(py[:, None, :], py[:, :, None], out=dy)  # [E, N, N]
+    np.multiply(dx, dx, out=d2)
+    d2 += dy * dy
+    d2.reshape(n_ep, n * n)[:, ::n + 1] = np.inf  # no self pairs
+    return dx, dy, d2
+
+
+def separation_pairs(dx: np.ndarray, dy: np.ndarray, d2: np.ndarray,
                      n_avoid: int) -> tuple[np.ndarray, np.ndarray]:
-    """Separation push (unit gain) [E, N] x and y from the pair geometry, summed over pairs only.
+    """Separation push (unit gain) [E, N] x and y from ``pair_geometry``, summed over pairs only.
 
-    dx, dy, d2: [E, N, N] with dx[e, i, j] = x_j - x_i; valid: [E, N, N] sensed pairs (active,
-    off-diagonal). Equals ``flocking.separation_term`` over each robot's n_avoid nearest robots:
-    the kernel is zero beyond R_SEP, so only pairs closer than R_SEP matter, and a robot with at
-    most n_avoid of those has all of them among its n_avoid nearest. Only robots with more close
-    robots than n_avoid need a partial sort (rare), and the few close pairs are summed with
-    bincount instead of gathering n_avoid slots for every robot.
+    Equals ``flocking.separation_term`` over each robot's n_avoid nearest active robots: the
+    kernel is zero beyond R_SEP, so only pairs closer than R_SEP matter, and a robot with at most
+    n_avoid of those has all of them among its n_avoid nearest. Only robots with more close
+    robots than n_avoid need a partial sort (rare); the few close pairs are summed with bincount.
     """
     n_ep, n = d2.shape[:2]
     if n_avoid <= 0:
-        zero = np.zeros((n_ep, n))
-        return zero, zero
-    close = (d2 < R_SEP * R_SEP) & valid  # [E, N, N]
-    crowded = np.add.reduce(close.view(np.uint8), axis=-1, dtype=np.uint8) > n_avoid  # [E, N]
-    if crowded.any():  # keep only the n_avoid nearest of the crowded rows
-        ce, ci = np.nonzero(crowded)  # [R]
-        rows = np.where(close[ce, ci], d2[ce, ci], np.inf)  # [R, N]
-        keep = np.zeros(rows.shape, dtype=bool)
-        np.put_along_axis(keep, np.argpartition(rows, n_avoid - 1, axis=-1)[:, :n_avoid],
-                          True, axis=-1)
-        close[ce, ci] &= keep
-    pair = np.flatnonzero(close)  # [P] flat (e, i, j) of the contributing pairs
+        return np.zeros((n_ep, n)), np.zeros((n_ep, n))
+    pair = np.flatnonzero(d2 < R_SEP * R_SEP)  # [P] flat (e, i, j) of close pairs
     robot = pair // n  # [P] flat e * N + i
+    crowded = np.bincount(robot, minlength=n_ep * n) > n_avoid  # [E*N]
+    if crowded.any():  # keep only the n_avoid nearest of each crowded robot
+        rows = np.flatnonzero(crowded)  # [R]
+        near = np.argpartition(d2.reshape(n_ep * n, n)[rows], n_avoid - 1, axis=-1)[:, :n_avoid]
+        keep = np.ones(n_ep * n * n, dtype=bool)
+        keep.reshape(n_ep * n, n)[rows] = False
+        keep[(rows[:, None] * n + near).ravel()] = True  # [R, M] nearest of the crowded rows
+        pair = pair[keep[pair]]
+        robot = pair // n
     dist = np.maximum(np.sqrt(np.take(d2, pair)), 1e-9)  # [P]
     weight = np.clip(R_SEP / dist - 1.0, 0.0, W_SEP_MAX) / dist  # [P]
     sep_x = -np.bincount(robot, weights=weight * np.take(dx, pair), minlength=n_ep * n)  # [E*N]
@@ -247,77 +277,58 @@ def separation_pairs(dx: np.ndarray, dy: np.ndarray, d2: np.ndarray, valid: np.n
     return sep_x.reshape(n_ep, n), sep_y.reshape(n_ep, n)
 
 
-def pair_geometry(px: np.ndarray, py: np.ndarray, act: np.ndarray,
-                  work: tuple | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """dx, dy, d2 [E, N, N] (robot j minus robot i) and valid pairs [E, N, N] from px, py [E, N].
+def neighbour_mean(nbr_flat: np.ndarray, nbr_mask: np.ndarray) -> csr_matrix:
+    """Sparse averaging operator [E*N, E*N] over each robot's masked neighbour slots.
 
-    ``work``: optional preallocated (dx, dy, d2, tmp float [E, N, N], valid bool [E, N, N])
-    buffers reused every step. Why: fresh [E, N, N] arrays of a few 100 kB are mmapped and
-    page-faulted on every step, which cost 5x the arithmetic itself.
+    nbr_flat: [E*N, K] flat robot indices e * N + j; nbr_mask: [E*N, K]. (op @ x)[r] is the mean
+    of x over robot r's neighbours (0 without neighbours). Why: one C sparse product instead of
+    gathering [E*N, K, 4] neighbour copies.
     """
-    n_ep, n = px.shape
-    if work is None:
-        work = pair_workspace(n_ep, n)
-    dx, dy, d2, tmp, valid = work
-    np.subtract(px[:, None, :], px[:, :, None], out=dx)  # [E, N, N]
-    np.subtract(py[:, None, :], py[:, :, None], out=dy)  # [E, N, N]
-    np.multiply(dx, dx, out=d2)
-    np.multiply(dy, dy, out=tmp)
-    d2 += tmp
-    np.logical_and(act[:, :, None], act[:, None, :], out=valid)  # [E, N, N]
-    valid &= ~np.eye(n, dtype=bool)
-    return dx, dy, d2, valid
-
-
-def pair_workspace(n_ep: int, n: int) -> tuple[np.ndarray, ...]:
-    """Buffers for ``pair_geometry``: four float [E, N, N] and one bool [E, N, N]."""
-    return tuple(np.empty((n_ep, n, n)) for _ in range(4)) + (np.empty((n_ep, n, n), dtype=bool),)
+    rows, k = nbr_flat.shape
+    weight = nbr_mask / np.maximum(nbr_mask.sum(axis=-1, keepdims=True), 1.0)  # [E*N, K]
+    return csr_matrix((weight.ravel(), nbr_flat.ravel(), np.arange(0, rows * k + 1, k)),
+                      shape=(rows, rows))
 
 
 def fast_step(state: np.ndarray, q: np.ndarray, act: np.ndarray, act_next: np.ndarray,
-              nbr_flat: np.ndarray, nbr_mask: np.ndarray, gains: np.ndarray, impulse: np.ndarray,
-              pairs: tuple, dt: float, n_avoid: int) -> np.ndarray:
-    """One model step of every robot (law + walls + integration) on a packed state: -> state'.
+              nbr_op: csr_matrix, gains: np.ndarray, impulse: np.ndarray, pairs: tuple,
+              dt: float, n_avoid: int) -> np.ndarray:
+    """One model step of every robot (law + walls + integration) on x / y planes: -> state'.
 
-    state: [E, N, 4] (x, y, vx, vy); q: [E, N, 2] task vectors; act, act_next: [E, N];
-    nbr_flat: [E*N, K] neighbour slots as flat robot indices e * N + j; nbr_mask: [E*N, K];
-    gains: [E, 1, 5] (alignment, cohesion, separation, cruise, task); impulse: [E, N, 2];
-    pairs: ``pair_geometry`` of the state. Same dynamics as ``advance`` (to float rounding):
-    the law of ``flocking_acceleration`` written out on x / y planes, with the separation summed
-    over close pairs only (``separation_pairs``). Why: ~60 numpy calls per step on [E, N] planes
-    instead of gathers over [E, N, M, 2] slots and generic broadcasting.
+    state: [4, E, N] planes (x, y, vx, vy); q: [2, E, N] task vectors; act, act_next: [E, N];
+    nbr_op: ``neighbour_mean`` of the step's graph; gains: ``pack_gains`` [5, E, 1] (or
+    [5, E, N]); impulse: [2, E, N]; pairs: ``pair_geometry`` of the state. Same dynamics as
+    ``integrate(swarm_acceleration(...))`` to float rounding. Why planes: ~50 numpy calls per
+    step on contiguous [E, N] arrays instead of generic [..., K, 2] broadcasting and gathers.
     """
     n_ep, n = act.shape
-    px, py, vx, vy = state[..., 0], state[..., 1], state[..., 2], state[..., 3]  # [E, N]
-    flat = state.reshape(n_ep * n, 4)  # [E*N, 4]
-    rel = np.take(flat, nbr_flat, axis=0)  # [E*N, K, 4]; take: ~10x cheaper than fancy indexing
-    rel -= flat[:, None, :]  # neighbour minus own (p, v), in place
-    weight = nbr_mask / np.maximum(nbr_mask.sum(axis=-1, keepdims=True), 1.0)  # [E*N, K]
-    mean_rel = np.einsum("rk,rkf->rf", weight, rel).reshape(n_ep, n, 4)  # [E, N, 4]
+    px, py, vx, vy = state  # [E, N] each
+    has_nbr = nbr_op @ np.ones(n_ep * n)  # [E*N] 1 with neighbours, 0 without
+    mean = (nbr_op @ state.reshape(4, -1).T).T - state.reshape(4, -1) * has_nbr  # [4, E*N]
+    mean = mean.reshape(4, n_ep, n)  # neighbour mean minus own (p, v)
     sep_x, sep_y = separation_pairs(*pairs, n_avoid)  # [E, N] each
-    k_al, k_co, k_se, k_cr, k_task = (gains[..., k] for k in range(5))  # [E, 1] each
+    k_al, k_co, k_se, k_cr, k_task = gains  # [E, 1] each
 
     speed = np.sqrt(vx * vx + vy * vy)  # [E, N]
     cruise = np.where(speed > 1e-9, k_cr * (V_CRUISE - speed) / np.maximum(speed, 1e-9), 0.0)
-    qx, qy = q[..., 0], q[..., 1]  # [E, N]
-    arrive = V_CRUISE / np.maximum(np.sqrt(qx * qx + qy * qy), L_ARRIVE)  # [E, N]
+    arrive = V_CRUISE / np.maximum(np.sqrt(q[0] * q[0] + q[1] * q[1]), L_ARRIVE)  # [E, N]
     coh = k_co / L_COH  # [E, 1]
-    ax = (k_al * mean_rel[..., 2] + coh * mean_rel[..., 0] + k_se * sep_x + cruise * vx
-          + k_task * (arrive * qx - vx))  # [E, N]
-    ay = (k_al * mean_rel[..., 3] + coh * mean_rel[..., 1] + k_se * sep_y + cruise * vy
-          + k_task * (arrive * qy - vy))  # [E, N]
+    ax = (k_al * mean[2] + coh * mean[0] + k_se * sep_x + cruise * vx
+          + k_task * (arrive * q[0] - vx))  # [E, N]
+    ay = (k_al * mean[3] + coh * mean[1] + k_se * sep_y + cruise * vy
+          + k_task * (arrive * q[1] - vy))  # [E, N]
     scale = np.minimum(1.0, A_MAX / np.maximum(np.sqrt(ax * ax + ay * ay), 1e-9))  # [E, N]
-    wall = arena_containment_acceleration(state[..., :2])  # [E, N, 2]
-    vx2 = vx + dt * (ax * scale + wall[..., 0]) + impulse[..., 0]  # [E, N]
-    vy2 = vy + dt * (ay * scale + wall[..., 1]) + impulse[..., 1]  # [E, N]
-    limit = np.minimum(1.0, V_MAX / np.maximum(np.sqrt(vx2 * vx2 + vy2 * vy2), 1e-9))
-    limit = np.where(act & act_next, limit, 0.0)  # dropped robots stop
-    out = np.empty_like(state)  # [E, N, 4]
-    out[..., 2], out[..., 3] = vx2 * limit, vy2 * limit
-    out[..., :2] = state[..., :2] + (dt * V_REF) * out[..., 2:]
-    outside = (out[..., :2] < 0.0) | (out[..., :2] > 1.0)  # [E, N, 2]
-    np.clip(out[..., :2], 0.0, 1.0, out=out[..., :2])
-    out[..., 2:][outside] = 0.0  # a robot that hits a wall loses that velocity component
+    out = np.empty_like(state)  # [4, E, N]
+    new_v = out[2:]  # [2, E, N]
+    new_v[0] = vx + dt * (ax * scale + arena_containment_acceleration(px)) + impulse[0]
+    new_v[1] = vy + dt * (ay * scale + arena_containment_acceleration(py)) + impulse[1]
+    limit = np.minimum(1.0, V_MAX / np.maximum(np.sqrt(new_v[0] ** 2 + new_v[1] ** 2), 1e-9))
+    new_v *= np.where(act & act_next, limit, 0.0)  # speed limit; dropped robots stop
+    np.multiply(new_v, dt * V_REF, out=out[:2])
+    out[:2] += state[:2]
+    inside = (out[:2] >= 0.0) & (out[:2] <= 1.0)  # [2, E, N]
+    np.clip(out[:2], 0.0, 1.0, out=out[:2])
+    new_v *= inside  # a robot that hits a wall loses that velocity component
     return out
 
 
@@ -461,37 +472,42 @@ def simulate_episodes(cfg: PointMassConfig, *, task: str, n_robots: int, graph: 
     active = stacked["active"]  # [E, T, N]
     impulse = stacked["impulse"]  # [E, T, N, 2]
 
-    state = np.concatenate([pos, np.where(active[:, 0, :, None], vel, 0.0)], axis=-1)  # [E, N, 4]
+    vel = np.where(active[:, 0, :, None], vel, 0.0)
+    state = np.ascontiguousarray(np.moveaxis(np.concatenate([pos, vel], axis=-1), -1, 0))  # [4, E, N]
     out_state = np.empty((n_ep, steps, n, 4), dtype=np.float32)  # frames, cast as stored
     out_task = np.empty((n_ep, steps, n, 2), dtype=np.float32)
-    law_gains = np.concatenate([gains_arr, stacked["task_gain"][:, None]], axis=-1)[:, None]  # [E, 1, 5]
+    law_gains = np.concatenate([gains_arr, stacked["task_gain"][:, None]], axis=-1).T[:, :, None]
     offset = (np.arange(n_ep) * n)[:, None, None]  # [E, 1, 1] flat robot index of robot 0
     if graph_kind.dynamic:
         out_adj = np.empty((n_ep, steps, n, n), dtype=bool)
     else:  # fixed graph: slots once, masked by the active set per step, frames at the end
         static_idx, static_mask = neighbour_slots(static_adj, MAX_DEGREE)  # [E, N, K]
         nbr_flat = (static_idx + offset).reshape(n_ep * n, -1)  # [E*N, K]
+        static_mask = static_mask.reshape(n_ep * n, -1)  # [E*N, K]
         out_adj = (static_adj[:, None] & active[..., :, None] & active[..., None, :])  # [E, T, N, N]
+        nbr_op = neighbour_mean(nbr_flat, static_mask)
     constant_q = not task_spec.has_targets  # flocking: q is the same for every frame
-    q_all = task_spec.task_vectors(pos, targets) if constant_q else None  # [E, N, 2]
+    q = task_spec.task_vectors(pos, targets) if constant_q else None  # [E, N, 2]
     work = pair_workspace(n_ep, n)
     for t in range(steps):
         act = active[:, t]  # [E, N]
-        pairs = pair_geometry(state[..., 0], state[..., 1], act, work)  # dx, dy, d2, valid [E, N, N]
+        pairs = pair_geometry(state[0], state[1], act, work)  # dx, dy, d2 [E, N, N]
         if graph_kind.dynamic:  # mutual kNN from the same distances
-            knn_idx, knn_ok = nearest_slots(np.where(pairs[3], pairs[2], np.inf), KNN_K)  # [E, N, k]
+            knn_idx = np.argpartition(pairs[2], KNN_K - 1, axis=-1)[..., :KNN_K]  # [E, N, k]
+            knn_ok = np.take_along_axis(pairs[2], knn_idx, axis=-1) < _SENSED_D2  # [E, N, k]
             out_adj[:, t], nbr_mask = mutual_from_nearest(knn_idx, knn_ok, n)  # [E, N, N], [E, N, k]
-            nbr_flat = (knn_idx + offset).reshape(n_ep * n, -1)  # [E*N, k]
-            nbr_mask = nbr_mask.reshape(n_ep * n, -1)
-        else:
+            nbr_op = neighbour_mean((knn_idx + offset).reshape(n_ep * n, -1),
+                                    nbr_mask.reshape(n_ep * n, -1))
+        elif t == 0 or not np.array_equal(act, active[:, t - 1]):  # the active set changed
             act_flat = act.reshape(-1)  # [E*N]
-            nbr_mask = (static_mask.reshape(n_ep * n, -1) & act_flat[nbr_flat]
-                        & act_flat[:, None])  # [E*N, K]
-        q = q_all if constant_q else task_spec.task_vectors(state[..., :2], targets)  # [E, N, 2]
-        q = np.where(act[..., None], q, 0.0)  # [E, N, 2]
-        out_state[:, t], out_task[:, t] = state, q
-        state = fast_step(state, q, act, active[:, min(t + 1, steps - 1)], nbr_flat, nbr_mask,
-                          law_gains, impulse[:, t], pairs, cfg.dt, cfg.n_avoid)
+            nbr_op = neighbour_mean(nbr_flat, static_mask & act_flat[nbr_flat] & act_flat[:, None])
+        if not constant_q:
+            q = task_spec.task_vectors(np.moveaxis(state[:2], 0, -1), targets)  # [E, N, 2]
+        q_act = np.where(act[..., None], q, 0.0)  # [E, N, 2]
+        out_state[:, t], out_task[:, t] = np.moveaxis(state, 0, -1), q_act
+        state = fast_step(state, np.moveaxis(q_act, -1, 0), act, active[:, min(t + 1, steps - 1)],
+                          nbr_op, law_gains, np.moveaxis(impulse[:, t], -1, 0), pairs, cfg.dt,
+                          cfg.n_avoid)
 
     out_pos, out_vel = out_state[..., :2], out_state[..., 2:]  # [E, T, N, 2] views
     labels = collective_state(out_pos, out_vel, active, out_task, task)  # [E, T, 10]

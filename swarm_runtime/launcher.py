@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import gc
 import json
 import multiprocessing
 import os
@@ -171,6 +172,8 @@ class Launcher:
         server = subprocess.Popen([sys.executable, "-m", "swarm_runtime.server_node", str(run_dir), str(cfg.port)],
                                   env=env, stdout=self.logs[1], stderr=subprocess.STDOUT)
         self.procs.append(server)
+        gc.collect()
+        gc.freeze()  # objects built so far are never scanned again: the children's GC leaves their pages shared
         t_fork = time.monotonic()
         ctx = multiprocessing.get_context("fork")
         robots = []

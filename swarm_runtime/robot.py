@@ -36,6 +36,10 @@ SILENCE_S = 4.0
 """A robot that hears nothing from the server this long (after first contact) exits."""
 
 
+ZENOH_ROBOT_RUNTIME = "(rx: (handover: app), acc: (handover: app), net: (handover: app), app: (worker_threads: 1))"
+"""Zenoh runtime of a robot process (RON, the ZENOH_RUNTIME environment variable)."""
+
+
 class _Stop(Exception):
     """Leave the robot loop."""
 
@@ -330,6 +334,9 @@ def run_robot(me: int, cfg: RunConfig, port: int, agent, out_dir: str) -> None:
 
     torch.set_num_threads(1)
     os.environ["OMP_NUM_THREADS"] = "1"
+    # Small Zenoh runtime per robot (read when this child opens its first session): one worker
+    # thread, the other pools hand over to it; a robot moves a few hundred small messages a second.
+    os.environ.setdefault("ZENOH_RUNTIME", ZENOH_ROBOT_RUNTIME)
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
     try:

@@ -16,8 +16,8 @@ from test_runtime_support import swarm  # noqa: F401  (fixture)
 def test_robot_processes_match_batched_unroll(swarm):
     run = swarm("parity", "--robots", "4", "--graph", "ring", "--faults", "clean", "--steps", "25",
                 "--seed", "5")
-    rc, _, err = run.finish()
-    assert rc == 0, err[-2000:]
+    rc, out, err = run.finish()
+    assert rc == 0, out + err[-3000:]
     rec = load_record(run.out)
     assert rec.predicted.all()  # every robot predicted at every step
     ep = rec.episodes[0]

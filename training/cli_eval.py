@@ -228,6 +228,13 @@ def run(argv: Sequence[str] | None) -> int:
     out = Path(args.out)
     scales = np.asarray(QUANTITY_SCALES, dtype=np.float64)  # [10]
     say = (lambda msg: None) if args.no_progress else (lambda msg: print(f"[swarm-eval] {msg}", file=sys.stderr))
+    missing = [name for name in (cfg.label_split, *cfg.families) if name not in dataset.splits]
+    if missing:
+        raise UsageError(f"swarm-eval: error: dataset {args.data} has no split(s) {', '.join(missing)}")
+    try:  # the draws depend on the dataset only: refuse impossible budgets before any compute
+        draws = make_draws(DatasetSource(dataset, None, cfg.window_stride), cfg)
+    except ValueError as exc:
+        raise UsageError(f"swarm-eval: error: {exc}") from None
     keys = {rec.run_id: cache_key(rec.deploy_sha256, manifest_sha, cfg) for rec in records}
     cached_scores = {} if args.no_cache else {
         rec.run_id: load_scores(out / "cache" / f"{rec.run_id}.npz", keys[rec.run_id], cfg.families)
@@ -254,7 +261,6 @@ def run(argv: Sequence[str] | None) -> int:
         run_meta[rec.run_id] = {"method": rec.method, "seed": rec.seed, "path": str(rec.path.resolve()),
                                 "deploy_sha256": rec.deploy_sha256, "stage0_sha256": rec.stage0_sha256,
                                 "cache_key": key, "from_cache": cached}
-    draws = make_draws(DatasetSource(dataset, None, cfg.window_stride), cfg)
     results = {
         "config": cfg.to_dict(),
         "dataset": str(Path(args.data).resolve()),

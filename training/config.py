@@ -105,15 +105,17 @@ class Stage0Config(_Base):
 
     stage: ClassVar[str] = "stage0"
     seed: int = 0
-    epochs: int = 4  # paper does not fix it; 4 passes fit a few laptop minutes (docs/training.md)
+    epochs: int = 10  # paper does not fix it; 10 passes fit a few laptop minutes (docs/training.md)
     batch_size: int = 256  # windows per batch
     lr: float = 5e-4
     weight_decay: float = 1e-6  # Adam L2 (coupled), constant in stage 0
     grad_clip: float = 1.0
-    ema_start: float = 0.996  # target momentum, cosine-annealed to ema_end over all steps
-    ema_end: float = 1.0
-    variance_weight: float = 1.0  # weight of the std hinge that guards against collapse
+    ema_start: float = 0.99  # target momentum, cosine-annealed to ema_end over all steps; faster
+    ema_end: float = 0.999  # than I-JEPA's 0.996 -> 1 because stage 0 runs ~1k steps, not 100k
+    variance_weight: float = 1.0  # VICReg-style std hinge (guards against complete collapse)
     variance_floor: float = 1.0  # hinge target for the per-dimension embedding std
+    covariance_weight: float = 0.04  # VICReg off-diagonal covariance (guards against dimensional
+    # collapse: without it the hinge is met by scaling up one or two directions); 25:1 as VICReg
     context: int = 16  # frames per window
     horizons: tuple[int, ...] = (2, 4)
     max_train_episodes: int = 0  # 0 = all episodes of the train split
@@ -123,8 +125,8 @@ class Stage0Config(_Base):
         super().validate()
         if not 0.0 <= self.ema_start <= self.ema_end <= 1.0:
             raise ConfigError("need 0 <= ema_start <= ema_end <= 1")
-        if self.variance_weight < 0 or self.variance_floor <= 0:
-            raise ConfigError("variance_weight must be >= 0 and variance_floor > 0")
+        if self.variance_weight < 0 or self.variance_floor <= 0 or self.covariance_weight < 0:
+            raise ConfigError("variance_weight, covariance_weight must be >= 0 and variance_floor > 0")
 
 
 @dataclass(frozen=True)

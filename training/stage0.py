@@ -8,7 +8,8 @@ embeddings of o_{t+h}. Labels are never read.
 Collapse guard (see ``training.collapse``): (1) the target is an EMA copy of the online encoder
 with a stop-gradient (I-JEPA / BYOL), momentum cosine-annealed ``ema_start -> ema_end`` over all
 steps; (2) a VICReg-style variance hinge keeps each online embedding dimension's std above
-``variance_floor`` (weight ``variance_weight``); (3) per epoch the log records the mean
+``variance_floor`` (weight ``variance_weight``) and the VICReg covariance term decorrelates the
+dimensions (``covariance_weight``), against complete and dimensional collapse; (3) per epoch the log records the mean
 per-dimension std and the effective rank of online and target embeddings on the model-selection
 split, so a collapse (std -> 0, rank -> 1) is visible.
 
@@ -85,6 +86,20 @@ def ema_decay_at(cfg: Stage0Config, step: int, total_steps: int) -> float:
     return cfg.ema_end - (cfg.ema_end - cfg.ema_start) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
+def covariance_penalty(emb: torch.Tensor) -> torch.Tensor:
+    """VICReg covariance term: emb[M, D] -> sum of squared off-diagonal covariances / D (0 if M < 2).
+
+    Local to stage 0 (``training.collapse`` provides the variance hinge only): it decorrelates the
+    embedding dimensions so the std hinge cannot be met by one scaled-up direction.
+    """
+    if emb.shape[0] < 2:
+        return emb.sum() * 0.0
+    centred = emb - emb.mean(dim=0)  # [M, D]
+    cov = centred.t() @ centred / (emb.shape[0] - 1)  # [D, D]
+    off_diagonal = cov - torch.diag(torch.diagonal(cov))
+    return (off_diagonal * off_diagonal).sum() / emb.shape[1]
+
+
 def _observations(episode, obs: np.ndarray) -> dict[str, np.ndarray]:
     return {"obs": obs}  # [T, N, 10]; stage 0 trains the encoder, so nothing else is frozen
 
@@ -105,8 +120,11 @@ def batch_losses(model: Stage0Model, windows: WindowSet, n_robots: int, ids: np.
     with torch.no_grad():
         target_emb = model.target_encoder(obs_future).transpose(1, 2)  # [B, N, H, 64]
     jepa = mean_target_loss(pred, target_emb, active_ctx[:, -1], active_future)
-    hinge = variance_hinge(e_ctx[active_ctx], floor=cfg.variance_floor)  # e of active robot-frames [M, 64]
-    return {"total": jepa + cfg.variance_weight * hinge, "mean_target": jepa, "variance": hinge}
+    e_active = e_ctx[active_ctx]  # e of the active robot-frames [M, 64]
+    hinge = variance_hinge(e_active, floor=cfg.variance_floor)
+    covariance = covariance_penalty(e_active)
+    total = jepa + cfg.variance_weight * hinge + cfg.covariance_weight * covariance
+    return {"total": total, "mean_target": jepa, "variance": hinge, "covariance": covariance}
 
 
 @torch.no_grad()
@@ -186,6 +204,7 @@ def train_stage0(cfg: Stage0Config, dataset, out_dir: str | Path, *, progress: b
             "train_loss": sums["total"] / train.n_windows,
             "train_mean_target": sums["mean_target"] / train.n_windows,
             "train_variance_hinge": sums["variance"] / train.n_windows,
+            "train_covariance": sums["covariance"] / train.n_windows,
             "selection_loss": sel["total"],
             "selection_mean_target": sel["mean_target"],
             **_collapse_record(model, select),
@@ -215,5 +234,5 @@ def train_stage0(cfg: Stage0Config, dataset, out_dir: str | Path, *, progress: b
     return Stage0Result(run, final_path, cfg.epochs - start_epoch, summary)
 
 
-__all__ = ["Stage0Model", "Stage0Result", "train_stage0", "ema_decay_at", "batch_losses",
+__all__ = ["Stage0Model", "Stage0Result", "train_stage0", "ema_decay_at", "batch_losses", "covariance_penalty",
            "STAGE0_FILE", "RESUME_FILE", "LOG_FILE", "CONFIG_FILE"]

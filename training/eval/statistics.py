@@ -51,9 +51,12 @@ def sign_flip_p_value(deltas: np.ndarray, *, n_resamples: int = 100_000, seed: i
         raise ValueError("sign-flip test needs at least one seed")
     observed = abs(deltas.mean())
     if n <= EXACT_MAX_SEEDS:
-        # Bit b of pattern m decides the sign of seed b: all 2^n patterns, enumerated exactly.
-        bits = (np.arange(2**n, dtype=np.int64)[:, None] >> np.arange(n)) & 1  # [2^n, n]
-        null_means = np.abs((1 - 2 * bits) @ deltas) / n  # [2^n]
+        # All 2^n signed sums, built seed by seed (each step doubles the list: +d and -d), so
+        # memory is 2^n floats rather than a [2^n, n] sign matrix.
+        sums = np.zeros(1)
+        for d in deltas:
+            sums = np.concatenate([sums + d, sums - d])  # [2^(k+1)]
+        null_means = np.abs(sums) / n  # [2^n]
         extreme = null_means >= observed * (1.0 - _TIE_RTOL) - 1e-300
         return float(extreme.mean())
     # Paired samples: permuting within pairs is exactly a sign flip of their difference.
