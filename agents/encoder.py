@@ -13,7 +13,9 @@ class LocalEncoder(nn.Module):
     Only the first ``ENCODER_CHANNELS`` (= 7: position, velocity, task vector, active bit) channels
     are read. The episode clock (7) and the action channels (8, 9) are sliced away before the first
     layer, so they have no weights by construction and even NaN there cannot reach e.
-    Shape: 7 -> hidden -> hidden -> latent with GELU (25,792 parameters at paper widths).
+    Shape: 7 -> hidden -> hidden -> hidden -> hidden -> latent with GELU (58,816 parameters at
+    paper widths). It is frozen in stage 1 and its outputs are precomputed once, so its depth costs
+    nothing there; it carries most of the deployed capacity.
     """
 
     def __init__(self, cfg: AgentConfig) -> None:
@@ -21,6 +23,10 @@ class LocalEncoder(nn.Module):
         self.obs_dim = cfg.obs_dim
         self.net = nn.Sequential(
             nn.Linear(ENCODER_CHANNELS, cfg.hidden),
+            nn.GELU(),
+            nn.Linear(cfg.hidden, cfg.hidden),
+            nn.GELU(),
+            nn.Linear(cfg.hidden, cfg.hidden),
             nn.GELU(),
             nn.Linear(cfg.hidden, cfg.hidden),
             nn.GELU(),

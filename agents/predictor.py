@@ -12,13 +12,15 @@ class CollectivePredictor(nn.Module):
 
     First layer for token role k at horizon step s:
         u = W_h h + b + role[k] + horizon[s] (+ W_z sg(z_{s-1,k}) for s > 0)
-    then ReLU -> Linear(hidden, hidden) -> ReLU -> Linear(hidden, hidden) -> ReLU -> Linear(hidden, 65).
-    ReLU rather than GELU because this MLP runs on 2 x 17 tokens per robot and dominates the cost
-    of a training step; its activation passes are about a quarter cheaper than GELU's on CPU.
+    then ReLU -> Linear(hidden, 65): one hidden layer per role. The predictor runs on 2 x 17 tokens
+    per robot and dominates the cost of a stage-1 step, so its depth is what the 15-minute paper run
+    pays for; the capacity the paper's deployed count implies sits in the (frozen, precomputed)
+    encoder instead, where it costs nothing during stage 1.
+    ReLU rather than GELU: its activation passes are about a quarter cheaper than GELU's on CPU.
     The role and horizon embeddings enter as additive biases, so W_h h is computed once per robot
     and all 17 roles share one batched matmul per layer. The t+4 step reads the detached t+2 token
     of the same role (stop-gradient through the first prediction).
-    60,481 parameters at paper widths.
+    27,457 parameters at paper widths.
     """
 
     def __init__(self, cfg: AgentConfig) -> None:
@@ -31,10 +33,6 @@ class CollectivePredictor(nn.Module):
         self.horizon_embedding = nn.Parameter(torch.zeros(cfg.n_horizons, cfg.hidden))  # [2, 128]
         self.in_previous = nn.Linear(cfg.token_dim, cfg.hidden, bias=False)
         self.trunk = nn.Sequential(
-            nn.ReLU(),
-            nn.Linear(cfg.hidden, cfg.hidden),
-            nn.ReLU(),
-            nn.Linear(cfg.hidden, cfg.hidden),
             nn.ReLU(),
             nn.Linear(cfg.hidden, cfg.token_dim),
         )

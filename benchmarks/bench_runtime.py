@@ -149,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
         late = np.median([x["summary"]["late_command_share"] for x in rt])
         print(f"realtime N=16 ({rt_steps} steps x{repeats}): real-time factor {rtf:.3f} (target >= 1.0), "
               f"late commands {100 * late:.2f} % (target <= 1 %), server overruns "
-              f"{np.median([x['server']['tick_overruns'] for x in rt]):.0f} of {rt_steps * 4} ticks")
+              f"{np.median([x['server']['step_overruns'] for x in rt]):.0f} of {rt_steps} model steps")
         in_run = [x["summary"]["memory_latency_ms"] for x in rt]
         ls = [run_swarm(tmp / f"ls{r}", 16, "lockstep", ls16_steps) for r in range(repeats)]
         speed16 = np.median([x["summary"]["real_time_factor"] for x in ls])

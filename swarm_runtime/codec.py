@@ -14,7 +14,8 @@ from dataclasses import dataclass
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+"""2: state and command carry the model step (one round trip per 0.1 s step), not a control tick."""
 MEMORY_DIM = 64
 OBS_DIM = 10
 Z_SHAPE = (2, 17, 65)
@@ -107,19 +108,20 @@ def decode_memory(payload: bytes, rh: int, n_robots: int) -> Memory:
 
 @dataclass(frozen=True)
 class Command:
-    """Robot -> server: acceleration command (normalised units / s) for control tick ``tick``."""
+    """Robot -> server: acceleration command (normalised units / s) for model step ``step``, held for
+    the step's control ticks; ``model_step_fired``: the robot ran its agent step (not skipped)."""
 
     sender: int
     episode: int
-    tick: int
+    step: int
     acc: np.ndarray  # [2]
     model_step_fired: bool
 
 
-def encode_command(rh: int, sender: int, episode: int, tick: int, acc: np.ndarray,
+def encode_command(rh: int, sender: int, episode: int, step: int, acc: np.ndarray,
                    model_step_fired: bool) -> bytes:
     """Encode a command message."""
-    return msgpack.packb([SCHEMA_VERSION, "cmd", rh, sender, episode, tick, _f32(acc, 2),
+    return msgpack.packb([SCHEMA_VERSION, "cmd", rh, sender, episode, step, _f32(acc, 2),
                           bool(model_step_fired)], use_bin_type=True)
 
 
@@ -133,17 +135,18 @@ def decode_command(payload: bytes, rh: int, n_robots: int) -> Command:
 
 @dataclass(frozen=True)
 class State:
-    """Server -> robot ``sender`` (the addressee): what it senses at control tick ``tick``.
+    """Server -> robot ``sender`` (the addressee): what it senses at the boundary of model step ``step``
+    (-1: the pre-episode subscription round).
 
     obs: [10] own observation; neighbors: ids of current communication neighbours; rel_pos /
     rel_vel: [K, 2] their locally sensed offsets; avoid_rel_pos: [M, 2] physically sensed nearby
     robots (separation); listen: ids whose memories the robot should subscribe to (neighbours and
-    likely future neighbours); final: the episode (or run) ends after this tick.
+    likely future neighbours); final: the episode (or run) ends after this step.
     """
 
     sender: int
     episode: int
-    tick: int
+    step: int
     obs: np.ndarray
     neighbors: tuple[int, ...]
     rel_pos: np.ndarray
@@ -153,12 +156,12 @@ class State:
     final: bool
 
 
-def encode_state(rh: int, robot: int, episode: int, tick: int, obs: np.ndarray, neighbors,
+def encode_state(rh: int, robot: int, episode: int, step: int, obs: np.ndarray, neighbors,
                  rel_pos: np.ndarray, rel_vel: np.ndarray, avoid_rel_pos: np.ndarray, listen,
                  final: bool) -> bytes:
     """Encode a state message."""
     k = len(neighbors)
-    return msgpack.packb([SCHEMA_VERSION, "state", rh, robot, episode, tick, _f32(obs, OBS_DIM),
+    return msgpack.packb([SCHEMA_VERSION, "state", rh, robot, episode, step, _f32(obs, OBS_DIM),
                           [int(j) for j in neighbors], _f32(rel_pos, 2 * k), _f32(rel_vel, 2 * k),
                           _f32(avoid_rel_pos, np.size(avoid_rel_pos)), [int(j) for j in listen],
                           bool(final)], use_bin_type=True)

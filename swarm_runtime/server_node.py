@@ -1,10 +1,14 @@
 """The physics-server process on the bus: drives ``physics_server.server.SwarmEngine``.
 
-Per control tick it publishes ``state/<robot>`` (own observation, current neighbours, their
-locally sensed offsets, nearby robots for separation, memories to listen to) and collects
-``cmd/<robot>``. ``lockstep``: the tick advances when every live robot answered or the step
-deadline passed (sim time exact, runs repeatable). ``realtime``: ticks are paced to the wall
-clock at ``control_hz``; a command that misses its tick is late and the previous one is kept.
+One bus round trip per 0.1 s model step: at each model-step boundary it publishes ``state/<robot>``
+(own observation, current neighbours, their locally sensed offsets, nearby robots for separation,
+memories to listen to), collects one ``cmd/<robot>`` per live robot (a normalised planar
+acceleration, held for the step's control ticks: the engine anchors the velocity set-point at the
+boundary, and the 40 Hz position/velocity PID runs inside the engine), then advances the engine
+one model step (4 control ticks, 24 physics steps). ``lockstep``: the step advances when every
+live robot answered or the step deadline passed (sim time exact, runs repeatable). ``realtime``:
+the 240 Hz physics is paced to the wall clock tick by tick; a command that misses its deadline (one
+control period after the boundary) is late and the previous command is kept.
 A robot whose liveliness token disappears (or that never started) is deactivated in the world.
 The episode record is saved every ``SAVE_EVERY`` model steps, so a partial record stays valid.
 
@@ -30,7 +34,13 @@ from swarm_runtime.config import RunConfig
 SAVE_EVERY = 10
 AVOID_RADIUS = 0.12
 """Physically sensed range for separation, arena units (2 x the separation radius)."""
-REALTIME_MARGIN_S = 0.002
+
+
+def _sleep_until(t: float) -> None:
+    """Sleep until monotonic time ``t`` (no-op if it has passed)."""
+    dt = t - time.monotonic()
+    if dt > 0:
+        time.sleep(dt)
 
 
 class ServerNode:
@@ -48,14 +58,15 @@ class ServerNode:
         self.late_commands = 0
         self.missing_commands = 0
         self.expected_commands = 0
-        self.tick_overruns = 0
+        self.step_overruns = 0
         self.ticks = 0
         self.episodes_done: list[int] = []
         self.recorder_up = False
         self.aborted = ""
         self.wait_s = 0.0  # time spent collecting commands
         self.physics_s = 0.0  # time spent in the engine (apply + advance)
-        self.tick_waits: list[float] = []
+        self.step_waits: list[float] = []  # per model step: state out -> commands in, s
+        self.stepping_s = 0.0  # wall time of the stepping loops (episode resets excluded)
 
     def _on_cmd(self, sample) -> None:
         self.events.put(("cmd", sample.payload.to_bytes(), key_index(sample.key_expr)))
@@ -66,8 +77,8 @@ class ServerNode:
     def _on_alive(self, sample) -> None:
         self.events.put(("alive", str(sample.kind), key_index(sample.key_expr)))
 
-    def _drain(self, timeout: float, tick: int, episode: int, commands: dict) -> None:
-        """Handle one event (waiting up to ``timeout``); commands for ``tick`` go to ``commands``."""
+    def _drain(self, timeout: float, step: int, episode: int, commands: dict) -> None:
+        """Handle one event (waiting up to ``timeout``); commands for ``step`` go to ``commands``."""
         try:
             kind, payload, who = self.events.get(timeout=max(timeout, 0.0))
         except queue.Empty:
@@ -78,7 +89,7 @@ class ServerNode:
             if payload.endswith("DELETE"):
                 if who in self.alive:
                     self.alive.discard(who)
-                    self.deaths[who] = {"episode": episode, "tick": tick}
+                    self.deaths[who] = {"episode": episode, "step": step}
             elif who not in self.deaths:
                 self.alive.add(who)
                 self.ever_alive.add(who)
@@ -90,9 +101,9 @@ class ServerNode:
             return
         if who != cmd.sender:
             self.rejected["sender_mismatch"] = self.rejected.get("sender_mismatch", 0) + 1
-        elif cmd.episode == episode and cmd.tick == tick:
+        elif cmd.episode == episode and cmd.step == step:
             commands[cmd.sender] = cmd.acc
-        elif cmd.episode == episode and cmd.tick < tick:
+        elif cmd.episode == episode and cmd.step < step:
             self.late_commands += 1
 
     def run(self) -> None:
@@ -126,8 +137,12 @@ class ServerNode:
                         break
                     self.episodes_done.append(episode)
                 wall = time.monotonic() - t_run
-                stats = {"startup_s": startup_s, "wall_s": wall, "sim_s": sim_s,
-                         "real_time_factor": sim_s / wall if wall > 0 else None}
+                # Real-time factor over the stepping loops: sim time / the wall time it took; the
+                # episode resets and the pre-episode subscription round are outside simulated time.
+                stats = {"startup_s": startup_s, "wall_s": wall, "stepping_wall_s": self.stepping_s,
+                         "sim_s": sim_s,
+                         "real_time_factor": sim_s / self.stepping_s if self.stepping_s > 0 else None,
+                         "real_time_factor_with_resets": sim_s / wall if wall > 0 else None}
             finally:
                 self._control({"kind": "stop"})
                 self._write_stats(stats)
@@ -153,72 +168,75 @@ class ServerNode:
         return time.monotonic() - t0
 
     def _episode(self, engine, episode: int) -> float:
-        """Run one episode; returns its simulated seconds."""
+        """Run one episode (one bus round trip per model step); returns its simulated seconds."""
         cfg = self.cfg
         engine.reset(episode)
         for i in range(cfg.robots):
             if i not in self.alive:
                 engine.deactivate(i)
-        self._pre_episode_tick(engine, episode)
+        self._pre_episode_step(engine, episode)
         ep_dir = self.run_dir / "episodes"
         ep_dir.mkdir(parents=True, exist_ok=True)
-        period = 0.1 / cfg.ticks_per_step
-        n_ticks = cfg.steps * cfg.ticks_per_step
-        t_start = time.monotonic()
-        for tick in range(n_ticks):
+        period = 0.1 / cfg.ticks_per_step  # control tick, s
+        t_start = time.monotonic()  # wall time of the first model-step boundary
+        for step in range(cfg.steps):
             if not self.alive:  # nobody left to serve (all died, or the router went away)
-                self.aborted = f"no live robots at episode {episode}, tick {tick}"
+                self.aborted = f"no live robots at episode {episode}, step {step}"
                 self._save(engine, ep_dir / f"episode_{episode:03d}.npz")
-                return tick * period
+                self.stepping_s += time.monotonic() - t_start
+                return step * 0.1
             view = engine.observe()
-            self._publish_states(view, episode, tick, final=tick == n_ticks - 1)
-            commands: dict[int, np.ndarray] = {}
             t_wait = time.monotonic()
+            self._publish_states(view, episode, step, final=step == cfg.steps - 1)
+            commands: dict[int, np.ndarray] = {}
             if cfg.clock == "lockstep":
-                deadline = time.monotonic() + cfg.step_deadline_s
-                while not self.alive <= set(commands) and time.monotonic() < deadline:
-                    self._drain(deadline - time.monotonic(), tick, episode, commands)
+                deadline = t_wait + cfg.step_deadline_s
             else:
-                # Commands are due by the end of the tick, but never less than half a period after
-                # the state went out (after a physics overrun the robots still get time to answer).
-                apply_at = max(t_start + (tick + 1) * period - REALTIME_MARGIN_S, t_wait + 0.5 * period)
-                while time.monotonic() < apply_at:
-                    self._drain(apply_at - time.monotonic(), tick, episode, commands)
-                    if self.alive <= set(commands):
-                        break
-            while not self.events.empty():  # liveliness changes and stragglers of this tick
-                self._drain(0.0, tick, episode, commands)
+                # Due one control period after the boundary, but never less than half a period after
+                # the state went out (after an overrun the robots still get time to answer).
+                deadline = max(t_start + step * 0.1 + period, t_wait + 0.5 * period)
+            while not self.alive <= commands.keys():
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    break
+                self._drain(remaining, step, episode, commands)
+            while not self.events.empty():  # liveliness changes and stragglers of this step
+                self._drain(0.0, step, episode, commands)
             t_phys = time.monotonic()
             self.wait_s += t_phys - t_wait
-            self.tick_waits.append(t_phys - t_wait)
-            live = sorted(self.alive)
-            self.expected_commands += len(live)
-            self.missing_commands += sum(1 for i in live if i not in commands)
+            self.step_waits.append(t_phys - t_wait)
+            self.expected_commands += len(self.alive)
+            self.missing_commands += sum(1 for i in self.alive if i not in commands)
             active = engine.active  # [N] bool
             for i in range(cfg.robots):
                 if i not in self.alive and active[i]:
                     engine.deactivate(i)  # died (liveliness token gone): inactive from now on
+            # Missing commands keep the previous one (engine.apply: None -> keep).
             engine.apply({i: commands.get(i) for i in range(cfg.robots)})
-            engine.advance_control_tick()
+            if cfg.clock == "lockstep":
+                engine.advance_model_step()
+                self.ticks += cfg.ticks_per_step
+            else:  # 240 Hz physics paced to the wall clock: tick k starts no earlier than boundary + k/40 s
+                boundary = t_start + step * 0.1
+                for k in range(cfg.ticks_per_step):
+                    _sleep_until(boundary + k * period)
+                    engine.advance_control_tick()
+                    self.ticks += 1
+                if time.monotonic() > boundary + 0.1:
+                    self.step_overruns += 1  # the next state goes out late
+                _sleep_until(boundary + 0.1)
             self.physics_s += time.monotonic() - t_phys
-            self.ticks += 1
-            if cfg.clock == "realtime":
-                if time.monotonic() > t_start + (tick + 1) * period:
-                    self.tick_overruns += 1
-                else:
-                    time.sleep(max(0.0, t_start + (tick + 1) * period - time.monotonic()))
-            if (tick + 1) % cfg.ticks_per_step == 0:
-                step = (tick + 1) // cfg.ticks_per_step
-                q, u = engine.collective()
-                self.pub_progress.put(json.dumps({"kind": "step", "episode": episode, "step": step,
-                                                  "utility": u, "alive": len(self.alive),
-                                                  "wall_s": time.monotonic() - t_start}))
-                if step % SAVE_EVERY == 0 or step == cfg.steps:
-                    self._save(engine, ep_dir / f"episode_{episode:03d}.npz")
-        return n_ticks * period
+            q, u = engine.collective()
+            self.pub_progress.put(json.dumps({"kind": "step", "episode": episode, "step": step + 1,
+                                              "utility": u, "alive": len(self.alive),
+                                              "wall_s": time.monotonic() - t_start}))
+            if (step + 1) % SAVE_EVERY == 0 or step + 1 == cfg.steps:
+                self._save(engine, ep_dir / f"episode_{episode:03d}.npz")
+        self.stepping_s += time.monotonic() - t_start
+        return cfg.steps * 0.1
 
-    def _pre_episode_tick(self, engine, episode: int) -> None:
-        """Tick -1: every robot learns whom to listen to and answers once subscribed, so no memory
+    def _pre_episode_step(self, engine, episode: int) -> None:
+        """Step -1: every robot learns whom to listen to and answers once subscribed, so no memory
         of step 0 can be sent before its receivers subscribed."""
         self._publish_states(engine.observe(), episode, -1, final=False)
         commands: dict[int, np.ndarray] = {}
@@ -226,7 +244,8 @@ class ServerNode:
         while not self.alive <= set(commands) and time.monotonic() < deadline:
             self._drain(deadline - time.monotonic(), -1, episode, commands)
 
-    def _publish_states(self, view, episode: int, tick: int, final: bool) -> None:
+    def _publish_states(self, view, episode: int, step: int, final: bool) -> None:
+        """One state message per live robot for model step ``step`` (-1: pre-episode round)."""
         pos = view.obs[:, 0:2]  # [N, 2]
         active = view.active  # [N]
         adjacency = view.adjacency  # [N, N] bool
@@ -240,7 +259,7 @@ class ServerNode:
             if i not in self.alive:
                 continue
             nbrs = view.neighbors[i]
-            payload = codec.encode_state(self.rh, i, episode, tick, view.obs[i], nbrs.tolist(),
+            payload = codec.encode_state(self.rh, i, episode, step, view.obs[i], nbrs.tolist(),
                                          view.rel_pos[i], view.rel_vel[i], diff[i][near[i]].astype(np.float32),
                                          np.flatnonzero(listen[i]).tolist(), final)
             self.pub_state[i].put(payload)
@@ -256,10 +275,10 @@ class ServerNode:
                      late_commands=self.late_commands, missing_commands=self.missing_commands,
                      expected_commands=self.expected_commands, wait_s=self.wait_s,
                      physics_s=self.physics_s,
-                     tick_wait_ms={f"p{q}": float(np.percentile(self.tick_waits, q)) * 1e3 if self.tick_waits else None
+                     step_wait_ms={f"p{q}": float(np.percentile(self.step_waits, q)) * 1e3 if self.step_waits else None
                                    for q in (50, 90, 99, 100)},
-                     slow_ticks=[(i, round(w * 1e3, 1)) for i, w in enumerate(self.tick_waits) if w > 0.1][:20],
-                     tick_overruns=self.tick_overruns,
+                     slow_steps=[(i, round(w * 1e3, 1)) for i, w in enumerate(self.step_waits) if w > 0.1][:20],
+                     step_overruns=self.step_overruns,
                      rejected=self.rejected, deaths={str(k): v for k, v in self.deaths.items()},
                      never_started=never)
         path = self.run_dir / "server.json"

@@ -86,7 +86,7 @@ def summarize(rec: RunRecord) -> dict:
         "real_time_factor": srv.get("real_time_factor"),
         "wall_s": srv.get("wall_s"), "startup_s": srv.get("startup_s"),
         "late_command_share": srv.get("missing_commands", 0) / expected if expected else None,
-        "tick_overruns": srv.get("tick_overruns"),
+        "step_overruns": srv.get("step_overruns"),
         "dead_robots": srv.get("deaths", {}), "never_started": srv.get("never_started", []),
         "robots_without_stats": silent, "aborted": srv.get("aborted", ""),
     }
@@ -113,7 +113,7 @@ def format_summary(s: dict) -> str:
     if s["clock"] == "realtime":
         share = s["late_command_share"]
         lines.append(f"  real-time factor {s['real_time_factor'] or 0:.3f}, late commands "
-                     f"{100 * (share or 0):.2f} %, server tick overruns {s['tick_overruns']}")
+                     f"{100 * (share or 0):.2f} %, server step overruns {s['step_overruns']}")
     else:
         rtf = s["real_time_factor"]
         lines.append(f"  lockstep speed {rtf or 0:.2f}x real time, wait timeouts {s['lockstep_wait_timeouts']}")

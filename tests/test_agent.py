@@ -121,7 +121,8 @@ def test_paired_initialisation_is_bitwise_identical():
     # The anchor head (shared by both methods) depends only on the seed; the raw decoder is extra.
     anchor_cs, anchor_fr = AnchorHead(cfg, seed=7).state_dict(), AnchorHead(cfg, seed=7).state_dict()
     assert all(torch.equal(anchor_cs[k], anchor_fr[k]) for k in anchor_cs)
-    assert RawDecoder(cfg, seed=7).state_dict().keys() != anchor_cs.keys()
+    decoder = RawDecoder(cfg, seed=7).state_dict()
+    assert [v.shape for v in decoder.values()] != [v.shape for v in anchor_cs.values()]
 
 
 def test_training_heads_shapes_and_sizes():
@@ -132,4 +133,4 @@ def test_training_heads_shapes_and_sizes():
     assert mean_head(h).shape == (2, 3, 2, 64)
     assert decoder(torch.randn(2, 3, 2, 17, 65)).shape == (2, 3, 2, 17, 7)
     assert sum(p.numel() for p in decoder.parameters()) == 9_607  # the paper's raw decoder size
-    assert sum(p.numel() for p in anchor.parameters()) == 33_344
+    assert sum(p.numel() for p in anchor.parameters()) == 16_832

@@ -22,10 +22,10 @@ def test_state_command_prediction_round_trip():
     rel = np.arange(4, dtype=np.float32).reshape(2, 2)
     raw = codec.encode_state(RH, 2, 0, 7, np.ones(10), [1, 3], rel, -rel, np.zeros((1, 2)), [1, 3], False)
     st = codec.decode_state(raw, RH, 4)
-    assert st.neighbors == (1, 3) and st.tick == 7 and st.rel_pos.shape == (2, 2)
+    assert st.neighbors == (1, 3) and st.step == 7 and st.rel_pos.shape == (2, 2)
     np.testing.assert_array_equal(st.rel_vel, -rel)
     cmd = codec.decode_command(codec.encode_command(RH, 1, 0, 7, np.array([0.5, -1.0]), True), RH, 4)
-    assert cmd.model_step_fired and cmd.acc.tolist() == [0.5, -1.0]
+    assert cmd.model_step_fired and cmd.step == 7 and cmd.acc.tolist() == [0.5, -1.0]
     z = np.random.default_rng(1).standard_normal(codec.Z_SIZE).astype(np.float32)
     p = codec.decode_prediction(codec.encode_prediction(RH, 0, 0, 5, z, np.zeros(10), [1], [], np.zeros(64)), RH, 4)
     assert p.z_hat.shape == codec.Z_SHAPE and p.used == () and p.neighbors == (1,)

@@ -47,6 +47,9 @@ def parameter_counts(method: str, cfg: AgentConfig | None = None) -> dict[str, i
         "deployed": deployed,
         "deployed_with_probe": deployed + probe,
         "trainable_stage1": memory + predictor + anchor + decoder,
+        # The paper's "online trainable pretraining parameters" (139,137 = 123,713 deployed + a
+        # 15,424 anchor head) count the whole online branch, encoder included.
+        "online_paper_style": deployed + anchor + decoder,
         "training_only": training_only,
         "total": deployed + training_only,
     }
@@ -62,26 +65,31 @@ def describe_text(cfg: AgentConfig | None = None) -> str:
     paper = {
         "deployed": (PAPER_COUNTS["deployed"],) * 2,
         "deployed_with_probe": (PAPER_COUNTS["deployed_with_probe"],) * 2,
-        "trainable_stage1": (PAPER_COUNTS["trainable_stage1"]["cs-jepa"], PAPER_COUNTS["trainable_stage1"]["future-recon"]),
+        "online_paper_style": (PAPER_COUNTS["trainable_stage1"]["cs-jepa"], PAPER_COUNTS["trainable_stage1"]["future-recon"]),
         "raw_decoder": (0, PAPER_COUNTS["raw_decoder"]),
     }
     for key in ("encoder", "memory", "predictor", "anchor_head", "raw_decoder", "target_encoder",
-                "deployed", "deployed_with_probe", "trainable_stage1", "training_only", "total"):
+                "deployed", "deployed_with_probe", "trainable_stage1", "online_paper_style", "training_only",
+                "total"):
         ref = paper.get(key, ("", ""))
         rows.append(f"{key:<22}{counts['cs-jepa'][key]:>10,}{counts['future-recon'][key]:>14,}"
                     f"{ref[0] if ref[0] == '' else format(ref[0], ','):>10}{ref[1] if ref[1] == '' else format(ref[1], ','):>10}")
     deployed_diff = counts["cs-jepa"]["deployed"] - PAPER_COUNTS["deployed"]
-    trainable_diff = counts["cs-jepa"]["trainable_stage1"] - PAPER_COUNTS["trainable_stage1"]["cs-jepa"]
+    online_diff = counts["cs-jepa"]["online_paper_style"] - PAPER_COUNTS["trainable_stage1"]["cs-jepa"]
     rows.append("")
     rows.append(
         f"Both methods deploy {counts['cs-jepa']['deployed']:,} parameters "
         f"({deployed_diff:+,} vs the paper's 123,713). The paper does not give layer shapes; ours: encoder "
-        "7->128->128->64 (the clock and action channels have no weights), GRUCell([e, mean] 128 -> 64), "
-        "predictor W_h h + role + horizon (+ W_z sg(z_t+2)) -> 128 -> 128 -> 65."
+        "7->128->128->128->128->64 (the clock and action channels have no weights), GRUCell([e, mean] 128 -> 64), "
+        "predictor W_h h + role + horizon (+ W_z sg(z_t+2)) -> 128 -> 65. The predictor is kept to one hidden "
+        "layer because it runs on 2 x 17 tokens per robot and dominates a stage-1 step; the frozen, "
+        "precomputed encoder carries the capacity instead."
     )
     rows.append(
-        f"Stage-1 trainable ({trainable_diff:+,} vs 139,137) counts GRU + predictor + anchor head "
-        "([h, horizon one-hot] -> 128 -> 128 -> 64); the encoder and target encoder are frozen. "
+        f"The paper's 139,137 / 148,744 count the whole online branch (deployed + anchor head [+ decoder]); "
+        f"ours counted that way ('online_paper_style') differ by {online_diff:+,}, because our anchor head "
+        "([h, horizon one-hot] -> 128 -> 64) has 16,832 parameters against the paper's implied 15,424. "
+        "What stage 1 actually optimises ('trainable_stage1') excludes the frozen encoder. "
         "The raw decoder ([token, horizon one-hot] -> 128 -> 7, token-wise) matches the paper's 9,607 exactly, "
         "so Future-Recon adds the same 9,607 trainable parameters."
     )

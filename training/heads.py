@@ -38,8 +38,6 @@ class AnchorHead(nn.Module):
         self.net = nn.Sequential(
             nn.Linear(cfg.memory + cfg.n_horizons, cfg.hidden),
             nn.GELU(),
-            nn.Linear(cfg.hidden, cfg.hidden),
-            nn.GELU(),
             nn.Linear(cfg.hidden, cfg.latent),
         )
         initialize_parameters_(self, torch.Generator().manual_seed(int(seed) + _ANCHOR_STREAM))
