@@ -190,19 +190,24 @@ def bench_step(n_ep_loop: int, n_ep_batch: int, n: int, steps: int, repeats: int
 
     loop_steps, batch_steps = n_ep_loop * n * steps, n_ep_batch * n * steps
     sim_steps = sim_episodes * n * PointMassConfig().steps
-    rows = {}
-    for name, fn, work in (("python_loop", run_loop, loop_steps),
-                           ("numpy_per_robot_loop", run_numpy_loop, loop_steps),
-                           ("batched_advance", run_advance, batch_steps),
-                           ("batched_simulator_step", run_simulator_step, batch_steps),
-                           ("simulate_with_labels", sim, sim_steps)):
-        wall, cpu = [], []
-        for _ in range(repeats):
+    cases = (("python_loop", run_loop, loop_steps),
+             ("numpy_per_robot_loop", run_numpy_loop, loop_steps),
+             ("batched_advance", run_advance, batch_steps),
+             ("batched_simulator_step", run_simulator_step, batch_steps),
+             ("simulate_with_labels", sim, sim_steps))
+    # Interleaved repeats (every case once per round): load swings on the shared machine then hit
+    # the baseline and the batched runs alike instead of skewing the ratio.
+    wall = {name: [] for name, _, _ in cases}
+    cpu = {name: [] for name, _, _ in cases}
+    results = {}
+    for _ in range(repeats):
+        for name, fn, _ in cases:
             w0, c0 = time.perf_counter(), time.process_time()
-            result = fn()
-            wall.append(time.perf_counter() - w0)
-            cpu.append(time.process_time() - c0)
-        rows[name] = (work / float(np.median(wall)), work / float(np.median(cpu)), result)
+            results[name] = fn()
+            wall[name].append(time.perf_counter() - w0)
+            cpu[name].append(time.process_time() - c0)
+    rows = {name: (work / float(np.median(wall[name])), work / float(np.median(cpu[name])),
+                   results[name]) for name, _, work in cases}
     base_wall, base_cpu = rows["python_loop"][:2]
     print(f"[dynamics] N={n}, small world, median of {repeats}; loops: E={n_ep_loop}, batched "
           f"steps: E={n_ep_batch}, {steps} steps; simulate_episodes(): E={sim_episodes}, 200 steps "
@@ -300,7 +305,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=None, help="timing repeats (median)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
-    repeats = args.repeats or (1 if args.quick else 3)
+    repeats = args.repeats or (1 if args.quick else 5)
     if repeats < 1:
         parser.error("--repeats must be >= 1")
     if args.quick:

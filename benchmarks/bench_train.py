@@ -87,13 +87,16 @@ def step_flops(method: str, batch: int, n_robots: int, cfg: AgentConfig, context
     return 2.0 * macs_fwd_bwd
 
 
-def time_steps(model: Stage1Model, windows: WindowSet, n_robots: int, repeats: int) -> tuple[float, float]:
-    """Median seconds of one full training step and of one forward-only (evaluation) batch."""
+def time_steps(model: Stage1Model, windows: WindowSet, n_robots: int, repeats: int) -> dict[str, float]:
+    """Median seconds of a full training step, of a forward-only (evaluation) batch, and the median
+    matmul GFLOP/s measured right before each step (the machine is shared: interleaving makes the
+    ratio compare step and peak under the same load)."""
     objective = ObjectiveConfig()
     optimizer = torch.optim.Adam(model.trainable_parameters(), lr=5e-4, weight_decay=1e-7)
     rng = np.random.default_rng(0)
-    step_times, eval_times = [], []
+    step_times, eval_times, peaks = [], [], []
     for i in range(repeats + 1):
+        peak = matmul_gflops(1)
         ids = rng.choice(windows.groups[n_robots].n_windows, size=BATCH, replace=False)
         t0 = time.perf_counter()
         losses = batch_losses(model, windows, n_robots, ids, objective)
@@ -108,7 +111,9 @@ def time_steps(model: Stage1Model, windows: WindowSet, n_robots: int, repeats: i
         if i > 0:  # first iteration is warm-up
             step_times.append(t1 - t0)
             eval_times.append(t2 - t1)
-    return statistics.median(step_times), statistics.median(eval_times)
+            peaks.append(peak)
+    return {"step": statistics.median(step_times), "eval": statistics.median(eval_times),
+            "peak": statistics.median(peaks)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -124,15 +129,18 @@ def main(argv: list[str] | None = None) -> int:
     target_dim = (17, 65) if args.method == "cs-jepa" else (17, 7)
 
     peak = matmul_gflops(max(args.repeats, 5))
-    print(f"threads {args.threads}; dense fp32 matmul 2048^3: {peak:.1f} GFLOP/s (median of {max(args.repeats, 5)})")
+    print(f"threads {args.threads}; dense fp32 matmul 2048^3: {peak:.1f} GFLOP/s (median of {max(args.repeats, 5)}; "
+          f"re-measured before every timed step below)")
     model = Stage1Model(cfg, args.method, seed=0)
     for p in model.agent.encoder.parameters():
         p.requires_grad_(False)
     epoch_s = 0.0
-    total_flops, total_time = 0.0, 0.0
+    total_flops, total_time, peaks = 0.0, 0.0, []
     for n in SIZES:
         windows = synthetic_windows(n, 4, target_dim, seed=n)
-        step_s, eval_s = time_steps(model, windows, n, args.repeats)
+        timing = time_steps(model, windows, n, args.repeats)
+        step_s, eval_s, local_peak = timing["step"], timing["eval"], timing["peak"]
+        peaks.append(local_peak)
         flops = step_flops(args.method, BATCH, n, cfg)
         total_flops, total_time = total_flops + flops, total_time + step_s
         train_batches = math.ceil(TRAIN_EPISODES_PER_SIZE * WINDOWS_PER_EPISODE / BATCH)
@@ -140,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
         epoch_s += train_batches * step_s + eval_batches * eval_s
         print(f"N={n:>3} B={BATCH}: step {step_s * 1e3:7.1f} ms (fwd-only {eval_s * 1e3:6.1f} ms), "
               f"{flops / 1e9:6.2f} GFLOP/step -> {flops / step_s / 1e9:6.1f} GFLOP/s "
-              f"({flops / step_s / 1e9 / peak:.2f} of matmul peak)")
+              f"(matmul {local_peak:.1f} GFLOP/s alongside -> ratio {flops / step_s / 1e9 / local_peak:.2f})")
         if args.profile and n == max(SIZES):
             from torch.profiler import ProfilerActivity, profile
 
@@ -148,8 +156,9 @@ def main(argv: list[str] | None = None) -> int:
                 time_steps(model, windows, n, 1)
             print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=15))
     achieved = total_flops / total_time / 1e9
+    peak_alongside = statistics.median(peaks)
     print(f"stage-1 {args.method} step, both sizes: {achieved:.1f} GFLOP/s achieved; "
-          f"ratio to matmul peak {achieved / peak:.2f} (target >= 0.60)")
+          f"ratio to matmul measured alongside {achieved / peak_alongside:.2f} (target >= 0.60)")
     print(f"projected paper run: {epoch_s:.1f} s/epoch x {EPOCHS} epochs = {epoch_s * EPOCHS / 60:.1f} min "
           f"(target <= 15 min; excludes the one-off precompute, seconds)")
     return 0

@@ -165,6 +165,6 @@ def arena_containment_acceleration(pos: np.ndarray) -> np.ndarray:
     the world's term, added by the simulator (and usable by a robot that knows its position).
     """
     pos = np.asarray(pos, dtype=np.float64)
-    low = np.clip(WALL_MARGIN - pos, 0.0, None)  # [..., 2] depth into the low band
-    high = np.clip(pos - (1.0 - WALL_MARGIN), 0.0, None)  # [..., 2] depth into the high band
+    low = np.maximum(WALL_MARGIN - pos, 0.0)  # [..., 2] depth into the low band
+    high = np.maximum(pos - (1.0 - WALL_MARGIN), 0.0)  # [..., 2] depth into the high band
     return K_WALL * (low - high) / WALL_MARGIN

@@ -271,14 +271,15 @@ def separation_pairs(dx: np.ndarray, dy: np.ndarray, d2: np.ndarray,
         pair = pair[keep[pair]]
         robot = pair // n
     dist = np.maximum(np.sqrt(np.take(d2, pair)), 1e-9)  # [P]
-    weight = np.clip(R_SEP / dist - 1.0, 0.0, W_SEP_MAX) / dist  # [P]
+    weight = np.minimum(np.maximum(R_SEP / dist - 1.0, 0.0), W_SEP_MAX) / dist  # [P] (= clip)
     sep_x = -np.bincount(robot, weights=weight * np.take(dx, pair), minlength=n_ep * n)  # [E*N]
     sep_y = -np.bincount(robot, weights=weight * np.take(dy, pair), minlength=n_ep * n)  # [E*N]
     return sep_x.reshape(n_ep, n), sep_y.reshape(n_ep, n)
 
 
-def neighbour_mean(nbr_flat: np.ndarray, nbr_mask: np.ndarray) -> csr_matrix:
-    """Sparse averaging operator [E*N, E*N] over each robot's masked neighbour slots.
+def neighbour_mean(nbr_flat: np.ndarray, nbr_mask: np.ndarray) -> tuple[csr_matrix, np.ndarray]:
+    """Sparse averaging operator [E*N, E*N] over each robot's masked neighbour slots, and the
+    row sums [E*N] (1 for a robot with neighbours, 0 without).
 
     nbr_flat: [E*N, K] flat robot indices e * N + j; nbr_mask: [E*N, K]. (op @ x)[r] is the mean
     of x over robot r's neighbours (0 without neighbours). Why: one C sparse product instead of
@@ -286,25 +287,26 @@ def neighbour_mean(nbr_flat: np.ndarray, nbr_mask: np.ndarray) -> csr_matrix:
     """
     rows, k = nbr_flat.shape
     weight = nbr_mask / np.maximum(nbr_mask.sum(axis=-1, keepdims=True), 1.0)  # [E*N, K]
-    return csr_matrix((weight.ravel(), nbr_flat.ravel(), np.arange(0, rows * k + 1, k)),
-                      shape=(rows, rows))
+    op = csr_matrix((weight.ravel(), nbr_flat.ravel(), np.arange(0, rows * k + 1, k)),
+                    shape=(rows, rows))
+    return op, weight.sum(axis=-1)
 
 
 def fast_step(state: np.ndarray, q: np.ndarray, act: np.ndarray, act_next: np.ndarray,
-              nbr_op: csr_matrix, gains: np.ndarray, impulse: np.ndarray, pairs: tuple,
+              nbr_op: tuple[csr_matrix, np.ndarray], gains: np.ndarray, impulse: np.ndarray, pairs: tuple,
               dt: float, n_avoid: int) -> np.ndarray:
     """One model step of every robot (law + walls + integration) on x / y planes: -> state'.
 
     state: [4, E, N] planes (x, y, vx, vy); q: [2, E, N] task vectors; act, act_next: [E, N];
-    nbr_op: ``neighbour_mean`` of the step's graph; gains: ``pack_gains`` [5, E, 1] (or
+    nbr_op: ``neighbour_mean`` (operator, row sums) of the step's graph; gains: ``pack_gains`` [5, E, 1] (or
     [5, E, N]); impulse: [2, E, N]; pairs: ``pair_geometry`` of the state. Same dynamics as
     ``integrate(swarm_acceleration(...))`` to float rounding. Why planes: ~50 numpy calls per
     step on contiguous [E, N] arrays instead of generic [..., K, 2] broadcasting and gathers.
     """
     n_ep, n = act.shape
     px, py, vx, vy = state  # [E, N] each
-    has_nbr = nbr_op @ np.ones(n_ep * n)  # [E*N] 1 with neighbours, 0 without
-    mean = (nbr_op @ state.reshape(4, -1).T).T - state.reshape(4, -1) * has_nbr  # [4, E*N]
+    op, has_nbr = nbr_op  # [E*N, E*N], [E*N]
+    mean = (op @ state.reshape(4, -1).T).T - state.reshape(4, -1) * has_nbr  # [4, E*N]
     mean = mean.reshape(4, n_ep, n)  # neighbour mean minus own (p, v)
     sep_x, sep_y = separation_pairs(*pairs, n_avoid)  # [E, N] each
     k_al, k_co, k_se, k_cr, k_task = gains  # [E, 1] each
@@ -323,12 +325,13 @@ def fast_step(state: np.ndarray, q: np.ndarray, act: np.ndarray, act_next: np.nd
     new_v[0] = vx + dt * (ax * scale + arena_containment_acceleration(px)) + impulse[0]
     new_v[1] = vy + dt * (ay * scale + arena_containment_acceleration(py)) + impulse[1]
     limit = np.minimum(1.0, V_MAX / np.maximum(np.sqrt(new_v[0] ** 2 + new_v[1] ** 2), 1e-9))
-    new_v *= np.where(act & act_next, limit, 0.0)  # speed limit; dropped robots stop
+    new_v *= limit  # speed limit
+    np.copyto(new_v, 0.0, where=~(act & act_next))  # dropped robots stop (+0.0, as np.where)
     np.multiply(new_v, dt * V_REF, out=out[:2])
     out[:2] += state[:2]
     inside = (out[:2] >= 0.0) & (out[:2] <= 1.0)  # [2, E, N]
-    np.clip(out[:2], 0.0, 1.0, out=out[:2])
-    new_v *= inside  # a robot that hits a wall loses that velocity component
+    np.minimum(np.maximum(out[:2], 0.0, out=out[:2]), 1.0, out=out[:2])  # clip to the arena
+    np.copyto(new_v, 0.0, where=~inside)  # a robot that hits a wall loses that velocity component
     return out
 
 
@@ -476,7 +479,7 @@ def simulate_episodes(cfg: PointMassConfig, *, task: str, n_robots: int, graph: 
     state = np.ascontiguousarray(np.moveaxis(np.concatenate([pos, vel], axis=-1), -1, 0))  # [4, E, N]
     out_state = np.empty((n_ep, steps, n, 4), dtype=np.float32)  # frames, cast as stored
     out_task = np.empty((n_ep, steps, n, 2), dtype=np.float32)
-    law_gains = np.concatenate([gains_arr, stacked["task_gain"][:, None]], axis=-1).T[:, :, None]
+    law_gains = np.concatenate([gains_arr, stacked["task_gain"][:, None]], axis=-1).T[:, :, None]  # [5, E, 1]
     offset = (np.arange(n_ep) * n)[:, None, None]  # [E, 1, 1] flat robot index of robot 0
     if graph_kind.dynamic:
         out_adj = np.empty((n_ep, steps, n, n), dtype=bool)
@@ -489,11 +492,12 @@ def simulate_episodes(cfg: PointMassConfig, *, task: str, n_robots: int, graph: 
     constant_q = not task_spec.has_targets  # flocking: q is the same for every frame
     q = task_spec.task_vectors(pos, targets) if constant_q else None  # [E, N, 2]
     work = pair_workspace(n_ep, n)
+    knn_k = min(KNN_K, n - 1)  # small swarms have fewer candidates
     for t in range(steps):
         act = active[:, t]  # [E, N]
         pairs = pair_geometry(state[0], state[1], act, work)  # dx, dy, d2 [E, N, N]
         if graph_kind.dynamic:  # mutual kNN from the same distances
-            knn_idx = np.argpartition(pairs[2], KNN_K - 1, axis=-1)[..., :KNN_K]  # [E, N, k]
+            knn_idx = np.argpartition(pairs[2], knn_k - 1, axis=-1)[..., :knn_k]  # [E, N, k]
             knn_ok = np.take_along_axis(pairs[2], knn_idx, axis=-1) < _SENSED_D2  # [E, N, k]
             out_adj[:, t], nbr_mask = mutual_from_nearest(knn_idx, knn_ok, n)  # [E, N, N], [E, N, k]
             nbr_op = neighbour_mean((knn_idx + offset).reshape(n_ep * n, -1),
@@ -502,11 +506,11 @@ def simulate_episodes(cfg: PointMassConfig, *, task: str, n_robots: int, graph: 
             act_flat = act.reshape(-1)  # [E*N]
             nbr_op = neighbour_mean(nbr_flat, static_mask & act_flat[nbr_flat] & act_flat[:, None])
         if not constant_q:
-            q = task_spec.task_vectors(np.moveaxis(state[:2], 0, -1), targets)  # [E, N, 2]
+            q = task_spec.task_vectors(state[:2].transpose(1, 2, 0), targets)  # [E, N, 2]
         q_act = np.where(act[..., None], q, 0.0)  # [E, N, 2]
-        out_state[:, t], out_task[:, t] = np.moveaxis(state, 0, -1), q_act
-        state = fast_step(state, np.moveaxis(q_act, -1, 0), act, active[:, min(t + 1, steps - 1)],
-                          nbr_op, law_gains, np.moveaxis(impulse[:, t], -1, 0), pairs, cfg.dt,
+        out_state[:, t], out_task[:, t] = state.transpose(1, 2, 0), q_act
+        state = fast_step(state, q_act.transpose(2, 0, 1), act, active[:, min(t + 1, steps - 1)],
+                          nbr_op, law_gains, impulse[:, t].transpose(2, 0, 1), pairs, cfg.dt,
                           cfg.n_avoid)
 
     out_pos, out_vel = out_state[..., :2], out_state[..., 2:]  # [E, T, N, 2] views

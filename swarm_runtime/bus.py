@@ -33,6 +33,9 @@ def _base_config(mode: str) -> zenoh.Config:
     cfg.insert_json5("mode", json.dumps(mode))
     cfg.insert_json5("scouting/multicast/enabled", "false")
     cfg.insert_json5("scouting/gossip/enabled", "false")
+    # Loopback TCP, small messages: shared memory off saves ~16 MB of private memory per session
+    # (measured with psutil USS), ~1.7 GB at N = 108 robot processes.
+    cfg.insert_json5("transport/shared_memory/enabled", "false")
     return cfg
 
 

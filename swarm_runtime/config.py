@@ -25,8 +25,9 @@ class FaultConfig:
     ge_loss_good / ge_loss_bad: drop probability in the good / bad state.
     delay_steps: fixed delay in model steps added to every message.
     jitter_prob: probability that a message gets one extra step of delay (may reorder).
-    async_updates: each robot fires its model step on its own phase (a control tick inside the
-        model step, drawn per robot and episode) and skips a step with ``skip_prob``.
+    async_updates: each robot has its own phase (a control tick inside the model period, drawn
+        per robot and episode) that orders memory visibility (faults.py: a sender with an earlier
+        phase is visible in the same step), and skips a step with ``skip_prob``.
     skip_prob: probability that a robot skips its model step (async only).
     """
 
@@ -80,8 +81,11 @@ class RunConfig:
     """Everything one `swarm-run` needs; defaults are the paper's closed-loop settings.
 
     steps: model steps per episode (0.1 s each); ticks_per_step: control ticks per model step
-    (240 Hz physics, 40 Hz control -> 4); step_deadline_s: lockstep wait for a robot's command
-    or a receiver's expected memories; startup_timeout_s: how long the server waits for robots;
+    (240 Hz physics, 40 Hz position/velocity PID inside the server -> 4; the robots' controller acts
+    once per model step); step_deadline_s: lockstep wait for a robot's command
+    or a receiver's expected memories; command_deadline_s: realtime, how long after a model-step
+    boundary the robots' commands for that step are due (later ones are late, the previous command
+    is kept; in (0, 0.1), half a model step by default); startup_timeout_s: how long the server waits for robots;
     absent: robot ids the launcher deliberately never starts (fault injection: a robot that never
     comes up is reported, not waited for).
     """
@@ -102,6 +106,7 @@ class RunConfig:
     run_id: str = ""
     ticks_per_step: int = 4
     step_deadline_s: float = 2.0
+    command_deadline_s: float = 0.05
     startup_timeout_s: float = 30.0
     absent: tuple[int, ...] = ()
 
@@ -118,6 +123,8 @@ class RunConfig:
             raise ValueError("--episodes and --steps must be >= 1")
         if not 1 <= self.ticks_per_step <= 24:
             raise ValueError("ticks_per_step must lie in [1, 24]")
+        if not 0.0 < self.command_deadline_s < 0.1:
+            raise ValueError(f"--command-deadline {self.command_deadline_s} must lie in (0, 0.1) s")
         object.__setattr__(self, "absent", tuple(int(i) for i in self.absent))
         if any(not 0 <= i < self.robots for i in self.absent):
             raise ValueError(f"--absent {list(self.absent)}: robot ids must lie in [0, {self.robots})")

@@ -5,8 +5,9 @@ link's whole schedule for an episode is drawn from its own ``numpy`` stream seed
 ``SeedSequence([seed, episode, src, dst, salt])``, so compared controllers (and repeated runs)
 see the same faults whatever order messages arrive in.
 
-Timing model. Robot i fires its model step s at control tick ``s * ticks + phase_i`` (phase 0
-unless async updates are on). A memory sent at step s with delay d is usable by receiver i at its
+Timing model. Robot i's model step s belongs to control tick ``s * ticks + phase_i`` of the model
+period (phase 0 unless async updates are on); the runtime does one bus round trip per model step,
+so the phase is a logical order: it decides which same-step memories a receiver already sees. A memory sent at step s with delay d is usable by receiver i at its
 step ``release = s + d + (1 if phase_src >= phase_dst else 0)``: a clean link delivers h(s) for use
 at s + 1 (the contract's "neighbour mean at t uses h of t - 1"), and with async phases a sender that
 fires earlier inside the same model period is already visible.

@@ -58,7 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=0, help="router port (default: a free one)")
     p.add_argument("--task", default="flocking")
     p.add_argument("--graph", default="small_world")
-    p.add_argument("--deadline", type=float, default=2.0, help="lockstep wait per tick, seconds")
+    p.add_argument("--deadline", type=float, default=2.0, help="lockstep wait per model step, seconds")
+    p.add_argument("--command-deadline", type=float, default=0.05,
+                   help="realtime: commands are due this long after each model-step boundary, seconds")
     p.add_argument("--startup-timeout", type=float, default=30.0)
     p.add_argument("--absent", type=int, nargs="*", default=[],
                    help="fault injection: robot ids that are never started")
@@ -83,7 +85,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
                      clock=args.clock, episodes=args.episodes, steps=args.steps, seed=args.seed,
                      task=args.task, graph=args.graph, gui=args.gui,
                      agent=str(args.agent) if args.agent else None, port=args.port, run_id=run_id,
-                     step_deadline_s=args.deadline, startup_timeout_s=args.startup_timeout,
+                     step_deadline_s=args.deadline, command_deadline_s=args.command_deadline, startup_timeout_s=args.startup_timeout,
                      absent=tuple(args.absent))
 
 

@@ -2,17 +2,19 @@
 
 ``run_robot`` is the body of a process forked by the launcher after it built the agent and
 before any Zenoh session existed; it opens its own client session, declares its liveliness token
-and then reacts to the server's state messages:
+and then reacts to the server's state messages, one per 0.1 s model step (the 40 Hz position /
+velocity PID runs inside the physics server, which holds this robot's command for the step):
 
-- on every control tick: the nominal flocking law on the locally sensed neighbour offsets ->
-  acceleration command;
-- on the tick of its model step (phase from the fault model): the mean of the newest memory held
-  from each current live neighbour (fault filtered at this receiver; zero if none), one agent step
-  (batch 1, h carried continuously from 0 at episode start), publish the memory and the prediction.
+- the nominal flocking law on the locally sensed neighbour offsets -> acceleration command,
+  published first (it does not read the agent, so the server's physics overlaps the agent step);
+- unless the fault model skips this step: the mean of the newest memory held from each current
+  live neighbour (fault filtered at this receiver; zero if none), one agent step (batch 1, h
+  carried continuously from 0 at episode start), publish the memory and the prediction.
 
 In lockstep the robot first waits (up to the step deadline) until it holds every memory the fault
 model says is delivered by now, so runs are repeatable. It exits when the server says stop, when the
-server's liveliness token goes away, or when the server has been silent for ``SILENCE_S``.
+server's liveliness token goes away, or when the server has been silent for ``SILENCE_S``. The
+main thread blocks on its event queue (no polling loop beyond a 0.5 s silence check).
 """
 
 from __future__ import annotations
@@ -26,11 +28,13 @@ from pathlib import Path
 
 import numpy as np
 
+from physics_server.flocking import flocking_acceleration
 from swarm_runtime import codec
 from swarm_runtime.bus import Keys, closing, key_index, open_client
 from swarm_runtime.config import RunConfig
 from swarm_runtime.faults import FaultModel
 from swarm_runtime.inbox import MemoryInbox
+from swarm_runtime.stats import profiled
 
 SILENCE_S = 4.0
 """A robot that hears nothing from the server this long (after first contact) exits."""
@@ -64,6 +68,11 @@ class RobotNode:
         self.inbox: MemoryInbox | None = None
         self.faults: FaultModel | None = None
         self.h = torch.zeros(1, 1, 64)  # [B=1, N=1, 64]
+        # Preallocated agent inputs, refilled in place every step (no per-step tensor allocation).
+        self.obs_t = torch.zeros(1, 1, codec.OBS_DIM)  # [1, 1, 10]
+        self.nbar_t = torch.zeros(1, 1, codec.MEMORY_DIM)  # [1, 1, 64]
+        self.obs_np = self.obs_t.view(-1).numpy()  # [10] view of obs_t
+        self.nbar_np = self.nbar_t.view(-1).numpy()  # [64] view of nbar_t
         self.sent = 0
         self.link_totals: dict[int, dict] = {}
         self.latencies_us: list[int] = []
@@ -124,7 +133,7 @@ class RobotNode:
     def _warm_up(self) -> None:
         """One throw-away agent step and control call: first calls are slow (lazy init, page faults)."""
         with self.torch.inference_mode():
-            h = self.agent.step(self.torch.zeros(1, 1, codec.OBS_DIM), self.torch.zeros(1, 1, 64), self.h)
+            h = self.agent.step(self.obs_t, self.nbar_t, self.h)  # [1, 1, 64]
             self.agent.predict_collective(h)
         empty = np.zeros((0, 2), dtype=np.float32)
         self._control(codec.State(self.me, 0, 0, np.ones(codec.OBS_DIM, dtype=np.float32), (), empty, empty,
@@ -148,6 +157,8 @@ class RobotNode:
     def _handle(self, kind: str, payload, extra) -> None:
         if kind == "state":
             self._on_state_msg(payload)
+        elif kind == "think":  # a state acted on early (see _wait_for_expected)
+            self._think(payload)
         elif kind == "mem":
             self._on_mem_msg(payload, extra)
         elif kind == "control":
@@ -217,59 +228,73 @@ class RobotNode:
         self.latencies_us.extend(self.inbox.latencies_us)
         self.inbox = None
 
-    def _subscribe(self, listen, tick: int) -> None:
-        """Subscribe to new memory senders. One made on the pre-episode tick (-1) is in place before
-        anyone sends (the server starts tick 0 after every robot answered tick -1); one made later,
-        at model step s, ignores messages of steps <= s (they may or may not have raced in)."""
-        after = -1 if tick < 0 else tick // self.cfg.ticks_per_step
-        if tick < 0:  # new episode, new graph: drop the senders nobody asked us to listen to
+    def _subscribe(self, listen, step: int) -> None:
+        """Subscribe to new memory senders. One made on the pre-episode round (step -1) is in place
+        before anyone sends (the server starts step 0 after every robot answered step -1); one made
+        later, at model step s, ignores messages of steps <= s (they may or may not have raced in)."""
+        if step < 0:  # new episode, new graph: drop the senders nobody asked us to listen to
             for j in [j for j in self.subscribers if j not in listen]:
                 self.subscribers.pop(j).undeclare()
                 self.inbox.subscribed_after.pop(j, None)
         for j in listen:
             if j != self.me and j not in self.subscribers:
                 self.subscribers[j] = self.session.declare_subscriber(self.keys.mem(j), self._on_mem)
-                self.inbox.subscribed_after[j] = after
+                self.inbox.subscribed_after[j] = max(step, -1)
 
     def _on_state_msg(self, payload: bytes) -> None:
+        st = self._decode_state(payload)
+        if st is None:
+            return
+        if st.episode != self.episode:
+            self._start_episode(st.episode)
+        self._act(st)
+        self._think(st)
+
+    def _decode_state(self, payload: bytes) -> codec.State | None:
+        """Validated state addressed to this robot, or None (rejected and counted)."""
         try:
             st = codec.decode_state(payload, self.rh, self.cfg.robots)
         except codec.MessageRejected as exc:
             self._reject(exc.reason)
-            return
+            return None
         if st.sender != self.me:
             self._reject("sender_mismatch")
-            return
+            return None
         self.last_server, self.heard_server = time.monotonic(), True
-        if st.episode != self.episode:
-            self._start_episode(st.episode)
-        self._subscribe(st.listen, st.tick)
-        if st.tick < 0:  # pre-episode tick: subscriptions only, then acknowledge
-            self.pub_cmd.put(codec.encode_command(self.rh, self.me, st.episode, st.tick,
+        return st
+
+    def _act(self, st: codec.State) -> None:
+        """Subscriptions and the command of one state (step -1: acknowledge the subscriptions)."""
+        self._subscribe(st.listen, st.step)
+        if st.step < 0:
+            self.pub_cmd.put(codec.encode_command(self.rh, self.me, st.episode, st.step,
                                                   np.zeros(2, dtype=np.float32), False))
             return
-        step, sub_tick = divmod(st.tick, self.cfg.ticks_per_step)
-        self._current_step = step
-        fires = sub_tick == self.faults.phase(self.me) and step < self.cfg.steps
-        skip = fires and self.faults.skips(self.me, step)
         # The nominal controller does not read the agent, so the command goes out first and the
-        # server's physics overlaps this robot's model step (pipelining; results are unchanged).
+        # server's physics overlaps this robot's agent step (pipelining; results are unchanged).
         acc = self._control(st)
-        self.pub_cmd.put(codec.encode_command(self.rh, self.me, st.episode, st.tick, acc, fires and not skip))
-        if skip:
+        self.pub_cmd.put(codec.encode_command(self.rh, self.me, st.episode, st.step, acc,
+                                              not self.faults.skips(self.me, st.step)))
+
+    def _think(self, st: codec.State) -> None:
+        """The agent step of one state (after ``_act``), unless skipped."""
+        if st.step < 0 or st.step >= self.cfg.steps:
+            return
+        self._current_step = st.step
+        if self.faults.skips(self.me, st.step):
             self.skipped += 1
-        elif fires:
-            self._model_step(st, step)
+        else:
+            self._model_step(st, st.step)
 
     def _model_step(self, st: codec.State, step: int) -> None:
         torch = self.torch
         if self.cfg.clock == "lockstep":
             self._wait_for_expected(st.neighbors, step)
         nbar, used = self.inbox.neighbor_mean(st.neighbors, self.alive, step)  # [64]
+        np.copyto(self.obs_np, st.obs)  # into obs_t [1, 1, 10]
+        np.copyto(self.nbar_np, nbar)  # into nbar_t [1, 1, 64]
         with torch.inference_mode():
-            obs = torch.from_numpy(st.obs.copy()).view(1, 1, -1)  # [1, 1, 10]
-            nb = torch.from_numpy(nbar).view(1, 1, -1)  # [1, 1, 64]
-            self.h = self.agent.step(obs, nb, self.h)  # [1, 1, 64]
+            self.h = self.agent.step(self.obs_t, self.nbar_t, self.h)  # [1, 1, 64]
             z_hat = self.agent.predict_collective(self.h)  # [1, 1, 2, 17, 65]
         h_np = self.h.view(-1).numpy()  # [64]
         self.model_steps += 1
@@ -280,7 +305,11 @@ class RobotNode:
                                                   st.obs, st.neighbors, used, h_np))
 
     def _wait_for_expected(self, neighbors, step: int) -> None:
-        """Lockstep: process memories until every expected one is held or the deadline passes."""
+        """Lockstep: process memories until every expected one is held or the deadline passes.
+
+        A state of the next step that arrives meanwhile is acted on at once (its command does not
+        depend on the agent, so the server need not wait for this robot's memory chain); its agent
+        step is queued behind this one."""
         deadline = time.monotonic() + self.cfg.step_deadline_s
         deferred = []
         while self.inbox.missing(neighbors, self.alive, step):
@@ -293,7 +322,14 @@ class RobotNode:
             except queue.Empty:
                 continue
             if kind == "state":
-                deferred.append((kind, payload, extra))  # handled after this step
+                st = self._decode_state(payload)
+                if st is not None and st.episode == self.episode and st.step >= 0:
+                    self._act(st)
+                    deferred.append(("think", st, 0))
+                elif st is not None:  # a new episode: everything of it waits for this step
+                    deferred.append((kind, payload, extra))
+            elif kind == "think":
+                deferred.append((kind, payload, extra))
             else:
                 self._handle(kind, payload, extra)
         for item in deferred:
@@ -301,8 +337,6 @@ class RobotNode:
 
     def _control(self, st: codec.State) -> np.ndarray:
         """Nominal flocking law on the locally sensed neighbours -> acceleration [2]."""
-        from physics_server.flocking import flocking_acceleration
-
         if st.obs[6] < 0.5:
             return np.zeros(2, dtype=np.float32)
         k = len(st.neighbors)
@@ -339,7 +373,9 @@ def run_robot(me: int, cfg: RunConfig, port: int, agent, out_dir: str) -> None:
     os.environ.setdefault("ZENOH_RUNTIME", ZENOH_ROBOT_RUNTIME)
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
-    try:
-        RobotNode(me, cfg, port, agent, Path(out_dir)).run()
-    except (KeyboardInterrupt, ConnectionError):
-        pass
+    node = RobotNode(me, cfg, port, agent, Path(out_dir))
+    with profiled(Path(out_dir) / "robots" / f"{me}.prof", me == 0):
+        try:
+            node.run()
+        except (KeyboardInterrupt, ConnectionError):
+            pass

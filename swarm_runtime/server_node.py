@@ -7,8 +7,9 @@ acceleration, held for the step's control ticks: the engine anchors the velocity
 boundary, and the 40 Hz position/velocity PID runs inside the engine), then advances the engine
 one model step (4 control ticks, 24 physics steps). ``lockstep``: the step advances when every
 live robot answered or the step deadline passed (sim time exact, runs repeatable). ``realtime``:
-the 240 Hz physics is paced to the wall clock tick by tick; a command that misses its deadline (one
-control period after the boundary) is late and the previous command is kept.
+the 240 Hz physics is paced to the wall clock (boundary s at t0 + 0.1 s, control tick k of the
+step not before t0 + 0.1 s + k / 40 s); a command that misses its deadline (``command_deadline_s``
+after the boundary) is late and the previous command is kept.
 A robot whose liveliness token disappears (or that never started) is deactivated in the world.
 The episode record is saved every ``SAVE_EVERY`` model steps, so a partial record stays valid.
 
@@ -30,6 +31,7 @@ import numpy as np
 from swarm_runtime import codec
 from swarm_runtime.bus import Keys, closing, key_index, open_client
 from swarm_runtime.config import RunConfig
+from swarm_runtime.stats import profiled
 
 SAVE_EVERY = 10
 AVOID_RADIUS = 0.12
@@ -64,7 +66,7 @@ class ServerNode:
         self.recorder_up = False
         self.aborted = ""
         self.wait_s = 0.0  # time spent collecting commands
-        self.physics_s = 0.0  # time spent in the engine (apply + advance)
+        self.physics_s = 0.0  # time spent in the engine (advancing; realtime pacing sleeps excluded)
         self.step_waits: list[float] = []  # per model step: state out -> commands in, s
         self.stepping_s = 0.0  # wall time of the stepping loops (episode resets excluded)
 
@@ -178,7 +180,7 @@ class ServerNode:
         ep_dir = self.run_dir / "episodes"
         ep_dir.mkdir(parents=True, exist_ok=True)
         period = 0.1 / cfg.ticks_per_step  # control tick, s
-        t_start = time.monotonic()  # wall time of the first model-step boundary
+        t_start = t_boundary = time.monotonic()  # wall time of the first model-step boundary
         for step in range(cfg.steps):
             if not self.alive:  # nobody left to serve (all died, or the router went away)
                 self.aborted = f"no live robots at episode {episode}, step {step}"
@@ -192,9 +194,9 @@ class ServerNode:
             if cfg.clock == "lockstep":
                 deadline = t_wait + cfg.step_deadline_s
             else:
-                # Due one control period after the boundary, but never less than half a period after
-                # the state went out (after an overrun the robots still get time to answer).
-                deadline = max(t_start + step * 0.1 + period, t_wait + 0.5 * period)
+                # Due command_deadline_s after the boundary, but never less than half a control period
+                # after the state went out (after an overrun the robots still get time to answer).
+                deadline = max(t_start + step * 0.1 + cfg.command_deadline_s, t_wait + 0.5 * period)
             while not self.alive <= commands.keys():
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
@@ -215,24 +217,27 @@ class ServerNode:
             engine.apply({i: commands.get(i) for i in range(cfg.robots)})
             if cfg.clock == "lockstep":
                 engine.advance_model_step()
+                self.physics_s += time.monotonic() - t_phys
                 self.ticks += cfg.ticks_per_step
             else:  # 240 Hz physics paced to the wall clock: tick k starts no earlier than boundary + k/40 s
                 boundary = t_start + step * 0.1
                 for k in range(cfg.ticks_per_step):
                     _sleep_until(boundary + k * period)
+                    t_tick = time.monotonic()
                     engine.advance_control_tick()
+                    self.physics_s += time.monotonic() - t_tick
                     self.ticks += 1
                 if time.monotonic() > boundary + 0.1:
                     self.step_overruns += 1  # the next state goes out late
                 _sleep_until(boundary + 0.1)
-            self.physics_s += time.monotonic() - t_phys
+            t_boundary = time.monotonic()  # the wall time at which step + 1 begins
             q, u = engine.collective()
             self.pub_progress.put(json.dumps({"kind": "step", "episode": episode, "step": step + 1,
                                               "utility": u, "alive": len(self.alive),
                                               "wall_s": time.monotonic() - t_start}))
             if (step + 1) % SAVE_EVERY == 0 or step + 1 == cfg.steps:
                 self._save(engine, ep_dir / f"episode_{episode:03d}.npz")
-        self.stepping_s += time.monotonic() - t_start
+        self.stepping_s += t_boundary - t_start  # first boundary -> last boundary
         return cfg.steps * 0.1
 
     def _pre_episode_step(self, engine, episode: int) -> None:
@@ -297,7 +302,8 @@ def main(argv: list[str] | None = None) -> int:
     cfg = RunConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
     try:
-        ServerNode(cfg, int(argv[1]), run_dir).run()
+        with profiled(run_dir / "server.prof"):
+            ServerNode(cfg, int(argv[1]), run_dir).run()
     except (KeyboardInterrupt, ConnectionError):
         return 1
     return 0

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
+from pathlib import Path
+
 import numpy as np
 
 from physics_server.collective import QUANTITY_NAMES
@@ -9,6 +13,28 @@ from swarm_runtime import codec
 from swarm_runtime.record import RunRecord
 
 _Q = {name: i for i, name in enumerate(QUANTITY_NAMES)}
+
+
+PROFILE_ENV = "SWARM_RUN_PROFILE"
+"""Set to 1 to cProfile the server (RUN/server.prof) and robot 0 (RUN/robots/0.prof)."""
+
+
+@contextlib.contextmanager
+def profiled(path: Path, wanted: bool = True):
+    """cProfile the block into ``path`` (pstats format) when ``SWARM_RUN_PROFILE=1`` and ``wanted``."""
+    if not wanted or os.environ.get(PROFILE_ENV) != "1":
+        yield
+        return
+    import cProfile
+
+    prof = cProfile.Profile()
+    prof.enable()
+    try:
+        yield
+    finally:
+        prof.disable()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        prof.dump_stats(str(path))
 
 
 def memory_wire_bytes() -> int:

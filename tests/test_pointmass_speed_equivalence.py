@@ -111,3 +111,12 @@ def test_simulate_episodes_bit_identical_with_dropouts(task, graph):
                        rng=np.random.default_rng(seed))
         for name in EpisodeBatch.__dataclass_fields__:
             np.testing.assert_array_equal(getattr(batch, name)[row], getattr(one, name)[0], name)
+
+
+@pytest.mark.parametrize("n", [2, 3, 5])
+def test_tiny_mutual_knn_swarms(n):
+    """Fewer robots than k + 1: the kNN uses every other robot, degrees stay within bounds."""
+    b = simulate(PointMassConfig(steps=5), task="coverage", n_robots=n, graph="mutual_knn",
+                 n_episodes=2, rng=np.random.default_rng(n))
+    assert b.adjacency.sum(axis=-1).max() <= min(4, n - 1)
+    assert np.array_equal(b.adjacency[:, 0], mutual_knn_adjacency(b.positions[:, 0], b.active[:, 0]))

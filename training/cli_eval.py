@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
+from tqdm import tqdm
 
 from training.eval.pipeline import (
     EvalConfig,
@@ -35,6 +36,7 @@ from training.eval.pipeline import (
     score_run,
     summarise_runs,
 )
+from training.eval.budgets import union_of_draws
 from training.eval.reports import write_reports
 
 # Where a run records the stage-0 checkpoint it was trained from (sha256 of RUN's --stage0 file).
@@ -250,10 +252,13 @@ def run(argv: Sequence[str] | None) -> int:
         if scores is None:
             say(f"run {i + 1}/{len(records)} {rec.run_id} ({rec.method}, seed {rec.seed}): predicting and probing")
             source = DatasetSource(dataset, agents.pop(rec.run_id), cfg.window_stride)
-            try:
-                scores = score_run(source, cfg, scales)
-            except (EvalConfigError, ValueError) as exc:
-                raise UsageError(f"swarm-eval: error: run {rec.run_id}: {exc}") from None
+            n_episodes = len(union_of_draws(draws)) + sum(len(source.episodes(f)) for f in cfg.families)
+            with tqdm(total=n_episodes, desc=rec.run_id, unit="episode", file=sys.stderr, leave=False,
+                      disable=args.no_progress) as bar:
+                try:
+                    scores = score_run(source, cfg, scales, progress=lambda _msg: bar.update(1))
+                except (EvalConfigError, ValueError) as exc:
+                    raise UsageError(f"swarm-eval: error: run {rec.run_id}: {exc}") from None
             save_scores(cache_path, key, scores)
         say(f"run {i + 1}/{len(records)} {rec.run_id}: {'cached' if cached else 'scored'} "
             f"in {time.perf_counter() - start:.1f} s")

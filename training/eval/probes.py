@@ -14,7 +14,6 @@ tens of thousands of robot rows never has to be held as one design matrix:
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -125,14 +124,16 @@ def fit_ridge(stats: RidgeStats, alpha: float) -> RidgeProbe:
     gram[np.diag_indices_from(gram)] += alpha
     # The system is symmetric positive definite for alpha > 0; fall back to least squares if
     # rounding makes the Cholesky factorisation fail.
-    # Near-collinear token features make the Gram ill-conditioned; the ridge term keeps the solve
-    # well defined, so scipy's ill-conditioning warning carries no information here.
+    if not (np.isfinite(gram).all() and np.isfinite(rhs).all()):
+        raise ValueError("ridge probe features or labels contain NaN or inf")
+    # Cholesky: the system is symmetric positive definite for alpha > 0 (finiteness was checked
+    # above, so scipy's own check -- which dominated the solve time -- is skipped).  Rounding on a
+    # near-singular Gram can still break the factorisation; least squares is the fallback.
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", scipy.linalg.LinAlgWarning)
-            coef_std = scipy.linalg.solve(gram, rhs, assume_a="pos")  # [D, Q]
-    except (scipy.linalg.LinAlgError, ValueError):
-        coef_std = scipy.linalg.lstsq(gram, rhs)[0]
+        factor = scipy.linalg.cho_factor(gram, check_finite=False)
+        coef_std = scipy.linalg.cho_solve(factor, rhs, check_finite=False)  # [D, Q]
+    except scipy.linalg.LinAlgError:
+        coef_std = scipy.linalg.lstsq(gram, rhs, check_finite=False)[0]
     weight = coef_std / scale[:, None]  # [D, Q] back to raw feature units
     bias = mean_y - mean_x @ weight  # [Q]
     return RidgeProbe(weight=weight, bias=bias, feature_mean=mean_x, feature_scale=scale,
