@@ -42,7 +42,7 @@ from training.checkpointing import (
     restore_rng_state,
     write_log,
 )
-from training.config import Stage1Config, config_to_dict
+from training.config import ConfigError, Stage1Config, config_to_dict
 from training.heads import AnchorHead, RawDecoder
 from training.objectives import ObjectiveConfig, stage1_loss
 from training.selection import SelectionState, evaluate_split_loss
@@ -155,6 +155,8 @@ def train_stage1(cfg: Stage1Config, dataset, stage0_path: str | Path, out_dir: s
                                 f"{sel.best_epoch}); nothing to do")
 
     agent_cfg = AgentConfig.from_dict(stage0["agent_config"])
+    if tuple(cfg.horizons) != tuple(agent_cfg.horizons):
+        raise ConfigError(f"horizons {list(cfg.horizons)} differ from the stage-0 agent's {list(agent_cfg.horizons)}")
     model = Stage1Model(agent_cfg, cfg.method, cfg.seed)
     model.freeze_encoder(stage0["state"]["context_encoder"])
     target_encoder = LocalEncoder(agent_cfg)

@@ -152,8 +152,11 @@ def write_dataset(
     check_destination(out, force)  # fail fast, before spending time simulating
     check_registries(cfg)
     pm_cfg = resolve_pointmass_config(cfg)
+    simulate_batch = None
     if simulate is None:
-        from physics_server.pointmass import simulate
+        # One call per (split, task, N) group with one Generator per episode: rows are bit-identical
+        # to per-episode calls (tested in physics_server) and ~3x cheaper.
+        from physics_server.pointmass import simulate, simulate_episodes as simulate_batch
     plan = plan_splits(cfg)
     _preflight(pm_cfg, plan, simulate)
 
@@ -163,7 +166,7 @@ def write_dataset(
     except OSError as exc:
         raise DestinationError(f"cannot create a folder in {out.parent}: {exc.strerror}") from None
     try:
-        manifest = _generate_into(tmp, cfg, pm_cfg, plan, simulate, progress)
+        manifest = _generate_into(tmp, cfg, pm_cfg, plan, simulate, progress, simulate_batch)
         _commit(tmp, out, force)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -192,7 +195,7 @@ def _preflight(pm_cfg: Any, plan: dict[str, list[PlannedGroup]], simulate: Simul
 
 
 def _generate_into(tmp: Path, cfg: DataConfig, pm_cfg: Any, plan: dict[str, list[PlannedGroup]],
-                   simulate: SimulateFn, progress: bool) -> dict[str, Any]:
+                   simulate: SimulateFn, progress: bool, simulate_batch: Any = None) -> dict[str, Any]:
     """Simulate and write every group under `tmp`, then the manifest; return the manifest."""
     total = sum(len(g.episodes) for groups in plan.values() for g in groups)
     files: dict[str, dict[str, Any]] = {}
@@ -203,7 +206,7 @@ def _generate_into(tmp: Path, cfg: DataConfig, pm_cfg: Any, plan: dict[str, list
             groups_meta = []
             for group in plan[spec.name]:
                 bar.set_postfix_str(f"{spec.name}/{group.dirname}", refresh=False)
-                arrays = _simulate_group(group, cfg.steps, pm_cfg, simulate, bar)
+                arrays = _simulate_group(group, cfg.steps, pm_cfg, simulate, bar, simulate_batch)
                 group_dir = tmp / spec.name / group.dirname
                 group_dir.mkdir(parents=True)
                 for name, array in arrays.items():
@@ -243,13 +246,29 @@ def _generate_into(tmp: Path, cfg: DataConfig, pm_cfg: Any, plan: dict[str, list
 
 
 def _simulate_group(group: PlannedGroup, steps: int, pm_cfg: Any, simulate: SimulateFn,
-                    bar: tqdm) -> dict[str, np.ndarray]:
-    """Simulate a group's episodes one by one (own Generator each) into stacked [E, ...] arrays."""
+                    bar: tqdm, simulate_batch: Any = None) -> dict[str, np.ndarray]:
+    """Simulate a group's episodes (own Generator each) into stacked [E, ...] arrays.
+
+    With `simulate_batch` (physics_server.pointmass.simulate_episodes) the whole group is one call;
+    otherwise (an injected `simulate`, e.g. in tests) episodes are simulated one by one."""
     n_ep = len(group.episodes)
     arrays = {
         name: np.empty(field_shape(name, n_ep, steps, group.n_robots), dtype=dt)
         for name, (dt, _) in EPISODE_FIELDS.items()
     }
+    if simulate_batch is not None:
+        batch = simulate_batch(pm_cfg, task=group.task, n_robots=group.n_robots, graph=group.graph,
+                               rngs=[np.random.default_rng(meta.seed) for meta in group.episodes])
+        for name, dest in arrays.items():
+            value = np.asarray(getattr(batch, name))
+            if value.shape != dest.shape or value.dtype != dest.dtype:
+                raise RuntimeError(
+                    f"simulate_episodes() broke the EpisodeBatch contract: {name} is "
+                    f"{value.dtype}{list(value.shape)}, expected {dest.dtype}{list(dest.shape)}"
+                )
+            dest[...] = value
+        bar.update(n_ep)
+        return arrays
     for row, meta in enumerate(group.episodes):
         batch = simulate(pm_cfg, task=group.task, n_robots=group.n_robots, graph=group.graph,
                          n_episodes=1, rng=np.random.default_rng(meta.seed))
