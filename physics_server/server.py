@@ -7,32 +7,34 @@ A robot's command is the flocking law's normalised planar acceleration ``a``; th
 into a velocity set-point ``v_sp = v_t + a * model_dt`` (v_t: the velocity of the last model-step
 frame; clipped to ``v_max``) and the vectorised DSL PID tracks it.
 Contract: docs/contracts.md, section "Physics server engine"; model and figures: docs/physics.md.
+The configuration is ``physics_server.engine_config``, the view / record types are
+``physics_server.engine_record``; both are re-exported here.
 """
 
 from __future__ import annotations
 
 import math
-import numbers
-import zipfile
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, fields
-from pathlib import Path
 
 import numpy as np
 
 from physics_server import graphs
 from physics_server.collective import collective_state, utility
-from physics_server.crazyflie import params as cf
 from physics_server.crazyflie.control import VectorDSLPID
 from physics_server.crazyflie.world import CrazyflieWorld
+from physics_server.engine_config import EngineConfig
+from physics_server.engine_record import RECORD_FIELDS, EngineRecord, EngineView
 from physics_server.flocking import arena_containment_acceleration
 from physics_server.observation import build_observation
-from physics_server.pointmass import PointMassConfig
+from physics_server.pointmass_config import PointMassConfig
 from physics_server.tasks import get_task
-from physics_server.units import ARENA_SIDE_M, DT, V_MAX, V_REF
 
-_RATE_TOL = 1e-9
-_FIELD_TYPES = {"int": numbers.Integral, "float": numbers.Real, "bool": bool, "str": str}
+__all__ = [  # the engine and its helpers, plus the config and record types re-exported from here
+    "SwarmEngine", "spread_layout", "nearest_active", "EngineConfig", "EngineRecord", "EngineView",
+    "VEL_INTEGRAL_SHARE", "VEL_INTEGRAL_LEASH_M", "LAYOUT_SPACING", "N_SENSED", "LAYOUT_JITTER",
+    "LANDED_ALTITUDE_M",
+]
+
 VEL_INTEGRAL_SHARE = 0.1
 """Integral action on the planar velocity error as a share of the DSL position gain (Ki = 0.04 N/m).
 Without it rotor drag leaves a ~3 % steady speed lag; 0.1 removes it (to ~1 %) for ~5 % more overshoot
@@ -47,135 +49,6 @@ LAYOUT_JITTER = 0.2
 """Uniform start jitter per axis, as a fraction of the pitch (pairs stay >= 0.6 pitch apart)."""
 LANDED_ALTITUDE_M = 0.05
 """A deactivated drone whose descent set-point reached the ground cuts its motors below this height."""
-
-
-@dataclass(frozen=True)
-class EngineConfig:
-    """World-engine settings; defaults are the paper's closed-loop settings.
-
-    ``seed`` is the run seed; ``reset(episode_seed)`` draws an episode from (seed, episode_seed).
-    ``v_max`` is in normalised velocity units, ``arena_side_m`` / ``v_ref`` define the frame.
-    """
-
-    n_robots: int
-    task: str = "flocking"
-    graph: str = "small_world"
-    physics_hz: int = 240
-    control_hz: int = 40
-    model_dt: float = DT
-    altitude_m: float = 1.0
-    seed: int = 0
-    arena_side_m: float = ARENA_SIDE_M
-    v_ref: float = V_REF
-    v_max: float = V_MAX
-    walls: bool = True
-    drag: bool = True
-    landing_speed_mps: float = 0.5
-    gui: bool = False
-
-    def __post_init__(self) -> None:
-        for f in fields(self):  # types first, so a wrong type is one clear error, not a TypeError below
-            value, want = getattr(self, f.name), _FIELD_TYPES[f.type]
-            if not isinstance(value, want) or (isinstance(value, bool) and f.type != "bool"):
-                raise ValueError(f"engine config {f.name} must be {f.type}, got {value!r}")
-        if self.n_robots < 2:
-            raise ValueError(f"n_robots must be >= 2, got {self.n_robots}")
-        if self.physics_hz <= 0 or self.control_hz <= 0 or not self.model_dt > 0:
-            raise ValueError("physics_hz, control_hz and model_dt must be positive")
-        if self.physics_hz % self.control_hz:
-            raise ValueError(f"physics_hz {self.physics_hz} is not a whole multiple of control_hz {self.control_hz}")
-        ticks = self.model_dt * self.control_hz
-        if abs(ticks - round(ticks)) > _RATE_TOL or round(ticks) < 1:
-            raise ValueError(f"model_dt {self.model_dt} s is not a whole number of control ticks "
-                             f"at {self.control_hz} Hz")
-        if not (self.altitude_m > 2 * cf.COLLISION_HEIGHT and self.arena_side_m > 0 and self.v_ref > 0
-                and self.v_max > 0 and self.landing_speed_mps > 0):
-            raise ValueError("altitude_m, arena_side_m, v_ref, v_max and landing_speed_mps must be positive "
-                             "(altitude above the airframe)")
-        get_task(self.task)  # unknown names -> ValueError listing the known ones
-        kind = graphs.get_graph(self.graph)
-        if not kind.dynamic:  # e.g. the small world needs N >= 5: fail at configuration time
-            kind.build(self.n_robots, np.random.default_rng(0))
-
-    @classmethod
-    def from_dict(cls, values: Mapping) -> "EngineConfig":
-        """Build a config from a mapping; unknown keys are an error."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"unknown engine config key(s) {unknown}; known: {sorted(known)}")
-        return cls(**values)
-
-    @property
-    def physics_steps_per_tick(self) -> int:
-        """Physics steps per control tick (6 at 240/40)."""
-        return self.physics_hz // self.control_hz
-
-    @property
-    def ticks_per_model_step(self) -> int:
-        """Control ticks per model step (4 at 40 Hz, 0.1 s)."""
-        return int(round(self.model_dt * self.control_hz))
-
-    @property
-    def mps_per_unit(self) -> float:
-        """Metres per second of one normalised velocity unit."""
-        return self.v_ref * self.arena_side_m
-
-
-@dataclass
-class EngineView:
-    """One frame as the robots see it (see docs/contracts.md)."""
-
-    model_step: int
-    sim_time: float
-    obs: np.ndarray  # [N, 10] float32
-    active: np.ndarray  # [N] bool
-    adjacency: np.ndarray  # [N, N] bool
-    neighbors: list[np.ndarray]  # N x [k_i] int64
-    rel_pos: list[np.ndarray]  # N x [k_i, 2] float32
-    rel_vel: list[np.ndarray]  # N x [k_i, 2] float32
-    sensed_rel_pos: np.ndarray  # [N, M, 2] float32, the M nearest active robots (separation input)
-    sensed_mask: np.ndarray  # [N, M] bool
-
-
-_RECORD_FIELDS = ("positions", "velocities", "altitude_m", "commands", "active", "adjacency",
-                  "task_vectors", "quantities", "utility", "targets")
-
-
-@dataclass
-class EngineRecord:
-    """Per-model-step record of an episode (frame 0 = right after reset); shapes in the contract."""
-
-    positions: np.ndarray  # [T, N, 2] float32
-    velocities: np.ndarray  # [T, N, 2] float32
-    altitude_m: np.ndarray  # [T, N] float32
-    commands: np.ndarray  # [T, N, 2] float32
-    active: np.ndarray  # [T, N] bool
-    adjacency: np.ndarray  # [T, N, N] bool
-    task_vectors: np.ndarray  # [T, N, 2] float32
-    quantities: np.ndarray  # [T, 10] float32
-    utility: np.ndarray  # [T] float32
-    targets: np.ndarray  # [N, 2] float32
-
-    def save(self, path: str | Path) -> None:
-        """Write the arrays to an ``.npz`` file."""
-        np.savez(path, **asdict(self))
-
-    @classmethod
-    def load(cls, path: str | Path) -> "EngineRecord":
-        """Read a record written by ``save``; unreadable file or missing arrays -> ValueError."""
-        try:
-            data = np.load(path, allow_pickle=False)
-            if not isinstance(data, np.lib.npyio.NpzFile):
-                raise ValueError("not an .npz archive")
-            with data:
-                arrays = {name: data[name] for name in data.files}
-        except (OSError, EOFError, ValueError, zipfile.BadZipFile) as exc:
-            raise ValueError(f"{path}: cannot read engine record ({exc})") from None
-        missing = [name for name in _RECORD_FIELDS if name not in arrays]
-        if missing:
-            raise ValueError(f"{path}: not an engine record (missing {missing})")
-        return cls(**{name: arrays[name] for name in _RECORD_FIELDS})
 
 
 def spread_layout(n: int, task: str, rng: np.random.Generator, spacing: float = LAYOUT_SPACING) -> np.ndarray:
@@ -418,7 +291,7 @@ class SwarmEngine:
         """The episode so far, one frame per model step (numpy arrays, see ``EngineRecord``)."""
         self._require_episode()
         stacked = {name: np.stack([f[name] for f in self._frames])
-                   for name in _RECORD_FIELDS if name != "targets"}
+                   for name in RECORD_FIELDS if name != "targets"}
         return EngineRecord(targets=self._targets.astype(np.float32), **stacked)
 
     # -- lifetime ------------------------------------------------------------------------------
