@@ -1,8 +1,10 @@
 """Benchmark of the distributed runtime on this machine.
 
 Prints (medians over repeats):
-- realtime mode, N = 16: real-time factor and share of late commands (targets RTF >= 1, late <= 1 %);
-- lockstep speed at N = 16 (target >= 3x real time) and N = 108 (target >= 1x);
+- realtime mode, N = 16: real-time factor and share of late commands (targets RTF >= 1, late <= 1 %),
+  and the model steps whose physics overran the next boundary;
+- lockstep speed at N = 16 (target >= 3x real time) and N = 108 (target >= 1x), with the engine's
+  own time per model step (the bound no bus can beat);
 - memory latency p50 / p99 of the bus next to a raw UDP baseline on the same pattern (N processes,
   one 283 B memory per 0.1 s step to each of 4 ring neighbours, received by a callback thread and
   picked up by the main thread), target p99 within 3x; plus the latency measured inside real runs;
@@ -153,9 +155,10 @@ def main(argv: list[str] | None = None) -> int:
         in_run = [x["summary"]["memory_latency_ms"] for x in rt]
         ls = [run_swarm(tmp / f"ls{r}", 16, "lockstep", ls16_steps) for r in range(repeats)]
         speed16 = np.median([x["summary"]["real_time_factor"] for x in ls])
-        phys = np.median([x["server"]["physics_s"] / x["server"]["wall_s"] for x in ls])
+        phys = np.median([x["server"]["physics_s"] / x["server"]["stepping_wall_s"] for x in ls])
+        eng_ms = np.median([1e3 * x["server"]["physics_s"] / ls16_steps for x in ls])
         print(f"lockstep N=16 ({ls16_steps} steps x{repeats}): {speed16:.2f}x real time (target >= 3x); "
-              f"physics engine share of wall time {100 * phys:.0f} %")
+              f"physics engine share of wall time {100 * phys:.0f} % ({eng_ms:.1f} ms per model step)")
         for label, runs in (("N=16", ls),):
             print(f"start-up {label}: all robots alive {np.median([x['launch']['all_alive_s'] for x in runs]):.2f} s "
                   f"after the first fork ({np.median([x['launch']['since_launch_s'] for x in runs]):.2f} s after "
@@ -164,9 +167,12 @@ def main(argv: list[str] | None = None) -> int:
         if not args.skip_108:
             big = [run_swarm(tmp / f"big{r}", 108, "lockstep", ls108_steps) for r in range(1 if args.quick else 2)]
             speed108 = np.median([x["summary"]["real_time_factor"] for x in big])
-            phys = np.median([x["server"]["physics_s"] / x["server"]["wall_s"] for x in big])
+            phys = np.median([x["server"]["physics_s"] / x["server"]["stepping_wall_s"] for x in big])
+            eng_ms = np.median([1e3 * x["server"]["physics_s"] / ls108_steps for x in big])
+            wait_ms = np.median([x["server"]["step_wait_ms"]["p50"] for x in big])
             print(f"lockstep N=108 ({ls108_steps} steps): {speed108:.2f}x real time (target >= 1x); "
-                  f"physics engine share of wall time {100 * phys:.0f} %")
+                  f"physics engine share of wall time {100 * phys:.0f} % ({eng_ms:.1f} ms per model step; "
+                  f"engine-only bound {100.0 / eng_ms:.2f}x), state -> all commands p50 {wait_ms:.0f} ms")
             print(f"start-up N=108: all robots alive {np.median([x['launch']['all_alive_s'] for x in big]):.2f} s "
                   f"after the first fork (target < 10 s; {np.median([x['launch']['since_launch_s'] for x in big]):.2f} s "
                   f"after swarm-run start), total PSS "

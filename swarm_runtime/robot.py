@@ -23,6 +23,7 @@ import json
 import os
 import queue
 import signal
+import threading
 import time
 from pathlib import Path
 
@@ -63,6 +64,11 @@ class RobotNode:
         self.alive: set[int] = set(range(cfg.robots))
         self.subscribers: dict[int, object] = {}
         self.rejected: dict[str, int] = {}
+        # Memories are decoded and filed by the Zenoh callback thread itself (no hand-off to the main
+        # thread); ``lock`` guards the inbox, ``pending``, ``episode`` and ``rejected`` between them.
+        # The main thread is woken for memories only while it waits for one (``waiting``).
+        self.lock = threading.Lock()
+        self.waiting = False
         self.pending: list[codec.Memory] = []  # memories of a future episode, replayed at its start
         self.episode = -1
         self.inbox: MemoryInbox | None = None
@@ -78,6 +84,7 @@ class RobotNode:
         self.latencies_us: list[int] = []
         self.wait_timeouts = 0
         self.model_steps = 0
+        self.states = 0  # state messages accepted: one per model step (+1 pre-episode round)
         self.skipped = 0
         self.last_server = time.monotonic()
         self.heard_server = False
@@ -88,7 +95,12 @@ class RobotNode:
         self.events.put(("state", sample.payload.to_bytes(), 0))
 
     def _on_mem(self, sample) -> None:
-        self.events.put(("mem", sample.payload.to_bytes(), key_index(sample.key_expr)))
+        payload, sender = sample.payload.to_bytes(), key_index(sample.key_expr)
+        with self.lock:
+            self._on_mem_msg(payload, sender)
+            wake = self.waiting
+        if wake:
+            self.events.put(("mem_ready", None, 0))
 
     def _on_control(self, sample) -> None:
         self.events.put(("control", sample.payload.to_bytes(), 0))
@@ -100,7 +112,7 @@ class RobotNode:
         self.events.put(("server_alive", str(sample.kind), 0))
 
     def _reject(self, reason: str) -> None:
-        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1  # under lock or on the main thread
 
     # ----- main loop -----
     def run(self) -> None:
@@ -159,8 +171,8 @@ class RobotNode:
             self._on_state_msg(payload)
         elif kind == "think":  # a state acted on early (see _wait_for_expected)
             self._think(payload)
-        elif kind == "mem":
-            self._on_mem_msg(payload, extra)
+        elif kind == "mem_ready":  # a memory arrived while waiting (already filed)
+            pass
         elif kind == "control":
             self.last_server, self.heard_server = time.monotonic(), True
             try:
@@ -203,6 +215,10 @@ class RobotNode:
         self.inbox.offer(msg.sender, msg.step, msg.h, latency_us, self._current_step)
 
     def _start_episode(self, episode: int) -> None:
+        with self.lock:
+            self._start_episode_locked(episode)
+
+    def _start_episode_locked(self, episode: int) -> None:
         self._close_episode()
         self.episode = episode
         self.faults = FaultModel(self.cfg.fault, self.cfg.seed, episode, self.cfg.steps, self.cfg.ticks_per_step)
@@ -231,15 +247,22 @@ class RobotNode:
     def _subscribe(self, listen, step: int) -> None:
         """Subscribe to new memory senders. One made on the pre-episode round (step -1) is in place
         before anyone sends (the server starts step 0 after every robot answered step -1); one made
-        later, at model step s, ignores messages of steps <= s (they may or may not have raced in)."""
-        if step < 0:  # new episode, new graph: drop the senders nobody asked us to listen to
-            for j in [j for j in self.subscribers if j not in listen]:
-                self.subscribers.pop(j).undeclare()
-                self.inbox.subscribed_after.pop(j, None)
-        for j in listen:
-            if j != self.me and j not in self.subscribers:
-                self.subscribers[j] = self.session.declare_subscriber(self.keys.mem(j), self._on_mem)
+        later, at model step s, ignores messages of steps <= s (they may or may not have raced in).
+        The inbox learns of a subscription before it exists (callbacks may fire at once); Zenoh
+        declare / undeclare run without the lock (a callback in flight may be waiting for it)."""
+        dropped = []
+        with self.lock:
+            if step < 0:  # new episode, new graph: drop the senders nobody asked us to listen to
+                for j in [j for j in self.subscribers if j not in listen]:
+                    dropped.append(self.subscribers.pop(j))
+                    self.inbox.subscribed_after.pop(j, None)
+            new = [j for j in listen if j != self.me and j not in self.subscribers]
+            for j in new:
                 self.inbox.subscribed_after[j] = max(step, -1)
+        for sub in dropped:
+            sub.undeclare()
+        for j in new:
+            self.subscribers[j] = self.session.declare_subscriber(self.keys.mem(j), self._on_mem)
 
     def _on_state_msg(self, payload: bytes) -> None:
         st = self._decode_state(payload)
@@ -255,12 +278,15 @@ class RobotNode:
         try:
             st = codec.decode_state(payload, self.rh, self.cfg.robots)
         except codec.MessageRejected as exc:
-            self._reject(exc.reason)
+            with self.lock:
+                self._reject(exc.reason)
             return None
         if st.sender != self.me:
-            self._reject("sender_mismatch")
+            with self.lock:
+                self._reject("sender_mismatch")
             return None
         self.last_server, self.heard_server = time.monotonic(), True
+        self.states += 1
         return st
 
     def _act(self, st: codec.State) -> None:
@@ -290,7 +316,8 @@ class RobotNode:
         torch = self.torch
         if self.cfg.clock == "lockstep":
             self._wait_for_expected(st.neighbors, step)
-        nbar, used = self.inbox.neighbor_mean(st.neighbors, self.alive, step)  # [64]
+        with self.lock:
+            nbar, used = self.inbox.neighbor_mean(st.neighbors, self.alive, step)  # [64]
         np.copyto(self.obs_np, st.obs)  # into obs_t [1, 1, 10]
         np.copyto(self.nbar_np, nbar)  # into nbar_t [1, 1, 64]
         with torch.inference_mode():
@@ -312,7 +339,7 @@ class RobotNode:
         step is queued behind this one."""
         deadline = time.monotonic() + self.cfg.step_deadline_s
         deferred = []
-        while self.inbox.missing(neighbors, self.alive, step):
+        while self._still_missing(neighbors, step):
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 self.wait_timeouts += 1
@@ -332,8 +359,16 @@ class RobotNode:
                 deferred.append((kind, payload, extra))
             else:
                 self._handle(kind, payload, extra)
+        with self.lock:
+            self.waiting = False
         for item in deferred:
             self.events.put(item)
+
+    def _still_missing(self, neighbors, step: int) -> bool:
+        """Whether an expected memory is missing; if so, later arrivals wake the main thread."""
+        with self.lock:
+            self.waiting = bool(self.inbox.missing(neighbors, self.alive, step))
+            return self.waiting
 
     def _control(self, st: codec.State) -> np.ndarray:
         """Nominal flocking law on the locally sensed neighbours -> acceleration [2]."""
@@ -347,10 +382,12 @@ class RobotNode:
         return np.asarray(acc, dtype=np.float32)  # [2]
 
     def _write_stats(self) -> None:
-        self._close_episode()
+        with self.lock:
+            self._close_episode()
         lat = np.asarray(self.latencies_us, dtype=np.int64)
         stats = {
             "robot": self.me, "pid": os.getpid(), "sent": self.sent, "model_steps": self.model_steps,
+            "states": self.states,
             "skipped": self.skipped, "wait_timeouts": self.wait_timeouts, "rejected": self.rejected,
             "links": {str(j): v for j, v in sorted(self.link_totals.items())},
             "latency_us": lat.tolist()[-5000:],

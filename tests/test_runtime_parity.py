@@ -3,6 +3,8 @@ unroll (agents.unroll.unroll_sequence + predict_collective) of the recorded epis
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import torch
 
@@ -20,6 +22,11 @@ def test_robot_processes_match_batched_unroll(swarm):
     assert rc == 0, out + err[-3000:]
     rec = load_record(run.out)
     assert rec.predicted.all()  # every robot predicted at every step
+    # one bus round trip per model step: one state per step (+ the pre-episode round), 4 ticks each
+    server = json.loads((run.out / "server.json").read_text())
+    assert server["ticks"] == 4 * 25 and server["expected_commands"] == 4 * 25
+    for i in range(4):
+        assert json.loads((run.out / "robots" / f"{i}.json").read_text())["states"] == 25 + 1
     ep = rec.episodes[0]
     steps = rec.config.steps
     # the observations the robots stepped are the recorded episode's frames 0..T-1

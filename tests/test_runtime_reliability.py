@@ -126,3 +126,19 @@ def test_ctrl_c_stops_every_process(swarm):
     everyone = [pids["router"], pids["server"], *pids["robots"].values()]
     assert not any(pid_alive(p) for p in everyone)
     assert load_record(run.out).episodes  # the partial record is still readable
+
+
+def test_realtime_clock_paces_model_steps_and_counts_late_commands(swarm):
+    run = swarm("rt", "--robots", "4", "--faults", "loss", "--clock", "realtime", "--steps", "20")
+    rc, _, err = run.finish()
+    assert rc == 0, err[-2000:]
+    server = json.loads((run.out / "server.json").read_text())
+    assert server["ticks"] == 4 * 20 and server["expected_commands"] == 4 * 20
+    # paced: the 20 steps cannot take less than their 2 s of simulated time
+    assert server["stepping_wall_s"] >= 2.0 and server["real_time_factor"] <= 1.0
+    assert 0 <= server["missing_commands"] <= server["expected_commands"]
+    assert server["step_overruns"] >= 0 and server["late_commands"] >= 0
+    summary = run.summary()
+    assert summary["clock"] == "realtime" and 0.0 <= summary["late_command_share"] <= 1.0
+    rec = load_record(run.out)
+    assert rec.episodes[0]["positions"].shape[0] == 20 + 1  # frame 0 + one frame per model step
