@@ -185,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
     u50, u99 = np.median([a for a, _ in u]), np.median([b for _, b in u])
     print(f"memory latency pattern (16 processes, 4 neighbours, 10 Hz): Zenoh p50 {z50:.2f} ms p99 {z99:.2f} ms; "
           f"raw UDP p50 {u50:.2f} ms p99 {u99:.2f} ms; p99 ratio {z99 / u99:.2f} (target <= 3)")
-    print("memory latency inside realtime N=16 runs (until the robot's main loop picks it up): "
+    print("memory latency inside realtime N=16 runs (send -> filed in the receiver's inbox by its Zenoh callback): "
           f"p50 {np.median([x['p50'] for x in in_run]):.2f} ms, p99 {np.median([x['p99'] for x in in_run]):.2f} ms")
     print(f"load average at end {os.getloadavg()[0]:.1f}")
     return 0

@@ -9,12 +9,10 @@ Prints, in one run:
    batches per swarm size (120 train episodes x 181 windows, half N = 10, half N = 18) plus the
    model-selection pass (30 episodes, forward only), plus the one-off precompute (target <= 15 min).
 
-FLOPs are counted analytically (2 FLOPs per multiply-add) over the matmuls only: GRU input
-projection of the frozen embeddings, per-frame fused [W_ih_mean; W_hh] projection and the
-neighbour-mean bmm, the role-conditioned predictor (17 tokens x 2 horizons), the anchor head and
-(Future-Recon) the raw decoder. Backward = 2x forward (input and weight gradients) for every matmul
-except the projection of the frozen embeddings (weight gradient only). Elementwise work (GELU,
-gates, losses, Adam) is not counted, so the ratio is a lower bound on matmul efficiency.
+FLOPs are counted by torch.utils.flop_counter.FlopCounterMode over one real forward + backward
+step of the model (matmul-family ops: mm, addmm, bmm, baddbmm; 2 FLOPs per multiply-add).
+Elementwise work (GELU, gates, losses, Adam) is not counted, so the ratio is a lower bound on
+matmul efficiency.
 
 Usage: python benchmarks/bench_train.py [--method cs-jepa|future-recon] [--repeats 5] [--profile]
 """
@@ -74,17 +72,18 @@ def synthetic_windows(n_robots: int, n_episodes: int, target_dim: tuple[int, int
     return WindowSet({n_robots: group}, 16, (2, 4))
 
 
-def step_flops(method: str, batch: int, n_robots: int, cfg: AgentConfig, context: int = 16) -> float:
-    """Analytic forward+backward FLOPs of one training step (see the module docstring)."""
-    r, hid, lat, mem, tok, k, h = batch * n_robots, cfg.hidden, cfg.latent, cfg.memory, cfg.token_dim, cfg.n_tokens, cfg.n_horizons
-    gates = 3 * mem
-    e_projection = r * context * lat * gates
-    recurrent = r * (context - 1) * mem * 2 * gates + batch * (context - 1) * n_robots * n_robots * gates
-    predictor = r * mem * hid + r * h * k * (hid * hid * 2 + hid * tok) + r * (h - 1) * k * tok * hid
-    anchor = r * h * ((mem + h) * hid + hid * hid + hid * lat)
-    decoder = r * h * k * ((tok + h) * hid + hid * 7) if method == "future-recon" else 0
-    macs_fwd_bwd = 2 * e_projection + 3 * (recurrent + predictor + anchor + decoder)
-    return 2.0 * macs_fwd_bwd
+def step_flops(model: Stage1Model, windows: WindowSet, n_robots: int) -> float:
+    """FLOPs of one training step (forward + backward), counted by torch's FlopCounterMode on the
+    real model, so the count follows the architecture instead of a hand formula."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    ids = np.arange(BATCH) % windows.groups[n_robots].n_windows
+    counter = FlopCounterMode(display=False)
+    with counter:
+        losses = batch_losses(model, windows, n_robots, ids, ObjectiveConfig())
+        losses["total"].backward()
+    model.zero_grad(set_to_none=True)
+    return float(counter.get_total_flops())
 
 
 def time_steps(model: Stage1Model, windows: WindowSet, n_robots: int, repeats: int) -> dict[str, float]:
@@ -141,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
         timing = time_steps(model, windows, n, args.repeats)
         step_s, eval_s, local_peak = timing["step"], timing["eval"], timing["peak"]
         peaks.append(local_peak)
-        flops = step_flops(args.method, BATCH, n, cfg)
+        flops = step_flops(model, windows, n)
         total_flops, total_time = total_flops + flops, total_time + step_s
         train_batches = math.ceil(TRAIN_EPISODES_PER_SIZE * WINDOWS_PER_EPISODE / BATCH)
         eval_batches = math.ceil(SELECTION_EPISODES_PER_SIZE * WINDOWS_PER_EPISODE / BATCH)

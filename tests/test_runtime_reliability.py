@@ -129,11 +129,11 @@ def test_ctrl_c_stops_every_process(swarm):
 
 
 def test_realtime_clock_paces_model_steps_and_counts_late_commands(swarm):
-    run = swarm("rt", "--robots", "4", "--faults", "loss", "--clock", "realtime", "--steps", "20")
+    run = swarm("rt", "--robots", "5", "--faults", "loss", "--clock", "realtime", "--steps", "20")
     rc, _, err = run.finish()
     assert rc == 0, err[-2000:]
     server = json.loads((run.out / "server.json").read_text())
-    assert server["ticks"] == 4 * 20 and server["expected_commands"] == 4 * 20
+    assert server["ticks"] == 4 * 20 and server["expected_commands"] == 5 * 20
     # paced: the 20 steps cannot take less than their 2 s of simulated time
     assert server["stepping_wall_s"] >= 2.0 and server["real_time_factor"] <= 1.0
     assert 0 <= server["missing_commands"] <= server["expected_commands"]
