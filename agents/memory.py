@@ -71,3 +71,50 @@ class MemoryCell(nn.Module):
         """One GRU step: e[...,64], nbar[...,64], h[...,64] -> h'[...,64]."""
         gi = self.input_projection_e(e) + self.input_projection_mean(nbar)  # [..., 192]
         return gru_from_projections(gi, self.hidden_projection(h), h)  # [..., 64]
+
+
+class _GatedUpdate(torch.autograd.Function):
+    """GRUCell gates (same formulas as ``gru_from_projections``) times the active mask, with a
+    hand-written backward: autograd's generic graph for the gates spends most of a training unroll
+    in chunk/split backward concatenations and a dozen small elementwise passes per frame."""
+
+    @staticmethod
+    def forward(ctx, gi: torch.Tensor, gh: torch.Tensor, h: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
+        width = h.shape[-1]
+        i_rz, i_n = gi.split((2 * width, width), dim=-1)  # [..., 2H], [..., H]
+        h_rz, h_n = gh.split((2 * width, width), dim=-1)
+        gates = torch.sigmoid(i_rz + h_rz)  # [..., 2H]: reset | update
+        reset, update = gates.chunk(2, dim=-1)
+        candidate = torch.tanh(torch.addcmul(i_n, reset, h_n))  # [..., H]
+        memory_minus_candidate = h - candidate  # [..., H]
+        h_next = torch.addcmul(candidate, update, memory_minus_candidate) * keep  # [..., H]
+        ctx.save_for_backward(gates, candidate, h_n, memory_minus_candidate, keep)
+        return h_next
+
+    @staticmethod
+    def backward(ctx, grad_out: torch.Tensor):
+        gates, candidate, h_n, memory_minus_candidate, keep = ctx.saved_tensors
+        width = candidate.shape[-1]
+        reset, update = gates.chunk(2, dim=-1)
+        g = grad_out * keep  # [..., H]
+        grad_h = g * update  # [..., H]
+        # Both gradients are written into preallocated [.., 3H] buffers (no concatenation).
+        grad_gi = torch.empty(*g.shape[:-1], 3 * width, dtype=g.dtype, device=g.device)  # [..., 3H]
+        grad_gh = torch.empty_like(grad_gi)
+        grad_n_pre = grad_gi[..., 2 * width :]
+        torch.mul(g - grad_h, 1.0 - candidate * candidate, out=grad_n_pre)  # d tanh pre-activation
+        sigmoid_slope = gates * (1.0 - gates)  # [..., 2H]
+        torch.mul(grad_n_pre * h_n, sigmoid_slope[..., :width], out=grad_gi[..., :width])  # d reset pre
+        torch.mul(g * memory_minus_candidate, sigmoid_slope[..., width:], out=grad_gi[..., width : 2 * width])
+        grad_gh[..., : 2 * width] = grad_gi[..., : 2 * width]
+        torch.mul(grad_n_pre, reset, out=grad_gh[..., 2 * width :])
+        grad_keep = None
+        if ctx.needs_input_grad[3]:
+            h_next = torch.addcmul(candidate, update, memory_minus_candidate)  # [..., H]
+            grad_keep = (grad_out * h_next).sum_to_size(keep.shape)
+        return grad_gi, grad_gh, grad_h, grad_keep
+
+
+def gated_update(gi: torch.Tensor, gh: torch.Tensor, h: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
+    """``gru_from_projections(gi, gh, h) * keep`` (keep [..., 1] float mask) with a fused backward."""
+    return _GatedUpdate.apply(gi, gh.expand_as(gi), h, keep)

@@ -53,7 +53,8 @@ class CollectivePredictor(nn.Module):
                     pre.reshape(-1, pre.shape[-1]), previous.detach().reshape(-1, self.token_dim),
                     self.in_previous.weight.t(),
                 ).reshape(pre.shape)  # [M, 17, 128]
-            previous = self.trunk(pre)  # [M, 17, 65]
+            # In-place ReLU: pre is a fresh temporary that neither add nor addmm needs for backward.
+            previous = self.trunk[1](torch.relu_(pre))  # [M, 17, 65]
             outputs.append(previous)
         z = torch.stack(outputs, dim=-3)  # [M, H, 17, 65]
         return z.reshape(*lead, self.n_horizons, self.n_tokens, self.token_dim)  # [..., H, 17, 65]

@@ -2,10 +2,11 @@
 from __future__ import annotations
 
 import torch
+from torch.nn import functional as F
 
 from agents.agent import Agent
 from agents.config import ACTIVE_CHANNEL
-from agents.memory import gru_from_projections, neighbor_mean, normalized_adjacency
+from agents.memory import gated_update, neighbor_mean, normalized_adjacency
 
 
 def _check_shapes(obs_or_e: torch.Tensor, adjacency: torch.Tensor) -> None:
@@ -38,33 +39,32 @@ def unroll_window_embedded(
     norm_adj[B,T,N,N] (row-normalised, see agents.memory.normalized_adjacency) -> h_last[B,N,64].
 
     Same semantics as T calls of ``Agent.step_embedded`` with the masked neighbour mean, but
-    - the e-half of the GRU input projection is done for all T frames in one matmul (e is
-      precomputed; in stage 1 it is frozen, in stage 0 gradients still flow into it),
-    - per frame, ONE matmul projects h by [W_ih_mean; W_hh] ([64 -> 384]); the neighbour mean is
-      then applied to the projected messages (A (W h) == W (A h) by linearity) as one bmm,
-    - frame 0 needs no matmul at all (h = 0).
+    - the neighbour mean is applied to the projected messages (A (W h) == W (A h) by linearity)
+      as one baddbmm that also adds the e-half of the input projection,
+    - the GRU gates run as one autograd node per frame (``agents.memory.gated_update``),
+    - frame 0 needs no hidden/message matmul at all (h = 0).
     """
     _check_shapes(e, norm_adj)
     if not norm_adj.is_floating_point():
         raise ValueError("norm_adj must be the row-normalised float adjacency (agents.memory.normalized_adjacency)")
     memory = agent.memory
     cell = memory.cell
-    gates = 3 * cell.hidden_size
-    # Time-major so every per-frame slice is contiguous; unbind() keeps the backward to one stack
-    # (indexing gi_e[:, t] would zero-fill and copy a full [B,T,N,192] gradient on every frame).
-    gi_e_frames = memory.input_projection_e(e.transpose(0, 1)).unbind(0)  # T x [B, N, 192]
+    weight_e, weight_mean = cell.weight_ih[:, : memory.latent], cell.weight_ih[:, memory.latent :]  # [192, 64] each
+    # Time-major so every per-frame slice is contiguous. The e-projection is done per frame (same
+    # FLOPs as one [B*T*N] GEMM) so the backward needs no [T, B, N, 192] stack of frame gradients.
+    e_frames = e.transpose(0, 1).contiguous().unbind(0)  # T x [B, N, 64]
     adj_frames = norm_adj.transpose(0, 1).unbind(0)  # T x [B, N, N]
     keep_frames = active.transpose(0, 1).unsqueeze(-1).to(e.dtype).unbind(0)  # T x [B, N, 1]
-    fused_weight = torch.cat([cell.weight_ih[:, memory.latent :], cell.weight_hh], dim=0)  # [384, 64]
     h = e.new_zeros(e.shape[0], e.shape[2], cell.hidden_size)  # [B, N, 64]
-    for t, (gi_e, adj, keep) in enumerate(zip(gi_e_frames, adj_frames, keep_frames)):
+    for t, (e_t, adj, keep) in enumerate(zip(e_frames, adj_frames, keep_frames)):
+        gi_e = F.linear(e_t, weight_e, cell.bias_ih)  # [B, N, 192]
         if t == 0:
             gi, gh = gi_e, cell.bias_hh  # h = 0: the neighbour mean is 0 and W_hh h = 0
         else:
-            projected_mean, projected_h = torch.matmul(h, fused_weight.t()).split(gates, dim=-1)  # 2 x [B, N, 192]
-            gi = torch.baddbmm(gi_e, adj, projected_mean)  # [B, N, 192]
-            gh = projected_h + cell.bias_hh  # [B, N, 192]
-        h = gru_from_projections(gi, gh, h) * keep  # [B, N, 64]
+            # Messages are projected before averaging: A (W h) == W (A h) by linearity.
+            gi = torch.baddbmm(gi_e, adj, F.linear(h, weight_mean))  # [B, N, 192]
+            gh = F.linear(h, cell.weight_hh, cell.bias_hh)  # [B, N, 192], bias fused into the GEMM
+        h = gated_update(gi, gh, h, keep)  # [B, N, 64]
     return h
 
 

@@ -14,7 +14,8 @@ velocity PID runs inside the physics server, which holds this robot's command fo
 In lockstep the robot first waits (up to the step deadline) until it holds every memory the fault
 model says is delivered by now, so runs are repeatable. It exits when the server says stop, when the
 server's liveliness token goes away, or when the server has been silent for ``SILENCE_S``. The
-main thread blocks on its event queue (no polling loop beyond a 0.5 s silence check).
+main thread blocks on its event queue (no polling loop beyond a 0.5 s silence check); memories are
+filed by the Zenoh callback thread and wake the main thread only while it waits for one.
 """
 
 from __future__ import annotations
@@ -90,7 +91,7 @@ class RobotNode:
         self.heard_server = False
         self.server_seen = False
 
-    # ----- callbacks (Zenoh threads): hand everything to the main thread -----
+    # ----- callbacks (Zenoh threads): memories are filed here, the rest goes to the main thread -----
     def _on_state(self, sample) -> None:
         self.events.put(("state", sample.payload.to_bytes(), 0))
 

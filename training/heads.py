@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from agents.agent import initialize_parameters_
 from agents.config import AgentConfig
@@ -22,11 +23,34 @@ _DECODER_STREAM = 2_000_003
 _MEAN_TARGET_STREAM = 3_000_017
 
 
-def _with_horizon(x: torch.Tensor, n_horizons: int) -> torch.Tensor:
-    """x[..., D] -> [..., H, D + H]: x repeated per horizon with that horizon's one-hot appended."""
-    onehot = torch.eye(n_horizons, dtype=x.dtype, device=x.device)  # [H, H]
-    repeated = x.unsqueeze(-2).expand(*x.shape[:-1], n_horizons, x.shape[-1])  # [..., H, D]
-    return torch.cat([repeated, onehot.expand(*x.shape[:-1], n_horizons, n_horizons)], dim=-1)
+class _AddHorizonTokenBias(torch.autograd.Function):
+    """x[P, H, T, D] += bias[H, 1, D] in place. Autograd's own reduction of the bias gradient over
+    the non-adjacent axes (P, T) is a slow strided sum; here it is a contiguous column sum over P
+    followed by a small sum over T."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+        ctx.mark_dirty(x)
+        return x.add_(bias)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        lead = grad.shape[-3:]  # (H, T, D)
+        column_sum = grad.reshape(-1, lead.numel()).sum(dim=0)  # [H * T * D]
+        return grad, column_sum.view(lead).sum(dim=1, keepdim=True)  # [H, 1, D]
+
+
+def _first_layer_per_horizon(layer: nn.Linear, x: torch.Tensor, n_horizons: int) -> torch.Tensor:
+    """``layer([x, onehot(h)])`` for every horizon h without building the concatenation.
+
+    x[..., D] -> [..., H, hidden]. The one-hot columns of the weight only add column D + h, so the
+    input is multiplied once (weight[:, :D]) and each horizon adds its own bias b + weight[:, D + h].
+    Same parameters and values as the concatenated form.
+    """
+    width = x.shape[-1]
+    projected = F.linear(x, layer.weight[:, :width])  # [..., hidden]
+    horizon_bias = layer.bias + layer.weight[:, width:].t()  # [H, hidden]
+    return projected.unsqueeze(-2) + horizon_bias  # [..., H, hidden]
 
 
 class AnchorHead(nn.Module):
@@ -44,7 +68,8 @@ class AnchorHead(nn.Module):
 
     def forward(self, h: torch.Tensor) -> torch.Tensor:
         """h[..., 64] -> [..., H, 64]."""
-        return self.net(_with_horizon(h, self.n_horizons))
+        hidden = _first_layer_per_horizon(self.net[0], h, self.n_horizons)  # [..., H, 128]
+        return self.net[2](self.net[1](hidden))  # [..., H, 64]
 
 
 class RawDecoder(nn.Module):
@@ -62,12 +87,16 @@ class RawDecoder(nn.Module):
 
     def forward(self, z_hat: torch.Tensor) -> torch.Tensor:
         """z_hat[..., H, 17, 65] -> [..., H, 17, 7]; the horizon one-hot is appended to each token."""
-        n_h, n_tok = z_hat.shape[-3], z_hat.shape[-2]
+        n_h = z_hat.shape[-3]
         if n_h != self.n_horizons:
             raise ValueError(f"expected {self.n_horizons} horizons, got {n_h}")
-        onehot = torch.eye(n_h, dtype=z_hat.dtype, device=z_hat.device)[:, None, :]  # [H, 1, H]
-        onehot = onehot.expand(*z_hat.shape[:-3], n_h, n_tok, n_h)  # [..., H, 17, H]
-        return self.net(torch.cat([z_hat, onehot], dim=-1))  # [..., H, 17, 7]
+        first = self.net[0]
+        width = z_hat.shape[-1]
+        # One GEMM over every token; horizon h's one-hot column becomes an additive bias.
+        hidden = F.linear(z_hat, first.weight[:, :width])  # [..., H, 17, 128]
+        horizon_bias = (first.bias + first.weight[:, width:].t()).unsqueeze(-2)  # [H, 1, 128]
+        hidden = _AddHorizonTokenBias.apply(hidden, horizon_bias)  # [..., H, 17, 128]
+        return self.net[2](self.net[1](hidden))  # [..., H, 17, 7]
 
 
 class MeanTargetHead(nn.Module):
@@ -85,4 +114,5 @@ class MeanTargetHead(nn.Module):
 
     def forward(self, h: torch.Tensor) -> torch.Tensor:
         """h[..., 64] -> [..., H, 64]."""
-        return self.net(_with_horizon(h, self.n_horizons))
+        hidden = _first_layer_per_horizon(self.net[0], h, self.n_horizons)  # [..., H, 128]
+        return self.net[2](self.net[1](hidden))  # [..., H, 64]

@@ -45,17 +45,40 @@ def _squared_error_per_item(pred: torch.Tensor, target: torch.Tensor, item_dims:
     return (diff * diff).flatten(start_dim=diff.dim() - item_dims).sum(dim=-1)
 
 
+class _MaskedSquaredErrorSum(torch.autograd.Function):
+    """sum over kept rows of ||pred - target||^2 * scale, target broadcast over the receiver axis.
+
+    A hand-written backward (one pass: 2 scale diff over kept rows) replaces autograd's graph of
+    sub/mul/sum/where, whose backward makes several full passes over the [B, N, H, 17, 65] tensor.
+    """
+
+    @staticmethod
+    def forward(ctx, pred: torch.Tensor, target: torch.Tensor, keep: torch.Tensor, scale: float,
+                item_dims: int) -> torch.Tensor:
+        diff = pred - target  # [B, N, H, *item], target broadcast (never expanded)
+        err = diff.square().flatten(start_dim=diff.dim() - item_dims).sum(dim=-1)  # [B, N, H]
+        ctx.save_for_backward(diff, keep)
+        ctx.scale, ctx.item_dims = scale, item_dims
+        return torch.where(keep, err, torch.zeros((), dtype=err.dtype)).sum() * scale  # inactive rows never count
+
+    @staticmethod
+    def backward(ctx, grad_total: torch.Tensor):
+        diff, keep = ctx.saved_tensors
+        row_weight = keep.to(diff.dtype) * (2.0 * ctx.scale * grad_total)  # [B, N, H]
+        row_weight = row_weight.reshape(*row_weight.shape, *([1] * ctx.item_dims))  # [B, N, H, 1, ...]
+        grad_pred = torch.where(row_weight != 0, diff * row_weight, torch.zeros((), dtype=diff.dtype))
+        return grad_pred, None, None, None, None
+
+
 def _common_target_loss(pred: torch.Tensor, target: torch.Tensor, active_t: torch.Tensor, item_dims: int) -> torch.Tensor:
     """(1/M_Z) sum_{b, i in V_t, h} ||pred_bih - sg(target_bh)||^2 / D; pred [B,N,H,*], target [B,H,*]."""
     n_horizons = pred.shape[2]
     width = 1
     for size in pred.shape[pred.dim() - item_dims :]:
         width *= size
-    err = _squared_error_per_item(pred, target.unsqueeze(1), item_dims)  # [B, N, H]
-    mask = active_t.unsqueeze(-1).expand_as(err)  # [B, N, H]
-    err = torch.where(mask, err, torch.zeros((), dtype=err.dtype))  # inactive rows never count
+    keep = active_t.unsqueeze(-1).expand(*pred.shape[:3])  # [B, N, H]
     m_z = max(1.0, float(n_horizons) * float(active_t.sum()))
-    return err.sum() / (m_z * width)
+    return _MaskedSquaredErrorSum.apply(pred, target.detach().unsqueeze(1), keep, 1.0 / (m_z * width), item_dims)
 
 
 def collective_state_loss(z_hat: torch.Tensor, z_target: torch.Tensor, active_t: torch.Tensor) -> torch.Tensor:
