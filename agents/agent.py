@@ -23,15 +23,22 @@ def initialize_parameters_(module: nn.Module, generator: torch.Generator) -> Non
     """Re-initialise every parameter of ``module`` from ``generator`` (PyTorch default ranges).
 
     Linear: U(+-1/sqrt(fan_in)) for weight and bias; GRUCell: U(+-1/sqrt(hidden)); a free
-    parameter (role / horizon embedding): U(+-1/sqrt(width)). Traversal order is the module's
-    fixed registration order, so the same seed gives bitwise-identical parameters.
+    parameter (role / horizon embedding): U(+-1/sqrt(width)). Linear weights inside a module that
+    sets ``preserve_scale_init = True`` (the deep encoder) are He-uniform, U(+-sqrt(6/fan_in)):
+    PyTorch's default shrinks activations ~1.7x per layer, which left a 5-layer encoder with
+    embedding std ~0.004 and made stage 0 spend its budget growing the scale (and collapse to one
+    direction while doing so). Traversal order is the module's fixed registration order, so the same
+    seed gives bitwise-identical parameters.
     """
+    he_weights = {id(sub.weight) for owner in module.modules() if getattr(owner, "preserve_scale_init", False)
+                  for sub in owner.modules() if isinstance(sub, nn.Linear)}
     handled: set[int] = set()
     for sub in module.modules():
         if isinstance(sub, nn.Linear):
             bound = 1.0 / math.sqrt(sub.in_features)
             for param in sub.parameters(recurse=False):
-                _uniform_(param, bound, generator)
+                scale = math.sqrt(6.0) if id(param) in he_weights else 1.0
+                _uniform_(param, bound * scale, generator)
                 handled.add(id(param))
         elif isinstance(sub, nn.GRUCell):
             bound = 1.0 / math.sqrt(sub.hidden_size)

@@ -18,6 +18,8 @@ class LocalEncoder(nn.Module):
     nothing there; it carries most of the deployed capacity.
     """
 
+    preserve_scale_init = True  # He-uniform weights (see agents.agent.initialize_parameters_)
+
     def __init__(self, cfg: AgentConfig) -> None:
         super().__init__()
         self.obs_dim = cfg.obs_dim
