@@ -105,7 +105,7 @@ class Stage0Config(_Base):
 
     stage: ClassVar[str] = "stage0"
     seed: int = 0
-    epochs: int = 10  # paper does not fix it; 10 passes fit a few laptop minutes (docs/training.md)
+    epochs: int = 3  # paper does not fix it; 3 passes (~255 batches) fit a laptop (docs/training.md)
     batch_size: int = 256  # windows per batch
     lr: float = 5e-4
     weight_decay: float = 1e-6  # Adam L2 (coupled), constant in stage 0

@@ -70,17 +70,23 @@ class SizeGroup:
     def n_windows(self) -> int:
         return int(self.window_end.shape[0])
 
+    def _gather(self, name: str, episode: np.ndarray, frames: np.ndarray) -> torch.Tensor:
+        """Rows ``(episode[b], frames[b, k])`` of ``name`` -> ``[B, K, ...]``: one index_select of
+        whole contiguous frames through a flat (episode * T + frame) index."""
+        array = self.arrays[name]  # [E, T, ...]
+        flat = torch.from_numpy((episode[:, None] * array.shape[1] + frames).reshape(-1).astype(np.int64))  # [B * K]
+        rows = array.flatten(0, 1).index_select(0, flat)  # [B * K, ...]
+        return rows.view(*frames.shape, *array.shape[2:])
+
     def context(self, name: str, episode: np.ndarray, end: np.ndarray, length: int) -> torch.Tensor:
         """Context frames ``end-length+1 .. end`` of ``name``: ``[B, length, ...]``."""
         offsets = np.arange(-length + 1, 1, dtype=np.int64)  # [L]
-        frames = torch.from_numpy(end[:, None] + offsets[None, :])  # [B, L]
-        return self.arrays[name][torch.from_numpy(episode)[:, None], frames]
+        return self._gather(name, episode, end[:, None] + offsets[None, :])  # [B, L, ...]
 
     def future(self, name: str, episode: np.ndarray, end: np.ndarray, horizons: Iterable[int]) -> torch.Tensor:
         """Frames ``end + h`` for every horizon: ``[B, H, ...]``."""
         offsets = np.asarray(list(horizons), dtype=np.int64)  # [H]
-        frames = torch.from_numpy(end[:, None] + offsets[None, :])  # [B, H]
-        return self.arrays[name][torch.from_numpy(episode)[:, None], frames]
+        return self._gather(name, episode, end[:, None] + offsets[None, :])  # [B, H, ...]
 
 
 @dataclass
