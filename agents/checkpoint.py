@@ -5,7 +5,7 @@ import json
 import os
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import IO, Any, Callable
 
 import torch
 
@@ -41,12 +41,19 @@ def save_deploy(path: str | os.PathLike, agent_config: dict, state_dict: dict[st
         "state_dict": {name: tensor.detach().cpu().clone() for name, tensor in state_dict.items()},
         "meta": dict(meta),
     }
+    atomic_write(path, lambda handle: torch.save(payload, handle))
+
+
+def atomic_write(path: str | os.PathLike, write: Callable[[IO[Any]], None], *, binary: bool = True) -> None:
+    """Write a file atomically: ``write(handle)`` into a same-folder temp file, fsync, rename.
+
+    A crash at any point leaves either the old file or the new one, never a torn file."""
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     try:
-        with os.fdopen(fd, "wb") as handle:
-            torch.save(payload, handle)
+        with os.fdopen(fd, "wb" if binary else "w", **({} if binary else {"encoding": "utf-8"})) as handle:
+            write(handle)
             handle.flush()
             os.fsync(handle.fileno())
         os.replace(tmp_name, target)

@@ -110,9 +110,11 @@ def test_dry_run_prints_the_plan_without_writing(tmp_path, capsys):
 
 def test_sigterm_mid_run_leaves_nothing(tmp_path):
     out = tmp_path / "ds"
-    proc = subprocess.Popen([str(SCRIPT), "--preset", "paper", "--out", str(out)],
+    # 10x the paper's train split: generation takes long enough that the signal lands mid-run
+    # even on an idle machine (the paper preset alone finishes in ~3 s).
+    proc = subprocess.Popen([str(SCRIPT), "--preset", "paper", "--train-episodes", "1200", "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 30
+    deadline = time.monotonic() + 120
     # Wait until the temporary folder exists, i.e. generation is under way.
     while not any(p.name.startswith("ds.tmp-") for p in tmp_path.iterdir()):
         assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()

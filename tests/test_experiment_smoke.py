@@ -102,3 +102,23 @@ def test_eval_uses_its_cache_and_refuses_bad_runs(experiment, tmp_path, capsys):
     assert "no future-recon partner" in refused([pair[0]])
     assert "known key" in refused(pair, "--set", "alpha=1")
     assert "error" in refused(pair, "--stride", "0")
+
+
+def test_score_only_caches_one_run_for_a_later_paired_report(experiment, tmp_path):
+    """A cohort's runs can be scored as they finish; the paired report then reads the cache."""
+    from training import cli_eval
+
+    root, _, _ = experiment
+    data, runs = root / "data", root / "runs"
+    out = tmp_path / "eval"
+    lone = [str(runs / "cs-jepa-seed0")]  # no partner: refused for a report, fine for scoring
+    assert cli_eval.main(["--data", str(data), "--runs", *lone, "--out", str(out), "--preset", "smoke",
+                          "--no-progress", "--score-only"]) == 0
+    assert (out / "cache" / "cs-jepa-seed0.npz").is_file() and not (out / "results.json").exists()
+    pair = [*lone, str(runs / "future-recon-seed0")]
+    assert cli_eval.main(["--data", str(data), "--runs", *pair, "--out", str(out), "--preset", "smoke",
+                          "--no-progress"]) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert results["runs"]["cs-jepa-seed0"]["from_cache"] and not results["runs"]["future-recon-seed0"]["from_cache"]
+    full = json.loads((root / "eval" / "results.json").read_text())
+    assert results["per_run"]["cs-jepa-seed0"] == full["per_run"]["cs-jepa-seed0"]

@@ -65,6 +65,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override an eval config field (repeatable; lists comma-separated)")
     p.add_argument("--no-cache", action="store_true", help="recompute every run even if cached")
     p.add_argument("--no-progress", action="store_true", help="no progress lines on stderr")
+    p.add_argument("--score-only", action="store_true",
+                   help="score and cache the given runs (no pairing, no report): lets a cohort's runs be "
+                        "scored as they finish; a later full call reads the cache")
     return p
 
 
@@ -151,8 +154,9 @@ def load_agent(record: RunRecord):
     return agent
 
 
-def check_runs(records: Sequence[RunRecord], manifest_sha256: str) -> None:
-    """Refuse duplicate ids, dataset mismatches, and pairs that do not share a stage-0 encoder."""
+def check_runs(records: Sequence[RunRecord], manifest_sha256: str, *, paired: bool = True) -> None:
+    """Refuse duplicate ids, dataset mismatches, and (``paired``) pairs that do not share a stage-0
+    encoder."""
     ids = [r.run_id for r in records]
     if len(set(ids)) != len(ids):
         raise UsageError(f"swarm-eval: error: run folder names must be distinct, got {ids}")
@@ -165,6 +169,8 @@ def check_runs(records: Sequence[RunRecord], manifest_sha256: str) -> None:
         if r.stage0_sha256 is None:
             raise UsageError(f"swarm-eval: error: run {r.path} records no stage-0 checkpoint sha256 "
                              f"({' / '.join(STAGE0_KEYS)})")
+    if not paired:
+        return
     stub = [ScoredRun(r.run_id, r.method, r.seed, scores=None) for r in records]  # type: ignore[arg-type]
     by_id = {r.run_id: r for r in records}
     try:
@@ -226,7 +232,7 @@ def run(argv: Sequence[str] | None) -> int:
         raise UsageError(f"swarm-eval: error: cannot open dataset {args.data}: {line}") from None
     manifest_sha = dataset.manifest_sha256
     records = [read_run(Path(p)) for p in args.runs]
-    check_runs(records, manifest_sha)
+    check_runs(records, manifest_sha, paired=not args.score_only)
     out = Path(args.out)
     scales = np.asarray(QUANTITY_SCALES, dtype=np.float64)  # [10]
     say = (lambda msg: None) if args.no_progress else (lambda msg: print(f"[swarm-eval] {msg}", file=sys.stderr))
@@ -262,10 +268,15 @@ def run(argv: Sequence[str] | None) -> int:
             save_scores(cache_path, key, scores)
         say(f"run {i + 1}/{len(records)} {rec.run_id}: {'cached' if cached else 'scored'} "
             f"in {time.perf_counter() - start:.1f} s")
+        if args.score_only:
+            continue
         scored.append(ScoredRun(rec.run_id, rec.method, rec.seed, scores))
         run_meta[rec.run_id] = {"method": rec.method, "seed": rec.seed, "path": str(rec.path.resolve()),
                                 "deploy_sha256": rec.deploy_sha256, "stage0_sha256": rec.stage0_sha256,
                                 "cache_key": key, "from_cache": cached}
+    if args.score_only:
+        say(f"scored {len(records)} run(s) into {out / 'cache'}; no report (--score-only)")
+        return 0
     results = {
         "config": cfg.to_dict(),
         "dataset": str(Path(args.data).resolve()),

@@ -94,7 +94,6 @@ def run(argv: Sequence[str] | None) -> int:
 
         print(describe_text())
         return 0
-    from agents import CheckpointError as DeployCheckpointError
     from training.checkpointing import CheckpointError
 
     try:
@@ -110,7 +109,7 @@ def run(argv: Sequence[str] | None) -> int:
             result = train_stage1(
                 cfg, _open_dataset(args.data), args.stage0, args.out, progress=not args.no_progress
             )
-    except (ConfigError, CheckpointError, DeployCheckpointError) as exc:
+    except (ConfigError, CheckpointError) as exc:
         raise UsageError(f"swarm-train: error: {exc}") from None
     print(result.summary)
     return 0

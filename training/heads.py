@@ -53,8 +53,12 @@ def _first_layer_per_horizon(layer: nn.Linear, x: torch.Tensor, n_horizons: int)
     return projected.unsqueeze(-2) + horizon_bias  # [..., H, hidden]
 
 
-class AnchorHead(nn.Module):
-    """Receiver anchor: h_t^i [..., 64] -> e_hat_{t+h}^i [..., H, 64] (the receiver's own future e)."""
+class _HorizonHead(nn.Module):
+    """h_t^i [..., 64] -> [..., H, 64]: [h, horizon one-hot] -> hidden -> latent, per horizon.
+
+    Subclasses differ only in what they are trained to predict and in their init stream."""
+
+    init_stream: int = 0
 
     def __init__(self, cfg: AgentConfig, *, seed: int = 0) -> None:
         super().__init__()
@@ -64,12 +68,18 @@ class AnchorHead(nn.Module):
             nn.GELU(),
             nn.Linear(cfg.hidden, cfg.latent),
         )
-        initialize_parameters_(self, torch.Generator().manual_seed(int(seed) + _ANCHOR_STREAM))
+        initialize_parameters_(self, torch.Generator().manual_seed(int(seed) + self.init_stream))
 
     def forward(self, h: torch.Tensor) -> torch.Tensor:
         """h[..., 64] -> [..., H, 64]."""
         hidden = _first_layer_per_horizon(self.net[0], h, self.n_horizons)  # [..., H, 128]
         return self.net[2](self.net[1](hidden))  # [..., H, 64]
+
+
+class AnchorHead(_HorizonHead):
+    """Receiver anchor: h_t^i [..., 64] -> e_hat_{t+h}^i [..., H, 64] (the receiver's own future e)."""
+
+    init_stream = _ANCHOR_STREAM
 
 
 class RawDecoder(nn.Module):
@@ -99,20 +109,7 @@ class RawDecoder(nn.Module):
         return self.net[2](self.net[1](hidden))  # [..., H, 17, 7]
 
 
-class MeanTargetHead(nn.Module):
+class MeanTargetHead(_HorizonHead):
     """Stage-0 head: h_t^i [..., 64] -> predicted active-set mean of target embeddings [..., H, 64]."""
 
-    def __init__(self, cfg: AgentConfig, *, seed: int = 0) -> None:
-        super().__init__()
-        self.n_horizons = cfg.n_horizons
-        self.net = nn.Sequential(
-            nn.Linear(cfg.memory + cfg.n_horizons, cfg.hidden),
-            nn.GELU(),
-            nn.Linear(cfg.hidden, cfg.latent),
-        )
-        initialize_parameters_(self, torch.Generator().manual_seed(int(seed) + _MEAN_TARGET_STREAM))
-
-    def forward(self, h: torch.Tensor) -> torch.Tensor:
-        """h[..., 64] -> [..., H, 64]."""
-        hidden = _first_layer_per_horizon(self.net[0], h, self.n_horizons)  # [..., H, 128]
-        return self.net[2](self.net[1](hidden))  # [..., H, 64]
+    init_stream = _MEAN_TARGET_STREAM
