@@ -1,4 +1,4 @@
-"""Unrolling the agent step over time: reference loop and the fused training unroll."""
+"""Unrolling the agent step over time: reference loops and the fused training unroll."""
 from __future__ import annotations
 
 import torch
@@ -7,6 +7,7 @@ from torch.nn import functional as F
 from agents.agent import Agent
 from agents.config import ACTIVE_CHANNEL
 from agents.memory import gated_update, neighbor_mean, normalized_adjacency
+from agents.window_unroll import window_unroll
 
 
 def _check_shapes(obs_or_e: torch.Tensor, adjacency: torch.Tensor) -> None:
@@ -38,7 +39,25 @@ def unroll_window_embedded(
     """Fused training unroll from h = 0 over a window: e[B,T,N,64], active[B,T,N] bool,
     norm_adj[B,T,N,N] (row-normalised, see agents.memory.normalized_adjacency) -> h_last[B,N,64].
 
-    Same semantics as T calls of ``Agent.step_embedded`` with the masked neighbour mean, but
+    Same semantics as T calls of ``Agent.step_embedded`` with the masked neighbour mean (and as
+    ``unroll_window_embedded_reference``), computed as ONE autograd node over the whole window
+    (``agents.window_unroll``) with a hand-written backward, the neighbour mean taken of h (64
+    columns) and no per-frame autograd graph. Gradients reach e (if it requires grad)
+    and the GRU parameters; norm_adj and active get none. Under torch.no_grad nothing is saved.
+    """
+    _check_shapes(e, norm_adj)
+    if not norm_adj.is_floating_point():
+        raise ValueError("norm_adj must be the row-normalised float adjacency (agents.memory.normalized_adjacency)")
+    if tuple(active.shape) != tuple(e.shape[:3]):
+        raise ValueError(f"active {tuple(active.shape)} does not match [B,T,N] = {tuple(e.shape[:3])}")
+    return window_unroll(e, active, norm_adj, agent.memory.cell)  # [B, N, 64]
+
+
+def unroll_window_embedded_reference(
+    agent: Agent, e: torch.Tensor, active: torch.Tensor, norm_adj: torch.Tensor
+) -> torch.Tensor:
+    """Per-frame reference of ``unroll_window_embedded`` (kept for tests and benchmarks), same
+    signature and semantics, built from autograd's generic graph:
     - the neighbour mean is applied to the projected messages (A (W h) == W (A h) by linearity)
       as one baddbmm that also adds the e-half of the input projection,
     - the GRU gates run as one autograd node per frame (``agents.memory.gated_update``),

@@ -10,7 +10,9 @@ Prints, in one run:
    model-selection pass (30 episodes, forward only), plus the one-off precompute (target <= 15 min).
 
 FLOPs are counted by torch.utils.flop_counter.FlopCounterMode over one real forward + backward
-step of the model (matmul-family ops: mm, addmm, bmm, baddbmm; 2 FLOPs per multiply-add).
+step of the model (matmul-family ops: mm, addmm, bmm, baddbmm; 2 FLOPs per multiply-add), both on
+the plain autograd path (model FLOPs) and on the fused path that training runs (executed FLOPs);
+the ratio uses the smaller count.
 Elementwise work (GELU, gates, losses, Adam) is not counted, so the ratio is a lower bound on
 matmul efficiency.
 
@@ -72,15 +74,27 @@ def synthetic_windows(n_robots: int, n_episodes: int, target_dim: tuple[int, int
     return WindowSet({n_robots: group}, 16, (2, 4))
 
 
-def step_flops(model: Stage1Model, windows: WindowSet, n_robots: int) -> float:
+def step_flops(model: Stage1Model, windows: WindowSet, n_robots: int, *, fused: bool = False) -> float:
     """FLOPs of one training step (forward + backward), counted by torch's FlopCounterMode on the
-    real model, so the count follows the architecture instead of a hand formula."""
+    real model, so the count follows the architecture instead of a hand formula.
+
+    ``fused=False`` counts the plain autograd path (per-frame unroll, unfused loss): the model's
+    FLOPs. ``fused=True`` counts the GEMMs the fast path really executes; its in-place GEMMs
+    (addmm_, baddbmm_) are mapped to their out-of-place formulas, which the counter lacks."""
     from torch.utils.flop_counter import FlopCounterMode
 
+    def addmm_in_place(_self, mat1, mat2, *args, out_shape=None, **kwargs) -> int:  # shapes, not tensors
+        return 2 * mat1[0] * mat1[1] * mat2[1]
+
+    def baddbmm_in_place(_self, batch1, batch2, *args, out_shape=None, **kwargs) -> int:
+        return 2 * batch1[0] * batch1[1] * batch1[2] * batch2[2]
+
+    aten = torch.ops.aten
     ids = np.arange(BATCH) % windows.groups[n_robots].n_windows
-    counter = FlopCounterMode(display=False)
+    counter = FlopCounterMode(display=False, custom_mapping={aten.addmm_: addmm_in_place,
+                                                            aten.baddbmm_: baddbmm_in_place})
     with counter:
-        losses = batch_losses(model, windows, n_robots, ids, ObjectiveConfig())
+        losses = batch_losses(model, windows, n_robots, ids, ObjectiveConfig(), fused=fused)
         losses["total"].backward()
     model.zero_grad(set_to_none=True)
     return float(counter.get_total_flops())
@@ -140,13 +154,17 @@ def main(argv: list[str] | None = None) -> int:
         timing = time_steps(model, windows, n, args.repeats)
         step_s, eval_s, local_peak = timing["step"], timing["eval"], timing["peak"]
         peaks.append(local_peak)
-        flops = step_flops(model, windows, n)
+        # The smaller of the model FLOPs and the FLOPs the fused path executes (it averages h
+        # before projecting it, 64 instead of 192 columns), so the ratio never flatters the step.
+        model_flops, executed_flops = step_flops(model, windows, n), step_flops(model, windows, n, fused=True)
+        flops = min(model_flops, executed_flops)
         total_flops, total_time = total_flops + flops, total_time + step_s
         train_batches = math.ceil(TRAIN_EPISODES_PER_SIZE * WINDOWS_PER_EPISODE / BATCH)
         eval_batches = math.ceil(SELECTION_EPISODES_PER_SIZE * WINDOWS_PER_EPISODE / BATCH)
         epoch_s += train_batches * step_s + eval_batches * eval_s
         print(f"N={n:>3} B={BATCH}: step {step_s * 1e3:7.1f} ms (fwd-only {eval_s * 1e3:6.1f} ms), "
-              f"{flops / 1e9:6.2f} GFLOP/step -> {flops / step_s / 1e9:6.1f} GFLOP/s "
+              f"{flops / 1e9:6.2f} GFLOP/step (model {model_flops / 1e9:.2f}, executed {executed_flops / 1e9:.2f}) "
+              f"-> {flops / step_s / 1e9:6.1f} GFLOP/s "
               f"(matmul {local_peak:.1f} GFLOP/s alongside -> ratio {flops / step_s / 1e9 / local_peak:.2f})")
         if args.profile and n == max(SIZES):
             from torch.profiler import ProfilerActivity, profile

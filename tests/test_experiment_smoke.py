@@ -22,7 +22,9 @@ def experiment(tmp_path_factory):
     cmd = [sys.executable, "-m", "training.cli_experiment", "label-efficiency", "--seeds", "2",
            "--preset", "smoke", "--out", str(root), "--no-progress"]
     start, cpu = time.perf_counter(), resource.getrusage(resource.RUSAGE_CHILDREN)
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    # The first run trains the four stage-1 runs as two child processes (--jobs 2); the rerun below
+    # uses the default in-process path, so both paths are exercised.
+    done = subprocess.run([*cmd, "--jobs", "2"], capture_output=True, text=True, timeout=900)
     first_s = time.perf_counter() - start
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     # Wall time depends on machine load; CPU seconds say what CI (2 free cores) will need.

@@ -1,7 +1,7 @@
 """``swarm-experiment``: the whole label-efficiency replication, resumable.
 
     swarm-experiment label-efficiency --seeds K --preset paper|smoke --out ROOT
-                     [--seed-offset S] [--stage0-seed S0] [--data-seed D] [--no-progress]
+                     [--seed-offset S] [--stage0-seed S0] [--data-seed D] [--jobs J] [--no-progress]
 
 Runs data -> stage 0 -> stage 1 (CS-JEPA and Future-Recon per seed) -> evaluation by calling the
 other CLIs' ``main(argv)``.  Layout: ``ROOT/data``, ``ROOT/stage0``, ``ROOT/runs/<method>-seed<S>``,
@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -49,6 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
     le.add_argument("--stage0-seed", type=int, default=0, help="seed of the shared stage-0 encoder")
     le.add_argument("--data-seed", type=int, default=0, help="dataset base seed")
     le.add_argument("--no-progress", action="store_true", help="no progress bars from the steps")
+    le.add_argument("--jobs", type=int, default=1,
+                    help="stage-1 trainings run side by side as child processes, each with "
+                         "cpu_count // jobs torch threads (default 1: one at a time, in this process)")
     return p
 
 
@@ -77,12 +81,39 @@ def _eval_up_to_date(eval_dir: Path, runs: Sequence[Path], preset_name: str) -> 
     return same_config and recorded == current and all((eval_dir / name).is_file() for name in reports)
 
 
+def _train_in_parallel(training: list[tuple[str, bool, list[str], Path]], jobs: int,
+                       say: Callable[[str], None]) -> list[dict]:
+    """Unfinished stage-1 steps as ``jobs`` child processes (``ROOT/runs/<run>.log`` each)."""
+    from training.parallel_steps import ChildStep, run_child_steps
+
+    threads = max(1, (os.cpu_count() or 1) // jobs)
+    children = [ChildStep(name, "training.cli_train", (*argv, "--no-progress", "--threads", str(threads)),
+                          out.parent / f"{out.name}.log")
+                for name, done, argv, out in training if not done]
+    for name, done, _, _ in training:
+        if done:
+            say(f"{name}: done earlier, skipped")
+    if not children:
+        return []
+    say(f"{len(children)} stage-1 run(s), {jobs} at a time, {threads} thread(s) each")
+    started = time.perf_counter()
+    codes = run_child_steps(children, jobs, say)
+    failed = [name for name, code in codes.items() if code != 0]
+    if failed or len(codes) < len(children):
+        first = failed[0] if failed else "a stage-1 step"
+        raise UsageError(f"{PROG}: error: step '{first}' failed (see its log; fix it and rerun: finished "
+                         f"steps are kept, unfinished runs resume)", code=codes.get(first, 2) or 2)
+    return [{"step": f"{len(children)} stage-1 runs, {jobs} jobs", "seconds": round(time.perf_counter() - started, 2)}]
+
+
 def label_efficiency(args: argparse.Namespace, say: Callable[[str], None]) -> int:
     """Run (or resume) the label-efficiency experiment; returns 0 or the failing step's exit code."""
     from training import cli_data, cli_eval, cli_train
 
     if args.seeds < 1:
         raise UsageError(f"{PROG}: error: --seeds must be >= 1, got {args.seeds}")
+    if args.jobs < 1:
+        raise UsageError(f"{PROG}: error: --jobs must be >= 1, got {args.jobs}")
     if args.seed_offset < 0:
         raise UsageError(f"{PROG}: error: --seed-offset must be >= 0, got {args.seed_offset}")
     root = Path(args.out)
@@ -97,17 +128,19 @@ def label_efficiency(args: argparse.Namespace, say: Callable[[str], None]) -> in
          lambda: cli_train.main(["stage0", "--preset", args.preset, "--data", str(data), "--out",
                                  str(stage0_dir), "--seed", str(args.stage0_seed), *quiet])),
     ]
+    training: list[tuple[str, bool, list[str], Path]] = []  # name, finished, swarm-train argv, run folder
     for seed in seeds:
         for method in METHODS:
             out = run_dir(root, method, seed)
-            steps.append((f"stage 1 {method} seed {seed}", _run_finished(out),
-                          lambda out=out, method=method, seed=seed: cli_train.main(
-                              ["stage1", "--preset", args.preset, "--data", str(data), "--stage0",
-                               str(stage0_dir / "stage0.pt"), "--method", method, "--seed", str(seed),
-                               "--out", str(out), *quiet])))
+            training.append((f"stage 1 {method} seed {seed}", _run_finished(out),
+                             ["stage1", "--preset", args.preset, "--data", str(data), "--stage0",
+                              str(stage0_dir / "stage0.pt"), "--method", method, "--seed", str(seed),
+                              "--out", str(out)], out))
+    if args.jobs == 1:
+        steps += [(name, done, lambda argv=argv: cli_train.main([*argv, *quiet])) for name, done, argv, _ in training]
     runs = [run_dir(root, m, s) for s in seeds for m in METHODS]
     timings = []
-    total = len(steps) + 1
+    total = len(steps) + (len(training) if args.jobs > 1 else 0) + 1
     for i, (name, done, action) in enumerate(steps, start=1):
         if done:
             say(f"[{i}/{total}] {name}: done earlier, skipped")
@@ -121,6 +154,8 @@ def label_efficiency(args: argparse.Namespace, say: Callable[[str], None]) -> in
                              f"(fix it and rerun; finished steps are kept)", code=code)
         timings.append({"step": name, "seconds": round(elapsed, 2)})
         say(f"[{i}/{total}] {name}: finished in {elapsed:.1f} s")
+    if args.jobs > 1:
+        timings += _train_in_parallel(training, args.jobs, say)
     if _eval_up_to_date(eval_dir, runs, args.preset):
         say(f"[{total}/{total}] evaluation: up to date, skipped")
     else:

@@ -7,7 +7,8 @@ Usage::
                        --method cs-jepa|future-recon --seed S --out RUN [--set KEY=VALUE ...]
     swarm-train describe
 
-Every config field can be overridden with ``--set`` (e.g. ``--set epochs=3 --set lr=1e-3``).
+``--threads T`` sets torch's intra-op thread count (``swarm-experiment --jobs`` runs several
+stage-1 trainings side by side with one share of the cores each). Every config field can be overridden with ``--set`` (e.g. ``--set epochs=3 --set lr=1e-3``).
 User errors (bad flag, unknown key, missing/incompatible checkpoint or dataset) print one line
 and exit 2. Running a finished run again is a no-op that says so; an interrupted run resumes
 from its last completed epoch.
@@ -47,6 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
             help="override a config field (repeatable)",
         )
         p.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
+        p.add_argument("--threads", type=int, default=0, metavar="T",
+                       help="torch intra-op threads (default: torch's choice); bitwise resume needs the same T")
 
     p0 = sub.add_parser("stage0", help="mean-target JEPA pretraining of the local encoder")
     common(p0)
@@ -96,6 +99,12 @@ def run(argv: Sequence[str] | None) -> int:
         return 0
     from training.checkpointing import CheckpointError
 
+    if args.threads < 0:
+        raise UsageError(f"swarm-train: error: --threads must be >= 1 (or 0 for torch's default), got {args.threads}")
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
     try:
         if args.command == "stage0":
             from training.stage0 import train_stage0

@@ -27,6 +27,7 @@ import torch
 from torch import nn
 
 from agents import Agent, AgentConfig, init_shared_state, unroll_window_embedded
+from agents.unroll import unroll_window_embedded_reference
 from agents.encoder import LocalEncoder
 from training.checkpointing import (
     CheckpointError,
@@ -44,7 +45,8 @@ from training.checkpointing import (
 )
 from training.config import ConfigError, Stage1Config, config_to_dict
 from training.heads import AnchorHead, RawDecoder
-from training.objectives import ObjectiveConfig, stage1_loss
+from training.fused_target_loss import fused_target_loss
+from training.objectives import ObjectiveConfig, anchor_loss, stage1_loss
 from training.selection import SelectionState, evaluate_split_loss
 from training.tokenizer import raw_field, tokenize
 from training.windows import WindowSet, build_window_set, split_episodes
@@ -111,8 +113,15 @@ def _episode_arrays(encoder: LocalEncoder, target_encoder: LocalEncoder, method:
 
 
 def batch_losses(model: Stage1Model, windows: WindowSet, n_robots: int, ids: np.ndarray,
-                 objective: ObjectiveConfig) -> dict[str, torch.Tensor]:
-    """Self-supervised losses of one size-homogeneous batch of windows."""
+                 objective: ObjectiveConfig, *, fused: bool = True) -> dict[str, torch.Tensor]:
+    """Self-supervised losses of one size-homogeneous batch of windows.
+
+    ``fused`` uses the hand-fused window unroll (``agents.window_unroll``) and computes the target
+    term with ``training.fused_target_loss`` (same values and gradients, a fraction of the memory
+    traffic); ``fused=False`` is the plain autograd reference (per-frame unroll, then the target
+    term through ``agent.predict_collective``), which the tests and the FLOP count use. The
+    agreement ablation needs Z_hat and takes the reference target path.
+    """
     group = windows.groups[n_robots]
     episode, end = group.window_episode[ids], group.window_end[ids]  # [B], [B]
     context, horizons = windows.context_frames, windows.horizons
@@ -122,13 +131,20 @@ def batch_losses(model: Stage1Model, windows: WindowSet, n_robots: int, ids: np.
     target = group.future("target", episode, end, horizons)  # [B, H, 17, D]
     e_future = group.future("e", episode, end, horizons).transpose(1, 2)  # [B, N, H, 64]
     active_future = group.future("active", episode, end, horizons).transpose(1, 2)  # [B, N, H]
-    h = unroll_window_embedded(model.agent, e_ctx, active_ctx, adj_ctx)  # [B, N, 64]
-    z_hat = model.agent.predict_collective(h)  # [B, N, H, 17, 65]
+    active_t = active_ctx[:, -1]  # [B, N]
+    unroll = unroll_window_embedded if fused else unroll_window_embedded_reference
+    h = unroll(model.agent, e_ctx, active_ctx, adj_ctx)  # [B, N, 64]
     e_hat = model.anchor_head(h)  # [B, N, H, 64]
+    if fused and objective.agreement_weight == 0.0:
+        target_term = fused_target_loss(model.agent.predictor, h, target, active_t, model.raw_decoder)
+        anchor_term = anchor_loss(e_hat, e_future, active_t, active_future)
+        return {"total": target_term + objective.anchor_weight * anchor_term, "target": target_term,
+                "anchor": anchor_term, "agreement": torch.zeros((), dtype=target_term.dtype)}
+    z_hat = model.agent.predict_collective(h)  # [B, N, H, 17, 65]
     r_hat = model.raw_decoder(z_hat) if model.raw_decoder is not None else None  # [B, N, H, 17, 7]
     return stage1_loss(
         model.method, z_hat=z_hat, target=target, e_hat=e_hat, e_future=e_future,
-        active_t=active_ctx[:, -1], active_future=active_future, cfg=objective, r_hat=r_hat,
+        active_t=active_t, active_future=active_future, cfg=objective, r_hat=r_hat,
     )
 
 
