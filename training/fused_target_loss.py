@@ -82,7 +82,7 @@ def _forward_backward(h, target, row_weight, predictor_params, decoder_params, *
         base = base_all[b0:b1].reshape(rows, 1, hidden)  # [C, 1, 128]
         weight = row_weight[b0:b1]  # [Bc, N]
         all_active = bool((weight == weight.reshape(-1)[0]).all())
-        # Activations of both horizons in one buffer so the backward runs one GEMM per weight.
+        # Both horizons' activations stay in the chunk buffer for the chunk's backward below.
         act = act_buffer[:, : rows * n_tokens].view(n_horizons, rows, n_tokens, hidden)  # [H, C, 17, 128]
         z = z_buffer[:, : rows * n_tokens]  # [H, C*17, 65]
         for step in range(n_horizons):
@@ -95,7 +95,11 @@ def _forward_backward(h, target, row_weight, predictor_params, decoder_params, *
             prediction = z[step]
             if decoder is not None:
                 prediction = decoder.forward(z[step], step)  # [C*17, 7]
-            diff = prediction.view(b1 - b0, n_robots, -1) - target[b0:b1, step].reshape(b1 - b0, 1, -1)  # [Bc, N, F]
+            # Without a decoder the residual is written straight into the gradient buffer it becomes.
+            into = (grad_z_buffer[step, : rows * n_tokens].view(b1 - b0, n_robots, -1)
+                    if need_grad and decoder is None else None)
+            diff = torch.sub(prediction.view(b1 - b0, n_robots, -1), target[b0:b1, step].reshape(b1 - b0, 1, -1),
+                             out=into)  # [Bc, N, F]
             if all_active:
                 scale = weight.reshape(-1)[0]
             else:
@@ -109,11 +113,9 @@ def _forward_backward(h, target, row_weight, predictor_params, decoder_params, *
                 diff.mul_(2.0 * scale if scale is not None else 2.0)
                 if not all_active:
                     diff.mul_(weight.sqrt().unsqueeze(-1))
-                grad_z = grad_z_buffer[step, : rows * n_tokens]  # [C*17, 65]
                 if decoder is not None:
-                    decoder.backward(diff.view(rows * n_tokens, -1), z[step], step, out=grad_z)
-                else:
-                    grad_z.copy_(diff.view(rows * n_tokens, token_dim))
+                    decoder.backward(diff.view(rows * n_tokens, -1), z[step], step,
+                                     out=grad_z_buffer[step, : rows * n_tokens])
         if not need_grad:
             continue
         act_flat = act.view(n_horizons, -1, hidden)  # [H, C*17, 128]
