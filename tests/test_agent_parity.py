@@ -11,13 +11,7 @@ from agents.memory import normalized_adjacency
 TOL = 1e-5
 
 
-@pytest.fixture(autouse=True)
-def _single_thread():
-    """Thousands of tiny B = N = 1 steps: intra-op threads only add synchronisation overhead."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 def _random_episode(steps: int, n: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:

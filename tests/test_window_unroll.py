@@ -11,12 +11,7 @@ from agents.unroll import unroll_window_embedded, unroll_window_embedded_referen
 from agents.window_unroll import _WindowUnroll, window_unroll
 
 
-@pytest.fixture(autouse=True)
-def _single_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("single_thread")
 
 
 def _window(batch: int, steps: int, n: int, latent: int, seed: int, dtype=torch.float32):
