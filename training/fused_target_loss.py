@@ -22,8 +22,10 @@ from torch.nn import functional as F
 from agents.predictor import CollectivePredictor
 from training.heads import RawDecoder
 
-# Rows (robot x token) per chunk: 2 x [rows, 128] float32 activations ~ 2 MB stays in L2/L3.
-_CHUNK_TOKEN_ROWS = 2048
+# Rows (robot x token) per chunk: the chunk's [H, rows, 128] float32 activations (~4 MB) stay in
+# the last-level cache; 4096 measured ~5 % faster than 2048 or 8192 at two threads (fewer Python
+# iterations, GEMMs still cache-resident).
+_CHUNK_TOKEN_ROWS = 4096
 
 
 def _chunk_windows(n_robots: int, n_tokens: int) -> int:
