@@ -2,6 +2,10 @@
 from __future__ import annotations
 
 import os
+import signal
+import subprocess
+import sys
+import time
 
 import pytest
 
@@ -52,3 +56,46 @@ def test_interrupt_stops_every_child(tmp_path):
 def test_jobs_must_be_positive(tmp_path):
     with pytest.raises(ValueError, match="jobs"):
         run_child_steps([], jobs=0, say=print)
+
+
+_RUNNER = """
+import sys
+from pathlib import Path
+from training.parallel_steps import ChildStep, run_child_steps
+out = Path(sys.argv[1])
+sleeper = ("-n", "1", "-r", "1", "import time; time.sleep(60)")
+steps = [ChildStep(f"sleep{i}", "timeit", sleeper, out / f"s{i}.log") for i in range(2)]
+def say(message):
+    print(message, flush=True)
+try:
+    run_child_steps(steps, jobs=2, say=say)
+except KeyboardInterrupt as exc:
+    print(f"stopped: {type(exc).__name__}", flush=True)
+    sys.exit(130)
+"""
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
+def test_sigterm_or_sighup_to_the_runner_stops_every_child(tmp_path, sig):
+    # The runner ignores SIGINT here, as it does when a non-interactive shell starts it in the
+    # background; a plain `kill PID` must still stop the children (they live in their own sessions).
+    runner = subprocess.Popen([sys.executable, "-c", _RUNNER, str(tmp_path)], stdout=subprocess.PIPE, text=True,
+                              start_new_session=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    try:
+        pids = []
+        while len(pids) < 2:
+            line = runner.stdout.readline()
+            assert line, "runner exited before starting both children"
+            if "started" in line:
+                pids.append(int(line.split("pid ")[1].split(",")[0]))
+        runner.send_signal(sig)
+        rest, _ = runner.communicate(timeout=30)
+        assert runner.returncode == 130 and "stopped: Terminated" in rest
+        deadline = time.monotonic() + 5
+        while any(_alive(pid) for pid in pids) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not any(_alive(pid) for pid in pids)
+    finally:
+        if runner.poll() is None:
+            os.killpg(runner.pid, signal.SIGKILL)
+            runner.wait()

@@ -15,15 +15,14 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import signal
 import sys
-import threading
 import time
 from typing import Any, Sequence
 
 from training.data.config import SPLIT_NAMES, ConfigError, DataConfig, PRESETS, preset
 from training.data.manifest import plan_splits
 from training.data.writer import DestinationError, write_dataset
+from training.termination import terminate_as_interrupt
 
 PROG = "swarm-data"
 
@@ -125,14 +124,6 @@ def _print_plan(cfg: DataConfig) -> None:
     print(f"total {total} episodes of {cfg.steps} frames, seed {cfg.seed}")
 
 
-class _Terminated(BaseException):
-    """Raised from the SIGTERM handler so the writer's cleanup runs (like KeyboardInterrupt)."""
-
-
-def _on_sigterm(signum: int, frame: Any) -> None:
-    raise _Terminated()
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of `swarm-data`; returns the process exit code (2 for user errors)."""
     parser = build_parser()
@@ -147,15 +138,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 0
         if not args.out:
             raise ConfigError("--out DIR is required (or use --dry-run)")
-        previous = None
-        if threading.current_thread() is threading.main_thread():
-            previous = signal.signal(signal.SIGTERM, _on_sigterm)
         start = time.perf_counter()
-        try:
+        with terminate_as_interrupt():  # SIGTERM runs the writer's cleanup too
             manifest = write_dataset(cfg, args.out, force=args.force, progress=not args.no_progress)
-        finally:
-            if previous is not None:
-                signal.signal(signal.SIGTERM, previous)
         elapsed = time.perf_counter() - start
     except (ConfigError, DestinationError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
@@ -163,7 +148,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as exc:  # an I/O failure while writing (disk full, ...): nothing was published
         print(f"{PROG}: error: writing {args.out} failed: {exc}", file=sys.stderr)
         return 1
-    except (KeyboardInterrupt, _Terminated):
+    except KeyboardInterrupt:
         print(f"{PROG}: interrupted; {args.out} was not created or changed", file=sys.stderr)
         return 130
     n_episodes = sum(len(s["episodes"]) for s in manifest["splits"])

@@ -38,6 +38,7 @@ from training.eval.pipeline import (
 )
 from training.eval.budgets import union_of_draws
 from training.eval.reports import write_reports
+from training.termination import terminate_as_interrupt
 
 # Where a run records the stage-0 checkpoint it was trained from (sha256 of RUN's --stage0 file).
 STAGE0_KEYS = ("stage0_sha256", "stage0_checkpoint_sha256")
@@ -299,7 +300,8 @@ def run(argv: Sequence[str] | None) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point: ``swarm-eval`` (returns the exit code)."""
     try:
-        return run(argv)
+        with terminate_as_interrupt():  # kill PID cleans up like Ctrl-C
+            return run(argv)
     except (UsageError, EvalConfigError) as exc:
         message = str(exc).splitlines()[0] if str(exc) else "swarm-eval: error"
         if not message.startswith("swarm-eval"):

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from training.config import METHODS
+from training.termination import terminate_as_interrupt
 
 PROG = "swarm-experiment"
 
@@ -185,7 +186,8 @@ def run(argv: Sequence[str] | None) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point: ``swarm-experiment`` (returns the exit code)."""
     try:
-        return run(argv)
+        with terminate_as_interrupt():  # kill PID cleans up like Ctrl-C
+            return run(argv)
     except UsageError as exc:
         print(str(exc).splitlines()[0], file=sys.stderr)
         return exc.code

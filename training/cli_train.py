@@ -21,6 +21,7 @@ import sys
 from typing import NoReturn, Sequence
 
 from training.config import METHODS, PRESETS, ConfigError, preset
+from training.termination import terminate_as_interrupt
 
 
 class UsageError(Exception):
@@ -127,7 +128,8 @@ def run(argv: Sequence[str] | None) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point: ``swarm-train`` (returns the exit code)."""
     try:
-        return run(argv)
+        with terminate_as_interrupt():  # kill PID cleans up like Ctrl-C
+            return run(argv)
     except (UsageError, ConfigError) as exc:
         message = str(exc).splitlines()[0] if str(exc) else "swarm-train: error"
         if not message.startswith("swarm-train"):

@@ -3,8 +3,11 @@
 Each child is ``python -m <module> <argv...>`` in its own process group with its output in a log
 file, so a laptop with C cores can train ``jobs`` seeds side by side (each with C // jobs torch
 threads; the caller passes ``--threads``). On Ctrl-C or any failure the remaining children get
-SIGINT, then SIGTERM, then SIGKILL by PID; nothing is left running. Training steps resume from
-their own ``last.pt``, so an interrupted child loses at most its current epoch.
+SIGINT, then SIGTERM, then SIGKILL by PID; nothing is left running. SIGTERM and SIGHUP to the
+runner count as Ctrl-C: the children run in their own sessions, so without this a ``kill`` of the
+runner (or a closed terminal) would orphan them, and a runner started in the background by a
+non-interactive shell ignores SIGINT. Training steps resume from their own ``last.pt``, so an
+interrupted child loses at most its current epoch.
 """
 from __future__ import annotations
 
@@ -16,6 +19,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
+
+from training.termination import terminate_as_interrupt
 
 _POLL_S = 0.5
 _GRACE_S = 5.0
@@ -48,9 +53,15 @@ def _stop(process: subprocess.Popen) -> None:
 
 def run_child_steps(steps: Sequence[ChildStep], jobs: int, say: Callable[[str], None]) -> dict[str, int]:
     """Run ``steps`` with at most ``jobs`` at once; returns {name: exit code}. The first failure
-    stops launching new steps (running ones finish); KeyboardInterrupt stops every child."""
+    stops launching new steps (running ones finish); KeyboardInterrupt, SIGTERM or SIGHUP stops
+    every child and is re-raised (SIGTERM/SIGHUP as training.termination.Terminated)."""
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {jobs}")
+    with terminate_as_interrupt():
+        return _run(steps, jobs, say)
+
+
+def _run(steps: Sequence[ChildStep], jobs: int, say: Callable[[str], None]) -> dict[str, int]:
     pending = list(steps)
     running: dict[str, tuple[subprocess.Popen, float, object]] = {}
     codes: dict[str, int] = {}
