@@ -81,7 +81,8 @@ class Agent(nn.Module):
     ) -> torch.Tensor:
         """Same as ``step`` from a precomputed embedding e[B,N,64] and active[B,N] (bool)."""
         h_next = self.memory(e, neighbor_mean, h)  # [B, N, 64]
-        return h_next * active.unsqueeze(-1).to(h_next.dtype)  # inactive: neither sends nor keeps memory
+        # Inactive robots neither send nor keep memory (bool promotes to h's dtype: one op, same values).
+        return h_next * active.unsqueeze(-1)  # [B, N, 64]
 
     def predict_collective(self, h: torch.Tensor) -> torch.Tensor:
         """h[B,N,64] -> Z_hat[B,N,n_horizons,17,65] from the robot's own memory only."""

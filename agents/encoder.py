@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from agents.config import ENCODER_CHANNELS, AgentConfig
 
@@ -39,4 +40,12 @@ class LocalEncoder(nn.Module):
         """obs[..., obs_dim] -> e[..., latent]."""
         if obs.shape[-1] != self.obs_dim:
             raise ValueError(f"observation width {obs.shape[-1]} != obs_dim {self.obs_dim}")
-        return self.net(obs[..., :ENCODER_CHANNELS])  # [..., 64]
+        x = obs[..., :ENCODER_CHANNELS]  # [..., 7]
+        # The layers are applied functionally: a robot runs this at batch 1, where nine nested
+        # module calls cost about a third of the encoder's time (same ops, same numbers).
+        for layer in self.net:
+            if isinstance(layer, nn.Linear):
+                x = F.linear(x, layer.weight, layer.bias)  # [..., hidden] (last: [..., 64])
+            else:
+                x = F.gelu(x, approximate=layer.approximate)
+        return x  # [..., 64]

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import torch
 from torch import nn
-from torch.nn import functional as F
 
 from agents.config import AgentConfig
 
@@ -29,20 +28,6 @@ def neighbor_mean(h: torch.Tensor, adjacency: torch.Tensor) -> torch.Tensor:
     return torch.matmul(normalized_adjacency(adjacency).to(h.dtype), h)  # [B, N, 64]
 
 
-def gru_from_projections(gi: torch.Tensor, gh: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
-    """GRUCell update from the input and hidden projections (gate order r, z, n as torch.nn.GRUCell).
-
-    gi = W_ih x + b_ih [..., 3H], gh = W_hh h + b_hh [..., 3H], h [..., H] -> h' [..., H].
-    Shared by the step path and the fused training unroll so both have identical semantics.
-    """
-    width = h.shape[-1]
-    i_rz, i_n = gi.split((2 * width, width), dim=-1)  # [..., 2H], [..., H]
-    h_rz, h_n = gh.split((2 * width, width), dim=-1)
-    reset, update = torch.sigmoid(i_rz + h_rz).chunk(2, dim=-1)  # both gates in one pass
-    candidate = torch.tanh(i_n + reset * h_n)
-    return candidate + update * (h - candidate)  # == (1 - z) n + z h
-
-
 class MemoryCell(nn.Module):
     """GRU over the input [e, neighbour mean] with memory h (parameters laid out as torch GRUCell).
 
@@ -55,26 +40,23 @@ class MemoryCell(nn.Module):
         self.latent = cfg.latent
         self.cell = nn.GRUCell(cfg.latent + cfg.memory, cfg.memory)
 
-    def input_projection_e(self, e: torch.Tensor) -> torch.Tensor:
-        """e[..., latent] -> W_ih[:, :latent] e + b_ih  [..., 3H]."""
-        return F.linear(e, self.cell.weight_ih[:, : self.latent], self.cell.bias_ih)
-
-    def input_projection_mean(self, nbar: torch.Tensor) -> torch.Tensor:
-        """nbar[..., memory] -> W_ih[:, latent:] nbar  [..., 3H] (no bias)."""
-        return F.linear(nbar, self.cell.weight_ih[:, self.latent :])
-
-    def hidden_projection(self, h: torch.Tensor) -> torch.Tensor:
-        """h[..., memory] -> W_hh h + b_hh  [..., 3H]."""
-        return F.linear(h, self.cell.weight_hh, self.cell.bias_hh)
-
     def forward(self, e: torch.Tensor, nbar: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
-        """One GRU step: e[...,64], nbar[...,64], h[...,64] -> h'[...,64]."""
-        gi = self.input_projection_e(e) + self.input_projection_mean(nbar)  # [..., 192]
-        return gru_from_projections(gi, self.hidden_projection(h), h)  # [..., 64]
+        """One GRU step: e[...,64], nbar[...,64], h[...,64] -> h'[...,64] (exactly torch.nn.GRUCell).
+
+        The fused ``torch.gru_cell`` op rather than a dozen separate gate ops: a robot runs this
+        once per model step at batch 1, where each separate op costs more than its arithmetic.
+        (The training unroll, ``agents.window_unroll``, implements the same gates with its own
+        backward; tests hold the two to float32 rounding.)
+        """
+        cell = self.cell
+        x = torch.cat((e, nbar), dim=-1)  # [..., 128]
+        h_next = torch.gru_cell(x.reshape(-1, x.shape[-1]), h.reshape(-1, h.shape[-1]),
+                                cell.weight_ih, cell.weight_hh, cell.bias_ih, cell.bias_hh)  # [M, 64]
+        return h_next.reshape(h.shape)  # [..., 64]
 
 
 class _GatedUpdate(torch.autograd.Function):
-    """GRUCell gates (same formulas as ``gru_from_projections``) times the active mask, with a
+    """GRUCell gates (torch.nn.GRUCell formulas, gate order r, z, n) times the active mask, with a
     hand-written backward: autograd's generic graph for the gates spends most of a training unroll
     in chunk/split backward concatenations and a dozen small elementwise passes per frame."""
 
@@ -116,5 +98,5 @@ class _GatedUpdate(torch.autograd.Function):
 
 
 def gated_update(gi: torch.Tensor, gh: torch.Tensor, h: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
-    """``gru_from_projections(gi, gh, h) * keep`` (keep [..., 1] float mask) with a fused backward."""
+    """GRUCell update from the projections gi = W_ih x + b_ih, gh = W_hh h + b_hh, times ``keep`` (keep [..., 1] float mask) with a fused backward."""
     return _GatedUpdate.apply(gi, gh.expand_as(gi), h, keep)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from agents.config import AgentConfig
 
@@ -40,21 +41,27 @@ class CollectivePredictor(nn.Module):
     def forward(self, h: torch.Tensor) -> torch.Tensor:
         """h[..., 64] -> Z_hat[..., n_horizons, 17, 65]."""
         lead = h.shape[:-1]
-        base = self.in_memory(h.reshape(-1, h.shape[-1])).unsqueeze(-2)  # [M, 1, 128], once per robot
+        # Parameters are read once and the layers applied functionally (same ops as the modules):
+        # a robot runs this at batch 1, where module-call overhead is a large part of the cost.
+        first, readout = self.in_memory, self.trunk[1]
+        readout_weight, readout_bias = readout.weight, readout.bias
+        previous_weight_t = self.in_previous.weight.t()  # [65, 128]
+        base = F.linear(h.reshape(-1, h.shape[-1]), first.weight, first.bias).unsqueeze(-2)  # [M, 1, 128]
+        # Role + horizon biases of every horizon in one tiny op: [H, 17, 128].
+        role_bias = self.role_embedding + self.horizon_embedding.unsqueeze(-2)
         outputs: list[torch.Tensor] = []
         previous: torch.Tensor | None = None
         for step in range(self.n_horizons):
-            # Role + horizon bias is tiny ([17, 128]); adding it to the broadcast base is the only
-            # full-size add of the first layer.
-            pre = base + (self.role_embedding + self.horizon_embedding[step])  # [M, 17, 128]
+            # Adding the bias to the broadcast base is the only full-size add of the first layer.
+            pre = base + role_bias[step]  # [M, 17, 128]
             if previous is not None:
                 # One GEMM that accumulates W_z sg(z_{t+2}) onto pre (beta = 1).
                 pre = torch.addmm(
                     pre.reshape(-1, pre.shape[-1]), previous.detach().reshape(-1, self.token_dim),
-                    self.in_previous.weight.t(),
+                    previous_weight_t,
                 ).reshape(pre.shape)  # [M, 17, 128]
             # In-place ReLU: pre is a fresh temporary that neither add nor addmm needs for backward.
-            previous = self.trunk[1](torch.relu_(pre))  # [M, 17, 65]
+            previous = F.linear(torch.relu_(pre), readout_weight, readout_bias)  # [M, 17, 65]
             outputs.append(previous)
         z = torch.stack(outputs, dim=-3)  # [M, H, 17, 65]
         return z.reshape(*lead, self.n_horizons, self.n_tokens, self.token_dim)  # [..., H, 17, 65]

@@ -16,18 +16,22 @@ _Q = {name: i for i, name in enumerate(QUANTITY_NAMES)}
 
 
 PROFILE_ENV = "SWARM_RUN_PROFILE"
-"""Set to 1 to cProfile the server (RUN/server.prof) and robot 0 (RUN/robots/0.prof)."""
+"""Set to 1 to cProfile the server (RUN/server.prof) and robot 0 (RUN/robots/0.prof) in wall time,
+or to ``cpu`` for the calling thread's CPU time (what a crowded machine's wall time hides)."""
 
 
 @contextlib.contextmanager
 def profiled(path: Path, wanted: bool = True):
-    """cProfile the block into ``path`` (pstats format) when ``SWARM_RUN_PROFILE=1`` and ``wanted``."""
-    if not wanted or os.environ.get(PROFILE_ENV) != "1":
+    """cProfile the block into ``path`` (pstats format) when ``SWARM_RUN_PROFILE`` is 1 (wall time)
+    or ``cpu`` (thread CPU time) and ``wanted``."""
+    mode = os.environ.get(PROFILE_ENV)
+    if not wanted or mode not in ("1", "cpu"):
         yield
         return
     import cProfile
+    import time
 
-    prof = cProfile.Profile()
+    prof = cProfile.Profile(time.thread_time) if mode == "cpu" else cProfile.Profile()
     prof.enable()
     try:
         yield

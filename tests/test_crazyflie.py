@@ -31,6 +31,24 @@ def test_urdf_loads_with_published_mass_and_inertia(world):
     assert float(cyl["radius"]) == cf.COLLISION_RADIUS and float(cyl["length"]) == cf.COLLISION_HEIGHT
 
 
+def test_two_worlds_in_one_process_stay_separate():
+    # The hot per-drone calls pass physicsClientId positionally: reads and forces must still go to
+    # their own client (a thrust applied in one world must not move the other one).
+    a, b = CrazyflieWorld(2, 240), CrazyflieWorld(2, 240)
+    try:
+        a.reset(np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 1.0]]))
+        b.reset(np.array([[5.0, 5.0, 2.0], [6.0, 5.0, 2.0]]))
+        for _ in range(24):
+            a.step(np.full((2, 4), 25000.0))  # well above hover: climbs
+            b.step(np.zeros((2, 4)))  # rotors off: falls
+        assert np.all(a.states.pos[:, 2] > 1.0) and np.all(b.states.pos[:, 2] < 2.0)
+        assert np.allclose(a.states.pos[:, :2], [[0.0, 0.0], [1.0, 0.0]], atol=1e-6)
+        assert np.allclose(b.states.pos[:, :2], [[5.0, 5.0], [6.0, 5.0]], atol=1e-6)
+    finally:
+        a.close()
+        b.close()
+
+
 def test_rotor_wrench_hover_and_moments():
     thrust, torque = rotor_wrench(np.full((1, 4), cf.HOVER_RPM))
     assert thrust[0] == pytest.approx(cf.MASS * cf.GRAVITY)
