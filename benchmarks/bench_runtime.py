@@ -4,7 +4,8 @@ Prints (medians over repeats):
 - realtime mode, N = 16: real-time factor and share of late commands (targets RTF >= 1, late <= 1 %),
   and the model steps whose physics overran the next boundary;
 - lockstep speed at N = 16 (target >= 3x real time) and N = 108 (target >= 1x), with the engine's
-  own time per model step (the bound no bus can beat);
+  own time per model step (the bound no bus can beat) and, at N = 108, the steady-state CPU per
+  model step of every role (robots, server, router, recorder) and the speed bound it implies;
 - memory latency p50 / p99 of the bus next to a raw UDP baseline on the same pattern (N processes,
   one 283 B memory per 0.1 s step to each of 4 ring neighbours, received by a callback thread and
   picked up by the main thread), target p99 within 3x; plus the latency measured inside real runs;
@@ -35,19 +36,89 @@ from swarm_runtime import codec
 from swarm_runtime.stats import memory_wire_bytes
 
 
-def run_swarm(out: Path, robots: int, clock: str, steps: int, faults: str = "combined") -> dict:
-    """One `swarm-run` in a subprocess; returns summary, server and launch figures."""
+_CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
+_SAVE_EVERY = 10  # the server rewrites episodes/episode_000.npz every 10 model steps
+
+
+def _session_cpu(session: int) -> dict[int, float]:
+    """CPU seconds (user + system, all threads) of every live process in ``session``, by pid."""
+    out = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as handle:
+                fields = handle.read().rsplit(")", 1)[1].split()
+        except OSError:  # exited meanwhile
+            continue
+        if int(fields[3]) == session:  # fields[3] is the session id (field 6 of proc(5))
+            out[int(entry)] = (int(fields[11]) + int(fields[12])) / _CLOCK_TICKS
+    return out
+
+
+def _cpu_per_step(out: Path, proc: subprocess.Popen, steps: int) -> dict[int, float] | None:
+    """Poll while the run goes: CPU seconds per pid spent between the record saves of model steps
+    10 and ``steps - 10`` (steady state: start-up, warm-up and shutdown excluded), per model step."""
+    record = out / "episodes" / "episode_000.npz"
+    saves, last_mtime, first, last = 0, None, None, None
+    while proc.poll() is None:
+        try:
+            mtime = record.stat().st_mtime_ns
+        except OSError:
+            mtime = None
+        if mtime is not None and mtime != last_mtime:
+            last_mtime, saves = mtime, saves + 1
+            if saves == 1:
+                first = _session_cpu(proc.pid)
+            elif saves * _SAVE_EVERY == steps - _SAVE_EVERY:
+                last = _session_cpu(proc.pid)
+        time.sleep(0.02)
+    if first is None or last is None:
+        return None
+    window = steps - 2 * _SAVE_EVERY
+    return {pid: (cpu - first.get(pid, 0.0)) / window for pid, cpu in last.items()}
+
+
+def cpu_by_role(out: Path, per_pid: dict[int, float]) -> dict[str, float]:
+    """Per-model-step CPU seconds grouped by role (robots, server, router, launcher = recorder)."""
+    pids = json.loads((out / "pids.json").read_text())
+    robots = set(pids["robots"].values())
+    roles = {"robots": 0.0, "server": 0.0, "router": 0.0, "launcher": 0.0, "other": 0.0}
+    for pid, cpu in per_pid.items():
+        role = "robots" if pid in robots else next((k for k in ("server", "router", "launcher") if pids.get(k) == pid),
+                                                   "other")
+        roles[role] += cpu
+    return roles
+
+
+def run_swarm(out: Path, robots: int, clock: str, steps: int, faults: str = "combined", *,
+              cpu: bool = False) -> dict:
+    """One `swarm-run` in a subprocess (its own session); returns summary, server and launch figures,
+    and with ``cpu`` the steady-state CPU per model step by role (``cpu_per_step``, seconds)."""
     env = dict(os.environ, SWARM_RUN_MEASURE_PSS="1")
     cmd = [sys.executable, "-m", "swarm_runtime.launcher", "--robots", str(robots), "--faults", faults,
            "--clock", clock, "--steps", str(steps), "--out", str(out), "--quiet", "--startup-timeout", "60"]
     t0 = time.monotonic()
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=1800)
-    total = time.monotonic() - t0
-    if proc.returncode != 0:
-        raise RuntimeError(f"swarm-run failed ({proc.returncode}): {proc.stderr.strip().splitlines()[-1:]}")
-    return {"summary": json.loads((out / "summary.json").read_text()),
-            "server": json.loads((out / "server.json").read_text()),
-            "launch": json.loads((out / "launch.json").read_text()), "total_s": total}
+    with tempfile.TemporaryFile("w+") as errors:
+        proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=errors, text=True,
+                                start_new_session=True)
+        try:
+            per_pid = _cpu_per_step(out, proc, steps) if cpu and steps >= 3 * _SAVE_EVERY else None
+            proc.wait(timeout=1800)
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, 9)
+                proc.wait()
+        total = time.monotonic() - t0
+        if proc.returncode != 0:
+            errors.seek(0)
+            raise RuntimeError(f"swarm-run failed ({proc.returncode}): {errors.read().strip().splitlines()[-1:]}")
+    result = {"summary": json.loads((out / "summary.json").read_text()),
+              "server": json.loads((out / "server.json").read_text()),
+              "launch": json.loads((out / "launch.json").read_text()), "total_s": total}
+    if per_pid is not None:
+        result["cpu_per_step"] = cpu_by_role(out, per_pid)
+    return result
 
 
 # ----- latency pattern: Zenoh vs raw UDP -------------------------------------------------------------
@@ -141,7 +212,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--skip-108", action="store_true", help="leave out the N = 108 runs")
     args = p.parse_args(argv)
     repeats = 1 if args.quick else 3
-    rt_steps, ls16_steps, ls108_steps = (50, 50, 10) if args.quick else (200, 200, 50)
+    rt_steps, ls16_steps, ls108_steps = (50, 50, 30) if args.quick else (200, 200, 100)
     print(f"machine: {os.cpu_count()} CPU cores, load average {os.getloadavg()[0]:.1f} at start")
     print(f"wire bytes per memory message: {memory_wire_bytes()} (target <= 300)")
     with tempfile.TemporaryDirectory() as tmp:
@@ -165,7 +236,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"swarm-run start), total PSS {np.median([x['launch']['pss']['bytes'] for x in runs]) / 2**20:.0f} MiB "
                   f"over {runs[0]['launch']['pss']['processes']} processes")
         if not args.skip_108:
-            big = [run_swarm(tmp / f"big{r}", 108, "lockstep", ls108_steps) for r in range(1 if args.quick else 2)]
+            big = [run_swarm(tmp / f"big{r}", 108, "lockstep", ls108_steps, cpu=True)
+                   for r in range(1 if args.quick else 2)]
             speed108 = np.median([x["summary"]["real_time_factor"] for x in big])
             phys = np.median([x["server"]["physics_s"] / x["server"]["stepping_wall_s"] for x in big])
             eng_ms = np.median([1e3 * x["server"]["physics_s"] / ls108_steps for x in big])
@@ -173,6 +245,16 @@ def main(argv: list[str] | None = None) -> int:
             print(f"lockstep N=108 ({ls108_steps} steps): {speed108:.2f}x real time (target >= 1x); "
                   f"physics engine share of wall time {100 * phys:.0f} % ({eng_ms:.1f} ms per model step; "
                   f"engine-only bound {100.0 / eng_ms:.2f}x), state -> all commands p50 {wait_ms:.0f} ms")
+            cpu_runs = [x["cpu_per_step"] for x in big if "cpu_per_step" in x]
+            if cpu_runs:
+                roles = {k: 1e3 * np.median([c[k] for c in cpu_runs]) for k in cpu_runs[0]}
+                total_ms = sum(roles.values())
+                cores = os.cpu_count() or 1
+                print(f"lockstep N=108 CPU per model step (steady state, median of {len(cpu_runs)}): robots "
+                      f"{roles['robots']:.0f} ms ({roles['robots'] / 108:.2f} ms per robot), server {roles['server']:.0f} ms, "
+                      f"router {roles['router']:.0f} ms, launcher/recorder {roles['launcher']:.0f} ms, other "
+                      f"{roles['other']:.0f} ms; total {total_ms:.0f} ms of CPU per 100 ms of sim time -> "
+                      f"{cores} cores cannot exceed {cores * 100.0 / total_ms:.2f}x real time")
             print(f"start-up N=108: all robots alive {np.median([x['launch']['all_alive_s'] for x in big]):.2f} s "
                   f"after the first fork (target < 10 s; {np.median([x['launch']['since_launch_s'] for x in big]):.2f} s "
                   f"after swarm-run start), total PSS "

@@ -60,6 +60,26 @@ def _floats(raw, size: int | None, what: str) -> np.ndarray:
     return arr
 
 
+def _float_fields(fields: list, sizes: list[int | None], pairs: list[bool]) -> list[np.ndarray]:
+    """Several raw float32 fields of one message -> finite arrays, with ONE finiteness pass over all
+    of them (a state has four; each separate numpy call costs more than its few floats).
+    ``sizes``: exact float count or None (any); ``pairs``: the count must be even (2-D offsets)."""
+    for raw, size, pair in zip(fields, sizes, pairs):
+        if not isinstance(raw, (bytes, bytearray)):
+            raise MessageRejected("bad_field")
+        if (size is not None and len(raw) != 4 * size) or len(raw) % (8 if pair else 4):
+            raise MessageRejected("bad_length")
+    arr = np.frombuffer(b"".join(fields), dtype="<f4")
+    if not np.isfinite(arr).all():
+        raise MessageRejected("non_finite")
+    out, start = [], 0
+    for raw in fields:
+        stop = start + len(raw) // 4
+        out.append(arr[start:stop])
+        start = stop
+    return out
+
+
 def _unpack(payload: bytes, kind: str, expect_hash: int, n_robots: int) -> list:
     """Common header checks; returns the unpacked array."""
     if len(payload) > MAX_BYTES[kind]:
@@ -180,10 +200,10 @@ def decode_state(payload: bytes, rh: int, n_robots: int) -> State:
         raise MessageRejected("bad_field")
     nbrs = _ids(msg[7], n_robots)
     k = len(nbrs)
-    return State(msg[3], msg[4], msg[5], _floats(msg[6], OBS_DIM, "obs"), nbrs,
-                 _floats(msg[8], 2 * k, "rel_pos").reshape(k, 2),
-                 _floats(msg[9], 2 * k, "rel_vel").reshape(k, 2),
-                 _floats(msg[10], None, "avoid").reshape(-1, 2), _ids(msg[11], n_robots), msg[12])
+    obs, rel_pos, rel_vel, avoid = _float_fields([msg[6], msg[8], msg[9], msg[10]], [OBS_DIM, 2 * k, 2 * k, None],
+                                                 [False, True, True, True])
+    return State(msg[3], msg[4], msg[5], obs, nbrs, rel_pos.reshape(k, 2), rel_vel.reshape(k, 2),
+                 avoid.reshape(-1, 2), _ids(msg[11], n_robots), msg[12])
 
 
 @dataclass(frozen=True)

@@ -61,9 +61,11 @@ class RobotNode:
         self.out_dir = out_dir
         self.keys = Keys(cfg.run_id)
         self.rh = codec.run_hash(cfg.run_id)
-        self.events: queue.Queue = queue.Queue()
+        # SimpleQueue (C) rather than Queue (Python locks and a Condition): ~4 hand-offs per model step.
+        self.events: queue.SimpleQueue = queue.SimpleQueue()
         self.alive: set[int] = set(range(cfg.robots))
         self.subscribers: dict[int, object] = {}
+        self._listened: tuple[int, ...] | None = None  # the listen set last subscribed to
         self.rejected: dict[str, int] = {}
         # Memories are decoded and filed by the Zenoh callback thread itself (no hand-off to the main
         # thread); ``lock`` guards the inbox, ``pending``, ``episode`` and ``rejected`` between them.
@@ -251,6 +253,9 @@ class RobotNode:
         later, at model step s, ignores messages of steps <= s (they may or may not have raced in).
         The inbox learns of a subscription before it exists (callbacks may fire at once); Zenoh
         declare / undeclare run without the lock (a callback in flight may be waiting for it)."""
+        if step >= 0 and listen == self._listened:  # the usual case: nothing new to subscribe to
+            return
+        self._listened = listen
         dropped = []
         with self.lock:
             if step < 0:  # new episode, new graph: drop the senders nobody asked us to listen to

@@ -52,7 +52,8 @@ class ServerNode:
         self.cfg, self.port, self.run_dir = cfg, port, run_dir
         self.keys = Keys(cfg.run_id)
         self.rh = codec.run_hash(cfg.run_id)
-        self.events: queue.Queue = queue.Queue()
+        # SimpleQueue (C): every command of every robot passes through it, ~2 N hand-offs per step.
+        self.events: queue.SimpleQueue = queue.SimpleQueue()
         self.alive: set[int] = set()
         self.ever_alive: set[int] = set()
         self.deaths: dict[int, dict] = {}

@@ -63,3 +63,27 @@ def test_bad_state_neighbour_ids_rejected():
                              np.zeros((0, 2)), [9], False)
     with pytest.raises(codec.MessageRejected):
         codec.decode_state(raw, RH, 4)
+
+
+def _state(**over):
+    fields = dict(ver=codec.SCHEMA_VERSION, kind="state", rh=RH, sender=0, ep=0, step=4,
+                  obs=np.ones(10, dtype="<f4").tobytes(), nbrs=[1], rel_pos=np.zeros(2, dtype="<f4").tobytes(),
+                  rel_vel=np.zeros(2, dtype="<f4").tobytes(), avoid=np.zeros(4, dtype="<f4").tobytes(),
+                  listen=[1, 2], final=False)
+    fields.update(over)
+    return msgpack.packb(list(fields.values()), use_bin_type=True)
+
+
+@pytest.mark.parametrize("payload, reason", [
+    (_state(avoid=np.zeros(3, dtype="<f4").tobytes()), "bad_length"),  # offsets come in (x, y) pairs
+    (_state(obs=np.ones(9, dtype="<f4").tobytes()), "bad_length"),
+    (_state(rel_vel=np.zeros(4, dtype="<f4").tobytes()), "bad_length"),  # one neighbour: 2 floats
+    (_state(avoid=np.array([0.0, np.nan], dtype="<f4").tobytes()), "non_finite"),  # the last field too
+    (_state(rel_pos=np.array([np.inf, 0.0], dtype="<f4").tobytes()), "non_finite"),
+    (_state(obs="ones"), "bad_field"),
+])
+def test_bad_state_is_rejected_with_reason(payload, reason):
+    assert codec.decode_state(_state(), RH, 4).avoid_rel_pos.shape == (2, 2)  # the template is valid
+    with pytest.raises(codec.MessageRejected) as info:
+        codec.decode_state(payload, RH, 4)
+    assert info.value.reason == reason

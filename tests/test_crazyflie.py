@@ -32,8 +32,8 @@ def test_urdf_loads_with_published_mass_and_inertia(world):
 
 
 def test_two_worlds_in_one_process_stay_separate():
-    # The hot per-drone calls pass physicsClientId positionally: reads and forces must still go to
-    # their own client (a thrust applied in one world must not move the other one).
+    # Every PyBullet call names its client: reads and forces go to their own world (a thrust applied
+    # in one world must not move the other one).
     a, b = CrazyflieWorld(2, 240), CrazyflieWorld(2, 240)
     try:
         a.reset(np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 1.0]]))

@@ -112,11 +112,9 @@ class CrazyflieWorld:
         cid = self.client
         # Two PyBullet calls per drone (unavoidable), then one flat row per drone and a single
         # np.array call for all of them.
-        # physicsClientId goes positionally in these per-drone hot calls (it is the argument after
-        # the body id): keyword parsing costs ~10-30 % of each call, ~10^4 calls per model step.
         get_pose, get_vel = p.getBasePositionAndOrientation, p.getBaseVelocity
-        poses = [get_pose(b, cid) for b in self.drone_ids]  # (pos, quat), physicsClientId = cid
-        vels = [get_vel(b, cid) for b in self.drone_ids]  # (lin, ang), physicsClientId = cid
+        poses = [get_pose(b, physicsClientId=cid) for b in self.drone_ids]
+        vels = [get_vel(b, physicsClientId=cid) for b in self.drone_ids]
         flat = np.array([pq[0] + pq[1] + v[0] + v[1] for pq, v in zip(poses, vels)])  # [N, 13]
         quat = flat[:, 3:7]  # [N, 4]
         self.states = DroneStates(pos=flat[:, :3], quat=quat, vel=flat[:, 7:10], ang_vel=flat[:, 10:],
@@ -138,8 +136,8 @@ class CrazyflieWorld:
         apply_force, apply_torque, world_frame = p.applyExternalForce, p.applyExternalTorque, p.WORLD_FRAME
         for body, f, pos, tau in zip(self.drone_ids, force.tolist(), s.pos.tolist(), torque.tolist()):
             # At the centre of mass, so the force adds no moment of its own.
-            apply_force(body, -1, f, pos, world_frame, cid)  # physicsClientId = cid (positional)
-            apply_torque(body, -1, tau, world_frame, cid)  # physicsClientId = cid (positional)
+            apply_force(body, -1, f, pos, world_frame, physicsClientId=cid)
+            apply_torque(body, -1, tau, world_frame, physicsClientId=cid)
         p.stepSimulation(physicsClientId=cid)
         return self.read_states()
 
