@@ -20,6 +20,7 @@ filed by the Zenoh callback thread and wake the main thread only while it waits 
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import queue
@@ -97,8 +98,10 @@ class RobotNode:
     def _on_state(self, sample) -> None:
         self.events.put(("state", sample.payload.to_bytes(), 0))
 
-    def _on_mem(self, sample) -> None:
-        payload, sender = sample.payload.to_bytes(), key_index(sample.key_expr)
+    def _on_mem(self, sender: int, sample) -> None:
+        """Memory callback of the subscription to ``mem/<sender>`` (bound per sender, so the key
+        need not be parsed: a subscription to one exact key only ever delivers that key)."""
+        payload = sample.payload.to_bytes()
         with self.lock:
             self._on_mem_msg(payload, sender)
             wake = self.waiting
@@ -268,7 +271,7 @@ class RobotNode:
         for sub in dropped:
             sub.undeclare()
         for j in new:
-            self.subscribers[j] = self.session.declare_subscriber(self.keys.mem(j), self._on_mem)
+            self.subscribers[j] = self.session.declare_subscriber(self.keys.mem(j), functools.partial(self._on_mem, j))
 
     def _on_state_msg(self, payload: bytes) -> None:
         st = self._decode_state(payload)

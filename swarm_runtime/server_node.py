@@ -261,13 +261,21 @@ class ServerNode:
         diff = pos[None, :, :] - pos[:, None, :]  # [N, N, 2]: j minus i
         near = (np.linalg.norm(diff, axis=-1) < AVOID_RADIUS) & active[None, :] & active[:, None]  # [N, N]
         np.fill_diagonal(near, False)
+        # Whole-swarm numpy passes, then cheap per-robot slices: per-robot numpy calls (nonzero,
+        # boolean indexing, casts) used to be most of this function at N = 108.
+        avoid_all = diff[near].astype(np.float32)  # [sum_i M_i, 2], robot i's rows in order
+        avoid_end = np.cumsum(near.sum(axis=1)).tolist()  # row i ends at avoid_end[i]
+        listen_rows, listen_cols = np.nonzero(listen)
+        listen_end = np.cumsum(np.bincount(listen_rows, minlength=self.cfg.robots)).tolist()
+        listen_ids = listen_cols.tolist()
         for i in range(self.cfg.robots):
             if i not in self.alive:
                 continue
-            nbrs = view.neighbors[i]
-            payload = codec.encode_state(self.rh, i, episode, step, view.obs[i], nbrs.tolist(),
-                                         view.rel_pos[i], view.rel_vel[i], diff[i][near[i]].astype(np.float32),
-                                         np.flatnonzero(listen[i]).tolist(), final)
+            start_avoid = avoid_end[i - 1] if i else 0
+            start_listen = listen_end[i - 1] if i else 0
+            payload = codec.encode_state(self.rh, i, episode, step, view.obs[i], view.neighbors[i].tolist(),
+                                         view.rel_pos[i], view.rel_vel[i], avoid_all[start_avoid:avoid_end[i]],
+                                         listen_ids[start_listen:listen_end[i]], final)
             self.pub_state[i].put(payload)
 
     def _save(self, engine, path: Path) -> None:
