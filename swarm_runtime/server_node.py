@@ -34,6 +34,8 @@ from swarm_runtime.config import RunConfig
 from swarm_runtime.stats import profiled
 
 SAVE_EVERY = 10
+PROGRESS_EVERY_S = 0.25
+"""Wall-time spacing of the server's progress messages (the launcher redraws its line every 1 s)."""
 AVOID_RADIUS = 0.12
 """Physically sensed range for separation, arena units (2 x the separation radius)."""
 
@@ -182,6 +184,7 @@ class ServerNode:
         ep_dir.mkdir(parents=True, exist_ok=True)
         period = 0.1 / cfg.ticks_per_step  # control tick, s
         t_start = t_boundary = time.monotonic()  # wall time of the first model-step boundary
+        last_progress = -float("inf")
         for step in range(cfg.steps):
             if not self.alive:  # nobody left to serve (all died, or the router went away)
                 self.aborted = f"no live robots at episode {episode}, step {step}"
@@ -232,10 +235,14 @@ class ServerNode:
                     self.step_overruns += 1  # the next state goes out late
                 _sleep_until(boundary + 0.1)
             t_boundary = time.monotonic()  # the wall time at which step + 1 begins
-            q, u = engine.collective()
-            self.pub_progress.put(json.dumps({"kind": "step", "episode": episode, "step": step + 1,
-                                              "utility": u, "alive": len(self.alive),
-                                              "wall_s": time.monotonic() - t_start}))
+            # The progress line is redrawn once a second: a few updates a second (and the last
+            # step) are enough, and each costs a collective-state pass over the swarm.
+            if t_boundary - last_progress >= PROGRESS_EVERY_S or step + 1 == cfg.steps:
+                last_progress = t_boundary
+                _, u = engine.collective()
+                self.pub_progress.put(json.dumps({"kind": "step", "episode": episode, "step": step + 1,
+                                                  "utility": u, "alive": len(self.alive),
+                                                  "wall_s": time.monotonic() - t_start}))
             if (step + 1) % SAVE_EVERY == 0 or step + 1 == cfg.steps:
                 self._save(engine, ep_dir / f"episode_{episode:03d}.npz")
         self.stepping_s += t_boundary - t_start  # first boundary -> last boundary
