@@ -72,6 +72,11 @@ def test_markdown_table_and_figures(tmp_path):
     for row in ("| ID |", "| Ring OOD |", "| Mutual-kNN |", "| Size OOD |", "| Equal-weighted |"):
         assert text.count(row) == 2  # Z_hat table and h table
     assert "3/3 / 3/3" in text and "0.250000" in text  # 3/3 favourable -> p = 2/8
+    # Per-quantity block: ten rows per probe whose accuracy shares add up to ~100 %.
+    rows = [line for line in text.splitlines() if line.startswith("| quantity ")]
+    assert len(rows) == 20
+    shares = [float(line.split("|")[4].strip().rstrip(" %")) for line in rows[:10]]
+    assert sum(shares) == pytest.approx(100.0, abs=10 * 0.5)  # each share is rounded to 1 %
     written = write_reports(results, tmp_path)
     assert [p.name for p in written] == ["table.md", "learning_curve.png", "auc_reduction.png", "seed_effects.png"]
     for png in written[1:]:

@@ -67,8 +67,26 @@ def curve_table(results: dict[str, Any], kind: str) -> str:
     return "\n".join(lines)
 
 
+def quantity_table(results: dict[str, Any], kind: str) -> str:
+    """Equal-weighted accuracy and agreement delta per collective quantity, with each quantity's
+    share of the accuracy delta (E_acc averages the quantities, so the shares add up to 100 %)."""
+    effects = results["effects"][kind]
+    acc_rows = effects["acc"]["equal_weighted"]["per_quantity_auc"]
+    agr_rows = effects["agr"]["equal_weighted"]["per_quantity_auc"]
+    names = results.get("quantity_names") or [f"quantity {i}" for i in range(len(acc_rows))]
+    total = effects["acc"]["equal_weighted"]["auc"]["mean"] * len(acc_rows)
+    lines = ["| Quantity | Accuracy Δ [95% CI] | Fav. seeds | Share of accuracy Δ | Agreement Δ [95% CI] | Fav. seeds |",
+             "|---|---|---|---|---|---|"]
+    for name, acc, agr in zip(names, acc_rows, agr_rows):
+        share = f"{100 * acc['mean'] / total:.0f} %" if abs(total) > 1e-12 else "-"
+        lines.append(f"| {name} | {_effect_cell(acc)} | {acc['n_favourable']}/{acc['n_seeds']} | {share} | "
+                     f"{_effect_cell(agr)} | {agr['n_favourable']}/{agr['n_seeds']} |")
+    return "\n".join(lines)
+
+
 def markdown_report(results: dict[str, Any]) -> str:
-    """The whole ``table.md``: Table III for the Z_hat probe, the h_t probe, and the learning curve."""
+    """The whole ``table.md``: Table III for the Z_hat probe and the h_t probe, each with its learning
+    curve and per-quantity breakdown."""
     n_seeds = len(results["pairs"])
     parts = [
         "# Label-efficiency evaluation",
@@ -82,7 +100,9 @@ def markdown_report(results: dict[str, Any]) -> str:
     ]
     for kind in ("z", "h"):
         parts += [f"## {KIND_LABELS[kind]}", "", effects_table(results, kind), "",
-                  "Equal-weighted four-family absolute accuracy error:", "", curve_table(results, kind), ""]
+                  "Equal-weighted four-family absolute accuracy error:", "", curve_table(results, kind), "",
+                  "Per collective quantity (equal-weighted over the four families):", "",
+                  quantity_table(results, kind), ""]
     parts += [f"Dataset manifest sha256: `{results['dataset_manifest_sha256']}`", ""]
     return "\n".join(parts)
 
