@@ -43,6 +43,10 @@ def router_config(port: int) -> zenoh.Config:
     """Config of the run's router: listens on the run endpoint only."""
     cfg = _base_config("router")
     cfg.insert_json5("listen/endpoints", json.dumps([endpoint(port)]))
+    # A Zenoh router stamps every data message it forwards with its HLC time by default; nothing
+    # here reads sample timestamps (latency uses the sender's clock in the message), so the router
+    # forwards ~1000 messages per model step at N = 108 without that work.
+    cfg.insert_json5("timestamping/enabled", "false")
     return cfg
 
 
