@@ -9,6 +9,7 @@ import matplotlib
 
 matplotlib.use("Agg")  # files only, never a display
 import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 import numpy as np  # noqa: E402
 
 FAMILY_LABELS = {
@@ -165,6 +166,8 @@ def plot_seed_effects(results: dict[str, Any], path: Path, kind: str = "z") -> N
         ax.axvline(0.0, color="grey", ls="--", lw=0.8)
         ax.set_ylim(0, 2)
         ax.set_yticks([])
+        ax.xaxis.set_major_locator(MaxNLocator(5))  # wide negative ranges otherwise crowd the labels
+        ax.tick_params(axis="x", labelsize=8)
         ax.set_title(f"{title}\nΔ = {effect['mean']:.5f} [{effect['ci_low']:.5f}, {effect['ci_high']:.5f}]",
                      fontsize=9)
         ax.set_xlabel(f"CS-JEPA advantage ({effect['n_favourable']}/{effect['n_seeds']} seeds, "
