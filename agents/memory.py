@@ -98,5 +98,6 @@ class _GatedUpdate(torch.autograd.Function):
 
 
 def gated_update(gi: torch.Tensor, gh: torch.Tensor, h: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
-    """GRUCell update from the projections gi = W_ih x + b_ih, gh = W_hh h + b_hh, times ``keep`` (keep [..., 1] float mask) with a fused backward."""
+    """GRUCell update from the projections gi = W_ih x + b_ih and gh = W_hh h + b_hh, times ``keep``
+    (a [..., 1] float mask), with a fused backward."""
     return _GatedUpdate.apply(gi, gh.expand_as(gi), h, keep)

@@ -48,16 +48,25 @@ def _f32(values: np.ndarray, size: int) -> bytes:
     return arr.tobytes()
 
 
-def _floats(raw, size: int | None, what: str) -> np.ndarray:
-    """Raw float32 bytes -> finite float32 array; ``size`` None accepts any multiple of 4 bytes."""
+def _check_float_field(raw, size: int | None, pairs: bool = False) -> None:
+    """A raw float32 field's type and length: ``size`` floats exactly (None: any count), an even
+    count if ``pairs`` (2-D offsets)."""
     if not isinstance(raw, (bytes, bytearray)):
         raise MessageRejected("bad_field")
-    if (size is not None and len(raw) != 4 * size) or len(raw) % 4:
+    if (size is not None and len(raw) != 4 * size) or len(raw) % (8 if pairs else 4):
         raise MessageRejected("bad_length")
-    arr = np.frombuffer(raw, dtype="<f4")
+
+
+def _finite(arr: np.ndarray) -> np.ndarray:
     if not np.isfinite(arr).all():
         raise MessageRejected("non_finite")
     return arr
+
+
+def _floats(raw, size: int | None, what: str) -> np.ndarray:
+    """Raw float32 bytes -> finite float32 array; ``size`` None accepts any multiple of 4 bytes."""
+    _check_float_field(raw, size)
+    return _finite(np.frombuffer(raw, dtype="<f4"))
 
 
 def _float_fields(fields: list, sizes: list[int | None], pairs: list[bool]) -> list[np.ndarray]:
@@ -65,13 +74,8 @@ def _float_fields(fields: list, sizes: list[int | None], pairs: list[bool]) -> l
     of them (a state has four; each separate numpy call costs more than its few floats).
     ``sizes``: exact float count or None (any); ``pairs``: the count must be even (2-D offsets)."""
     for raw, size, pair in zip(fields, sizes, pairs):
-        if not isinstance(raw, (bytes, bytearray)):
-            raise MessageRejected("bad_field")
-        if (size is not None and len(raw) != 4 * size) or len(raw) % (8 if pair else 4):
-            raise MessageRejected("bad_length")
-    arr = np.frombuffer(b"".join(fields), dtype="<f4")
-    if not np.isfinite(arr).all():
-        raise MessageRejected("non_finite")
+        _check_float_field(raw, size, pair)
+    arr = _finite(np.frombuffer(b"".join(fields), dtype="<f4"))
     out, start = [], 0
     for raw in fields:
         stop = start + len(raw) // 4
