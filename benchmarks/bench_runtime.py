@@ -33,11 +33,11 @@ from pathlib import Path
 import numpy as np
 
 from swarm_runtime import codec
+from swarm_runtime.server_node import SAVE_EVERY as _SAVE_EVERY  # the record is rewritten this often
 from swarm_runtime.stats import memory_wire_bytes
 
 
 _CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
-_SAVE_EVERY = 10  # the server rewrites episodes/episode_000.npz every 10 model steps
 
 
 def _session_cpu(session: int) -> dict[int, float]:
@@ -236,7 +236,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"swarm-run start), total PSS {np.median([x['launch']['pss']['bytes'] for x in runs]) / 2**20:.0f} MiB "
                   f"over {runs[0]['launch']['pss']['processes']} processes")
         if not args.skip_108:
-            big = [run_swarm(tmp / f"big{r}", 108, "lockstep", ls108_steps, cpu=True)
+            big_n = 108
+            big = [run_swarm(tmp / f"big{r}", big_n, "lockstep", ls108_steps, cpu=True)
                    for r in range(1 if args.quick else 2)]
             speed108 = np.median([x["summary"]["real_time_factor"] for x in big])
             phys = np.median([x["server"]["physics_s"] / x["server"]["stepping_wall_s"] for x in big])
@@ -251,7 +252,7 @@ def main(argv: list[str] | None = None) -> int:
                 total_ms = sum(roles.values())
                 cores = os.cpu_count() or 1
                 print(f"lockstep N=108 CPU per model step (steady state, median of {len(cpu_runs)}): robots "
-                      f"{roles['robots']:.0f} ms ({roles['robots'] / 108:.2f} ms per robot), server {roles['server']:.0f} ms, "
+                      f"{roles['robots']:.0f} ms ({roles['robots'] / big_n:.2f} ms per robot), server {roles['server']:.0f} ms, "
                       f"router {roles['router']:.0f} ms, launcher/recorder {roles['launcher']:.0f} ms, other "
                       f"{roles['other']:.0f} ms; total {total_ms:.0f} ms of CPU per 100 ms of sim time -> "
                       f"{cores} cores cannot exceed {cores * 100.0 / total_ms:.2f}x real time")
