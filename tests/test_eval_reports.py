@@ -119,3 +119,38 @@ def test_config_is_strict():
     with pytest.raises(EvalConfigError):
         EvalConfig(budgets=(6, 12), auc_weights=(0.25, 0.5, 0.25))
     assert EvalConfig.from_dict(EvalConfig().to_dict()) == EvalConfig()
+
+
+NAMES = [f"q{i}" for i in range(10)]
+
+
+def test_excluded_quantities_are_left_out_of_every_endpoint():
+    runs = _runs(3)
+    full = summarise_runs(runs, EvalConfig(n_bootstrap=200), NAMES)
+    cut = summarise_runs(runs, EvalConfig(n_bootstrap=200, exclude_quantities=("q6", "q2")), NAMES)
+    assert full["quantity_names"] == NAMES
+    assert cut["quantity_names"] == [n for n in NAMES if n not in ("q6", "q2")]
+    for run_id in full["per_run"]:
+        for metric in ("acc", "agr"):
+            whole = full["per_run"][run_id]["z"][metric]["equal_weighted"]
+            part = cut["per_run"][run_id]["z"][metric]["equal_weighted"]
+            kept = [q for i, q in enumerate(whole["per_quantity_auc"]) if NAMES[i] not in ("q6", "q2")]
+            assert part["per_quantity_auc"] == pytest.approx(kept)
+            assert part["auc"] == pytest.approx(np.mean(kept))  # the mean over the kept eight
+    assert len(cut["effects"]["h"]["acc"]["ring"]["per_quantity_auc"]) == 8
+    text = markdown_report({"config": EvalConfig(n_bootstrap=200, exclude_quantities=("q6", "q2")).to_dict(),
+                            "dataset_manifest_sha256": "0" * 64, **cut})
+    assert "left out: q6, q2" in text and len([ln for ln in text.splitlines() if ln.startswith("| q")]) == 16
+
+
+def test_excluded_quantities_are_checked_and_do_not_change_the_cache_key():
+    with pytest.raises(EvalConfigError, match="unknown quantity nope"):
+        EvalConfig(exclude_quantities=("nope",)).kept_quantities(NAMES)
+    with pytest.raises(EvalConfigError, match="no quantity"):
+        EvalConfig(exclude_quantities=tuple(NAMES)).kept_quantities(NAMES)
+    with pytest.raises(EvalConfigError, match="twice"):
+        EvalConfig(exclude_quantities=("q1", "q1"))
+    with pytest.raises(EvalConfigError, match="needs the quantity names"):
+        summarise_runs(_runs(2), EvalConfig(n_bootstrap=50, exclude_quantities=("q1",)))
+    assert cache_key("a" * 64, "b" * 64, EvalConfig()) == cache_key("a" * 64, "b" * 64,
+                                                                    EvalConfig(exclude_quantities=("q1",)))

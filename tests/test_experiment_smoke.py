@@ -8,6 +8,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 
 _NEEDED = ("training.cli_data", "training.cli_train", "training.stage0", "training.stage1", "training.predict",
@@ -103,6 +104,19 @@ def test_eval_uses_its_cache_and_refuses_bad_runs(experiment, tmp_path, capsys):
     assert "different stage-0" in refused([str(other_stage0), str(runs / "future-recon-seed1")])
     assert "no future-recon partner" in refused([pair[0]])
     assert "known key" in refused(pair, "--set", "alpha=1")
+    assert "unknown quantity nope" in refused(pair, "--set", "exclude_quantities=nope")
+    # The sensitivity analysis reuses the cache: same runs, nine quantities, nothing rescored.
+    cut = tmp_path / "no-cluster-count"
+    shutil.copytree(out / "cache", cut / "cache")
+    assert cli_eval.main(["--data", str(data), "--runs", *pair, "--out", str(cut), "--preset", "smoke",
+                          "--no-progress", "--set", "exclude_quantities=cluster_count"]) == 0
+    nine = json.loads((cut / "results.json").read_text())
+    assert all(meta["from_cache"] for meta in nine["runs"].values())
+    assert len(nine["quantity_names"]) == 9 and "cluster_count" not in nine["quantity_names"]
+    per_q = full["per_run"]["cs-jepa-seed0"]["z"]["acc"]["equal_weighted"]["per_quantity_auc"]
+    kept = [v for name, v in zip(full["quantity_names"], per_q) if name != "cluster_count"]
+    assert nine["per_run"]["cs-jepa-seed0"]["z"]["acc"]["equal_weighted"]["auc"] == pytest.approx(np.mean(kept))
+    assert "left out: cluster_count" in (cut / "table.md").read_text()
     assert "error" in refused(pair, "--stride", "0")
 
 

@@ -224,6 +224,8 @@ def run(argv: Sequence[str] | None) -> int:
     args = build_parser().parse_args(argv)
     cfg = resolve_config(args)
     from physics_server.collective import QUANTITY_NAMES, QUANTITY_SCALES
+
+    cfg.kept_quantities(QUANTITY_NAMES)  # an unknown excluded name refuses before any work
     from training.data import open_dataset
 
     try:
@@ -282,11 +284,10 @@ def run(argv: Sequence[str] | None) -> int:
         "config": cfg.to_dict(),
         "dataset": str(Path(args.data).resolve()),
         "dataset_manifest_sha256": manifest_sha,
-        "quantity_names": list(QUANTITY_NAMES),
-        "quantity_scales": scales.tolist(),
+        "quantity_scales": scales[cfg.kept_quantities(QUANTITY_NAMES)].tolist(),
         "draws": [{"draw": d.draw, "subsets": {str(k): list(v) for k, v in d.subsets.items()}} for d in draws],
         "runs": run_meta,
-        **summarise_runs(scored, cfg),
+        **summarise_runs(scored, cfg, QUANTITY_NAMES),
     }
     out.mkdir(parents=True, exist_ok=True)
     tmp = out / "results.json.tmp"

@@ -42,6 +42,9 @@ class EvalConfig:
 
     ``window_stride`` 1 scores every window: episodes are streamed one at a time, so the largest
     episode (N = 108: 181 x 108 x 1105 float32 = 86 MB of Z_hat) is the peak, not the split.
+    ``exclude_quantities`` (names; default none, the paper's ten) leaves collective quantities out
+    of the endpoints' mean over d -- a sensitivity analysis, not the paper's protocol. Scores are
+    cached per quantity, so it reuses every cached run.
     """
 
     ridge_alpha: float = 1e-3
@@ -55,6 +58,7 @@ class EvalConfig:
     n_bootstrap: int = 10_000
     confidence: float = 0.95
     stats_seed: int = 0
+    exclude_quantities: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.ridge_alpha <= 0:
@@ -69,6 +73,20 @@ class EvalConfig:
             raise EvalConfigError(f"confidence must be in (0, 1), got {self.confidence}")
         if not self.families:
             raise EvalConfigError("families must not be empty")
+        if len(set(self.exclude_quantities)) != len(self.exclude_quantities):
+            raise EvalConfigError(f"exclude_quantities lists a name twice: {list(self.exclude_quantities)}")
+
+    def kept_quantities(self, names: Sequence[str]) -> list[int]:
+        """Indices into ``names`` of the quantities the endpoints average over; an unknown excluded
+        name, or excluding all of them, is an ``EvalConfigError``."""
+        unknown = sorted(set(self.exclude_quantities) - set(names))
+        if unknown:
+            raise EvalConfigError(f"exclude_quantities: unknown quantity {', '.join(unknown)} "
+                                  f"(known: {', '.join(names)})")
+        kept = [i for i, name in enumerate(names) if name not in self.exclude_quantities]
+        if not kept:
+            raise EvalConfigError("exclude_quantities leaves no quantity to evaluate")
+        return kept
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (tuples as lists)."""
@@ -87,7 +105,7 @@ class EvalConfig:
     def run_cache_key(self) -> dict[str, Any]:
         """The fields that change a run's per-episode scores (statistics settings excluded)."""
         d = self.to_dict()
-        for key in ("auc_weights", "n_bootstrap", "confidence", "stats_seed"):
+        for key in ("auc_weights", "n_bootstrap", "confidence", "stats_seed", "exclude_quantities"):
             d.pop(key)
         return d
 
@@ -258,11 +276,13 @@ class ScoredRun:
     scores: RunScores
 
 
-def run_summary(scores: RunScores, cfg: EvalConfig) -> dict[str, dict[str, dict[str, dict[str, Any]]]]:
+def run_summary(scores: RunScores, cfg: EvalConfig,
+                kept: Sequence[int] | None = None) -> dict[str, dict[str, dict[str, dict[str, Any]]]]:
     """``kind -> metric -> family|'equal_weighted' -> {by_budget_draw, by_budget, auc, per_quantity_*}``.
 
-    Episode values are task-balanced per family; ``by_budget`` averages the draws; ``auc`` applies
-    the budget weights; ``equal_weighted`` is the mean of the families' values.
+    Episode values are task-balanced per family; ``by_budget`` averages the draws (and the ``kept``
+    quantity indices, default all); ``auc`` applies the budget weights; ``equal_weighted`` is the
+    mean of the families' values; ``per_quantity_*`` lists the kept quantities only.
     """
     from training.eval.endpoints import budget_auc, task_balanced_mean
 
@@ -274,6 +294,8 @@ def run_summary(scores: RunScores, cfg: EvalConfig) -> dict[str, dict[str, dict[
             per_family = {
                 fam: task_balanced_mean(arrays[fam][:, f_idx], scores.tasks[fam]) for fam in cfg.families
             }  # fam -> [K, Dr, Q]
+            if kept is not None:
+                per_family = {fam: tb[..., list(kept)] for fam, tb in per_family.items()}  # [K, Dr, Q_kept]
             per_family["equal_weighted"] = np.mean([per_family[fam] for fam in cfg.families], axis=0)
             entry = {}
             for fam, tb in per_family.items():
@@ -309,12 +331,21 @@ def pair_runs(runs: Sequence[ScoredRun]) -> list[tuple[int, ScoredRun, ScoredRun
     return [(s, by_key[(REFERENCE_METHOD, s)], by_key[(CANDIDATE_METHOD, s)]) for s in seeds]
 
 
-def summarise_runs(runs: Sequence[ScoredRun], cfg: EvalConfig) -> dict[str, Any]:
-    """Per-run summaries, paired effects, learning curves and relative AUC reductions."""
+def summarise_runs(runs: Sequence[ScoredRun], cfg: EvalConfig,
+                   quantity_names: Sequence[str] | None = None) -> dict[str, Any]:
+    """Per-run summaries, paired effects, learning curves and relative AUC reductions.
+
+    ``quantity_names`` (the scores' Q axis) is needed only when ``cfg.exclude_quantities`` is set;
+    the result's ``quantity_names`` are the quantities it averaged over."""
     from training.eval.statistics import mean_ci, paired_effect
 
     pairs = pair_runs(runs)
-    summaries = {run.run_id: run_summary(run.scores, cfg) for run in runs}
+    kept = None
+    if cfg.exclude_quantities:
+        if quantity_names is None:
+            raise EvalConfigError("exclude_quantities needs the quantity names")
+        kept = cfg.kept_quantities(quantity_names)
+    summaries = {run.run_id: run_summary(run.scores, cfg, kept) for run in runs}
     stat_kw = dict(n_resamples=cfg.n_bootstrap, confidence=cfg.confidence, seed=cfg.stats_seed)
     groups = list(cfg.families) + ["equal_weighted"]
     effects: dict[str, Any] = {}
@@ -348,7 +379,9 @@ def summarise_runs(runs: Sequence[ScoredRun], cfg: EvalConfig) -> dict[str, Any]
                              budget=int(budget))
                         for k, budget in enumerate(cfg.budgets)
                     ]
+    names = None if quantity_names is None else [quantity_names[i] for i in (kept or range(len(quantity_names)))]
     return {
+        **({"quantity_names": names} if names is not None else {}),
         "pairs": [{"seed": s, REFERENCE_METHOD: ref.run_id, CANDIDATE_METHOD: cand.run_id}
                   for s, ref, cand in pairs],
         "per_run": summaries,

@@ -99,6 +99,10 @@ def markdown_report(results: dict[str, Any]) -> str:
         "sign-flip test on the seed mean.",
         "",
     ]
+    excluded = results["config"].get("exclude_quantities") or []
+    if excluded:
+        parts += [f"**Sensitivity analysis, not the paper's protocol:** the endpoints average "
+                  f"{len(results['quantity_names'])} quantities; left out: {', '.join(excluded)}.", ""]
     for kind in ("z", "h"):
         parts += [f"## {KIND_LABELS[kind]}", "", effects_table(results, kind), "",
                   "Equal-weighted four-family absolute accuracy error:", "", curve_table(results, kind), "",
