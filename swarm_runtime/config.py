@@ -10,9 +10,10 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, fields, replace
 
+from swarm_runtime.controllers import CONTROLLERS
+
 FAULT_PRESETS = ("clean", "loss", "delay", "combined")
 CLOCKS = ("lockstep", "realtime")
-CONTROLLERS = ("nominal",)
 
 
 @dataclass(frozen=True)

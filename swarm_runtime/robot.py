@@ -31,10 +31,10 @@ from pathlib import Path
 
 import numpy as np
 
-from physics_server.flocking import flocking_acceleration
 from swarm_runtime import codec
 from swarm_runtime.bus import Keys, closing, key_index, open_client
 from swarm_runtime.config import RunConfig
+from swarm_runtime.controllers import CONTROLLERS
 from swarm_runtime.faults import FaultModel
 from swarm_runtime.inbox import MemoryInbox
 from swarm_runtime.stats import profiled
@@ -61,6 +61,7 @@ class RobotNode:
         self.me, self.cfg, self.port, self.agent = me, cfg, port, agent
         self.out_dir = out_dir
         self.keys = Keys(cfg.run_id)
+        self.controller = CONTROLLERS[cfg.controller]()  # a name RunConfig has validated
         self.rh = codec.run_hash(cfg.run_id)
         # SimpleQueue (C) rather than Queue (Python locks and a Condition): ~4 hand-offs per model step.
         self.events: queue.SimpleQueue = queue.SimpleQueue()
@@ -154,8 +155,8 @@ class RobotNode:
             h = self.agent.step(self.obs_t, self.nbar_t, self.h)  # [1, 1, 64]
             self.agent.predict_collective(h)
         empty = np.zeros((0, 2), dtype=np.float32)
-        self._control(codec.State(self.me, 0, 0, np.ones(codec.OBS_DIM, dtype=np.float32), (), empty, empty,
-                                  empty, (), False))
+        self.controller.command(codec.State(self.me, 0, 0, np.ones(codec.OBS_DIM, dtype=np.float32), (), empty,
+                                            empty, empty, (), False))
 
     def _loop(self) -> None:
         startup_deadline = time.monotonic() + self.cfg.startup_timeout_s + 10.0
@@ -305,9 +306,9 @@ class RobotNode:
             self.pub_cmd.put(codec.encode_command(self.rh, self.me, st.episode, st.step,
                                                   np.zeros(2, dtype=np.float32), False))
             return
-        # The nominal controller does not read the agent, so the command goes out first and the
-        # server's physics overlaps this robot's agent step (pipelining; results are unchanged).
-        acc = self._control(st)
+        # A controller reads the state only, so the command goes out first and the server's physics
+        # overlaps this robot's agent step (pipelining; results are unchanged).
+        acc = self.controller.command(st)
         self.pub_cmd.put(codec.encode_command(self.rh, self.me, st.episode, st.step, acc,
                                               not self.faults.skips(self.me, st.step)))
 
@@ -378,17 +379,6 @@ class RobotNode:
         with self.lock:
             self.waiting = bool(self.inbox.missing(neighbors, self.alive, step))
             return self.waiting
-
-    def _control(self, st: codec.State) -> np.ndarray:
-        """Nominal flocking law on the locally sensed neighbours -> acceleration [2]."""
-        if st.obs[6] < 0.5:
-            return np.zeros(2, dtype=np.float32)
-        k = len(st.neighbors)
-        m = len(st.avoid_rel_pos)
-        acc = flocking_acceleration(st.rel_pos, st.rel_vel, np.ones(k, dtype=bool), st.obs[2:4], st.obs[4:6],
-                                    avoid_rel_pos=st.avoid_rel_pos if m else None,
-                                    avoid_mask=np.ones(m, dtype=bool) if m else None)
-        return np.asarray(acc, dtype=np.float32)  # [2]
 
     def _write_stats(self) -> None:
         with self.lock:

@@ -1,0 +1,48 @@
+"""Robot controllers: one robot's sensed state -> its acceleration command, by name.
+
+A controller runs inside a robot process on what that robot senses (``codec.State``: its own
+observation and the locally sensed offsets of its neighbours and of nearby robots), so it is
+decentralised by construction. The robot publishes the command *before* its agent step, so the
+server's physics overlaps the agent step; a controller therefore reads the state only (a planner
+that reads the robot's own prediction would move the command after the agent step in
+``RobotNode._act`` / ``_think``).
+
+Add a controller: a class with ``command(state)``, one entry in ``CONTROLLERS``;
+``tests/test_controllers.py`` runs every entry.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Protocol
+
+import numpy as np
+
+from physics_server.flocking import flocking_acceleration
+
+
+class Controller(Protocol):
+    """What a robot process needs of its controller."""
+
+    def command(self, state) -> np.ndarray:
+        """Acceleration command float32 [2] (normalised units per second) for ``state``."""
+
+
+class NominalFlocking:
+    """The nominal flocking law (``physics_server.flocking``) with the paper's gains on the locally
+    sensed neighbour offsets; separation uses the physically sensed nearby robots. An inactive
+    robot (obs[6] = 0) commands zero."""
+
+    def command(self, state) -> np.ndarray:
+        obs = state.obs  # [10]
+        if obs[6] < 0.5:
+            return np.zeros(2, dtype=np.float32)
+        k, m = len(state.neighbors), len(state.avoid_rel_pos)
+        acc = flocking_acceleration(state.rel_pos, state.rel_vel, np.ones(k, dtype=bool), obs[2:4], obs[4:6],
+                                    avoid_rel_pos=state.avoid_rel_pos if m else None,
+                                    avoid_mask=np.ones(m, dtype=bool) if m else None)
+        return np.asarray(acc, dtype=np.float32)  # [2]
+
+
+CONTROLLERS: dict[str, Callable[[], Controller]] = {"nominal": NominalFlocking}
+"""Registry: ``swarm-run --controller NAME`` -> a factory of that robot controller."""
+
