@@ -112,3 +112,12 @@ def test_score_run_shapes_exact_recovery_and_zero_dispersion():
     # Each label-pool episode is predicted once, only if some draw uses it.
     train_loads = [p for s, p in noisy_source.loaded if s == "train"]
     assert len(train_loads) == len(set(train_loads)) <= 24
+
+
+def test_scaled_label_variance_is_the_variance_in_scale_units():
+    from training.eval.endpoints import scaled_label_variance
+
+    labels = np.array([[0.0, 1.0], [0.5, 3.0], [1.0, 5.0]])  # variances 1/6 and 8/3
+    np.testing.assert_allclose(scaled_label_variance(labels, np.array([0.5, 2.0])), [(1 / 6) / 0.25, (8 / 3) / 4])
+    with pytest.raises(ValueError, match="W > 0"):
+        scaled_label_variance(np.zeros((0, 2)), np.ones(2))

@@ -141,6 +141,10 @@ def test_excluded_quantities_are_left_out_of_every_endpoint():
     text = markdown_report({"config": EvalConfig(n_bootstrap=200, exclude_quantities=("q6", "q2")).to_dict(),
                             "dataset_manifest_sha256": "0" * 64, **cut})
     assert "left out: q6, q2" in text and len([ln for ln in text.splitlines() if ln.startswith("| q")]) == 16
+    spread = {"equal_weighted": [1.0] * 7 + [3.0]}  # the label-spread column, where results carry it
+    text = markdown_report({"config": EvalConfig(n_bootstrap=200, exclude_quantities=("q6", "q2")).to_dict(),
+                            "dataset_manifest_sha256": "0" * 64, **cut, "label_variance_in_scale_units": spread})
+    assert "| 3.0000 (30 %) |" in text and text.count("| 1.0000 (10 %) |") == 14
 
 
 def test_excluded_quantities_are_checked_and_do_not_change_the_cache_key():

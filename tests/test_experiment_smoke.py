@@ -117,6 +117,11 @@ def test_eval_uses_its_cache_and_refuses_bad_runs(experiment, tmp_path, capsys):
     kept = [v for name, v in zip(full["quantity_names"], per_q) if name != "cluster_count"]
     assert nine["per_run"]["cs-jepa-seed0"]["z"]["acc"]["equal_weighted"]["auc"] == pytest.approx(np.mean(kept))
     assert "left out: cluster_count" in (cut / "table.md").read_text()
+    spread = nine["label_variance_in_scale_units"]
+    assert set(spread) == {"id_test", "ring", "mutual_knn", "size_ood", "equal_weighted"}
+    assert len(spread["equal_weighted"]) == 9 and all(v >= 0 for v in spread["equal_weighted"])
+    assert spread["equal_weighted"] == pytest.approx(np.mean([spread[f] for f in spread if f != "equal_weighted"],
+                                                             axis=0).tolist())
     assert "error" in refused(pair, "--stride", "0")
 
 

@@ -219,6 +219,20 @@ def _finite_or_null(value: Any) -> Any:
     return value
 
 
+def _label_spread(dataset: Any, families: Sequence[str], scales: np.ndarray, kept: Sequence[int]) -> dict[str, list]:
+    """Per evaluation family (and their mean, ``equal_weighted``): the variance of every kept
+    quantity's per-frame labels in units of its scale (how much it can weigh in E_acc)."""
+    from training.eval.endpoints import scaled_label_variance
+
+    spread = {}
+    for family in families:
+        split = dataset.split(family)
+        labels = np.concatenate([split.load(i).labels for i in range(len(split.episodes))])  # [frames, 10]
+        spread[family] = scaled_label_variance(labels, scales)[list(kept)]
+    spread["equal_weighted"] = np.mean([spread[f] for f in families], axis=0)
+    return {k: v.tolist() for k, v in spread.items()}
+
+
 def run(argv: Sequence[str] | None) -> int:
     """Parse ``argv`` and evaluate (raises ``UsageError`` / ``EvalConfigError`` on user error)."""
     args = build_parser().parse_args(argv)
@@ -280,11 +294,13 @@ def run(argv: Sequence[str] | None) -> int:
     if args.score_only:
         say(f"scored {len(records)} run(s) into {out / 'cache'}; no report (--score-only)")
         return 0
+    kept = cfg.kept_quantities(QUANTITY_NAMES)
     results = {
         "config": cfg.to_dict(),
         "dataset": str(Path(args.data).resolve()),
         "dataset_manifest_sha256": manifest_sha,
-        "quantity_scales": scales[cfg.kept_quantities(QUANTITY_NAMES)].tolist(),
+        "quantity_scales": scales[kept].tolist(),
+        "label_variance_in_scale_units": _label_spread(dataset, cfg.families, scales, kept),
         "draws": [{"draw": d.draw, "subsets": {str(k): list(v) for k, v in d.subsets.items()}} for d in draws],
         "runs": run_meta,
         **summarise_runs(scored, cfg, QUANTITY_NAMES),

@@ -65,6 +65,18 @@ def task_balanced_mean(values: np.ndarray, tasks: Sequence[str]) -> np.ndarray:
     return np.mean(per_task, axis=0)
 
 
+def scaled_label_variance(labels: np.ndarray, scales: np.ndarray) -> np.ndarray:
+    """Variance of each quantity in units of its fixed scale, ``labels [W, Q]`` -> ``[Q]``.
+
+    E_acc weighs a quantity by 1 / s_d^2, so a quantity whose labels spread widely in scale units
+    can dominate both methods' errors (and any difference between them): this is that weight's
+    effect on the data, reported next to the per-quantity deltas."""
+    labels = np.asarray(labels, dtype=np.float64)
+    if labels.ndim != 2 or labels.shape[0] == 0:
+        raise ValueError(f"need labels [W, Q] with W > 0, got shape {labels.shape}")
+    return (labels / np.asarray(scales, dtype=np.float64)).var(axis=0)
+
+
 def budget_auc(errors_by_budget: np.ndarray, weights: Sequence[float] = BUDGET_AUC_WEIGHTS) -> np.ndarray:
     """AUC = sum_k w_k E_k over the budget axis (axis 0): ``[K, ...]`` -> ``[...]``."""
     errors_by_budget = np.asarray(errors_by_budget, dtype=np.float64)

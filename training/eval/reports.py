@@ -70,18 +70,26 @@ def curve_table(results: dict[str, Any], kind: str) -> str:
 
 def quantity_table(results: dict[str, Any], kind: str) -> str:
     """Equal-weighted accuracy and agreement delta per collective quantity, with each quantity's
-    share of the accuracy delta (E_acc averages the quantities, so the shares add up to 100 %)."""
+    share of the accuracy delta (E_acc averages the quantities, so the shares add up to 100 %) and,
+    where the results carry it, the label variance in scale units (its weight in E_acc)."""
     effects = results["effects"][kind]
     acc_rows = effects["acc"]["equal_weighted"]["per_quantity_auc"]
     agr_rows = effects["agr"]["equal_weighted"]["per_quantity_auc"]
     names = results.get("quantity_names") or [f"quantity {i}" for i in range(len(acc_rows))]
+    spread = (results.get("label_variance_in_scale_units") or {}).get("equal_weighted")
     total = effects["acc"]["equal_weighted"]["auc"]["mean"] * len(acc_rows)
-    lines = ["| Quantity | Accuracy Δ [95% CI] | Fav. seeds | Share of accuracy Δ | Agreement Δ [95% CI] | Fav. seeds |",
-             "|---|---|---|---|---|---|"]
-    for name, acc, agr in zip(names, acc_rows, agr_rows):
+    header = "| Quantity | Accuracy Δ [95% CI] | Fav. seeds | Share of accuracy Δ | Agreement Δ [95% CI] | Fav. seeds |"
+    rule = "|---|---|---|---|---|---|"
+    if spread is not None:
+        header, rule = header + " Label var / scale² (share) |", rule + "---|"
+    lines = [header, rule]
+    for q, (name, acc, agr) in enumerate(zip(names, acc_rows, agr_rows)):
         share = f"{100 * acc['mean'] / total:.0f} %" if abs(total) > 1e-12 else "-"
-        lines.append(f"| {name} | {_effect_cell(acc)} | {acc['n_favourable']}/{acc['n_seeds']} | {share} | "
-                     f"{_effect_cell(agr)} | {agr['n_favourable']}/{agr['n_seeds']} |")
+        line = (f"| {name} | {_effect_cell(acc)} | {acc['n_favourable']}/{acc['n_seeds']} | {share} | "
+                f"{_effect_cell(agr)} | {agr['n_favourable']}/{agr['n_seeds']} |")
+        if spread is not None:
+            line += f" {spread[q]:.4f} ({100 * spread[q] / sum(spread):.0f} %) |"
+        lines.append(line)
     return "\n".join(lines)
 
 
@@ -106,7 +114,9 @@ def markdown_report(results: dict[str, Any]) -> str:
     for kind in ("z", "h"):
         parts += [f"## {KIND_LABELS[kind]}", "", effects_table(results, kind), "",
                   "Equal-weighted four-family absolute accuracy error:", "", curve_table(results, kind), "",
-                  "Per collective quantity (equal-weighted over the four families):", "",
+                  "Per collective quantity (equal-weighted over the families; the last column, where "
+                  "present, is the variance of the evaluation labels in units of each quantity's fixed "
+                  "scale, i.e. how much that quantity can weigh in E_acc):", "",
                   quantity_table(results, kind), ""]
     parts += [f"Dataset manifest sha256: `{results['dataset_manifest_sha256']}`", ""]
     return "\n".join(parts)
