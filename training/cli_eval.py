@@ -238,9 +238,9 @@ def run(argv: Sequence[str] | None) -> int:
     args = build_parser().parse_args(argv)
     cfg = resolve_config(args)
     from physics_server.collective import QUANTITY_NAMES, QUANTITY_SCALES
-
-    cfg.kept_quantities(QUANTITY_NAMES)  # an unknown excluded name refuses before any work
     from training.data import open_dataset
+
+    kept = cfg.kept_quantities(QUANTITY_NAMES)  # an unknown excluded name refuses before any work
 
     try:
         dataset = open_dataset(args.data)
@@ -294,7 +294,6 @@ def run(argv: Sequence[str] | None) -> int:
     if args.score_only:
         say(f"scored {len(records)} run(s) into {out / 'cache'}; no report (--score-only)")
         return 0
-    kept = cfg.kept_quantities(QUANTITY_NAMES)
     results = {
         "config": cfg.to_dict(),
         "dataset": str(Path(args.data).resolve()),
