@@ -45,4 +45,3 @@ class NominalFlocking:
 
 CONTROLLERS: dict[str, Callable[[], Controller]] = {"nominal": NominalFlocking}
 """Registry: ``swarm-run --controller NAME`` -> a factory of that robot controller."""
-
