@@ -38,25 +38,16 @@ from training.eval.pipeline import (
 )
 from training.eval.budgets import union_of_draws
 from training.eval.reports import write_reports
-from training.termination import terminate_as_interrupt
+from training.cli_common import OneLineParser, UsageError, run_cli
 
 # Where a run records the stage-0 checkpoint it was trained from (sha256 of RUN's --stage0 file).
 STAGE0_KEYS = ("stage0_sha256", "stage0_checkpoint_sha256")
 MANIFEST_KEY = "dataset_manifest_sha256"
 
 
-class UsageError(Exception):
-    """A user error: printed as one line, exit code 2."""
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # one line, exit 2 (argparse prints usage otherwise)
-        raise UsageError(f"swarm-eval: error: {message}")
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The ``swarm-eval`` argument parser."""
-    p = _Parser(prog="swarm-eval", description="label-efficiency evaluation of paired stage-1 runs")
+    p = OneLineParser(prog="swarm-eval", description="label-efficiency evaluation of paired stage-1 runs")
     p.add_argument("--data", required=True, help="dataset folder (swarm-data --out)")
     p.add_argument("--runs", required=True, nargs="+", help="stage-1 run folders of both methods")
     p.add_argument("--out", required=True, help="output folder")
@@ -315,18 +306,8 @@ def run(argv: Sequence[str] | None) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point: ``swarm-eval`` (returns the exit code)."""
-    try:
-        with terminate_as_interrupt():  # kill PID cleans up like Ctrl-C
-            return run(argv)
-    except (UsageError, EvalConfigError) as exc:
-        message = str(exc).splitlines()[0] if str(exc) else "swarm-eval: error"
-        if not message.startswith("swarm-eval"):
-            message = f"swarm-eval: error: {message}"
-        print(message, file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("swarm-eval: interrupted (rerun the same command; finished runs are cached)", file=sys.stderr)
-        return 130
+    return run_cli("swarm-eval", run, argv, user_errors=(EvalConfigError,),
+                   interrupted="rerun the same command; finished runs are cached")
 
 
 if __name__ == "__main__":

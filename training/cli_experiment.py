@@ -21,28 +21,15 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from training.config import METHODS
-from training.termination import terminate_as_interrupt
+from training.cli_common import OneLineParser, UsageError, run_cli
 
 PROG = "swarm-experiment"
 
 
-class UsageError(Exception):
-    """A user error or a failed step: printed as one line, exit code 2 (or the step's code)."""
-
-    def __init__(self, message: str, code: int = 2):
-        super().__init__(message)
-        self.code = code
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:
-        raise UsageError(f"{PROG}: error: {message}")
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The ``swarm-experiment`` argument parser."""
-    p = _Parser(prog=PROG, description="end-to-end experiments")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    p = OneLineParser(prog=PROG, description="end-to-end experiments")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     le = sub.add_parser("label-efficiency", help="data -> stage 0 -> stage 1 (both methods) -> eval")
     le.add_argument("--seeds", type=int, required=True, help="number of stage-1 outer seeds K")
     le.add_argument("--seed-offset", type=int, default=0, help="first stage-1 seed (seeds offset..offset+K-1)")
@@ -185,15 +172,7 @@ def run(argv: Sequence[str] | None) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point: ``swarm-experiment`` (returns the exit code)."""
-    try:
-        with terminate_as_interrupt():  # kill PID cleans up like Ctrl-C
-            return run(argv)
-    except UsageError as exc:
-        print(str(exc).splitlines()[0], file=sys.stderr)
-        return exc.code
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted (rerun the same command to resume)", file=sys.stderr)
-        return 130
+    return run_cli(PROG, run, argv)
 
 
 if __name__ == "__main__":

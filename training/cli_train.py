@@ -18,27 +18,16 @@ from __future__ import annotations
 
 import argparse
 import sys
-from typing import NoReturn, Sequence
+from typing import Sequence
 
 from training.config import METHODS, PRESETS, ConfigError, preset
-from training.termination import terminate_as_interrupt
-
-
-class UsageError(Exception):
-    """A user error reported as one line with exit code 2."""
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse that reports errors as one line (no usage block) and exits 2."""
-
-    def error(self, message: str) -> NoReturn:
-        raise UsageError(f"{self.prog}: error: {message}")
+from training.cli_common import OneLineParser, UsageError, run_cli
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``swarm-train`` argument parser (subcommands stage0, stage1, describe)."""
-    parser = _Parser(prog="swarm-train", description="Train CS-JEPA / Future-Recon swarm agents.")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    parser = OneLineParser(prog="swarm-train", description="Train CS-JEPA / Future-Recon swarm agents.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
 
     def common(p: argparse.ArgumentParser) -> None:
         p.add_argument("--preset", choices=PRESETS, default="paper", help="config preset (default paper)")
@@ -127,18 +116,7 @@ def run(argv: Sequence[str] | None) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point: ``swarm-train`` (returns the exit code)."""
-    try:
-        with terminate_as_interrupt():  # kill PID cleans up like Ctrl-C
-            return run(argv)
-    except (UsageError, ConfigError) as exc:
-        message = str(exc).splitlines()[0] if str(exc) else "swarm-train: error"
-        if not message.startswith("swarm-train"):
-            message = f"swarm-train: error: {message}"
-        print(message, file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("swarm-train: interrupted (rerun the same command to resume)", file=sys.stderr)
-        return 130
+    return run_cli("swarm-train", run, argv, user_errors=(ConfigError,))
 
 
 if __name__ == "__main__":

@@ -1,0 +1,52 @@
+"""What the training CLIs share: one-line user errors, an argparse that raises them, and the
+entry-point wrapper (SIGTERM handled like Ctrl-C, exit codes 2 / 130)."""
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Callable, NoReturn, Sequence
+
+from training.termination import terminate_as_interrupt
+
+
+class UsageError(Exception):
+    """A user error (or a failed step): printed as one line, exit code ``code`` (default 2)."""
+
+    def __init__(self, message: str, code: int = 2):
+        super().__init__(message)
+        self.code = code
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse that reports an error as one ``PROG: error: ...`` line (no usage block), exit 2.
+
+    ``prog`` of a subcommand parser is "PROG SUBCOMMAND"; the line names the subcommand too."""
+
+    def error(self, message: str) -> NoReturn:
+        raise UsageError(f"{self.prog}: error: {message}")
+
+
+def run_cli(prog: str, run: Callable[[Sequence[str] | None], int], argv: Sequence[str] | None, *,
+            user_errors: tuple[type[Exception], ...] = (),
+            interrupted: str = "rerun the same command to resume") -> int:
+    """Call ``run(argv)`` as a console entry point and return the process exit code.
+
+    ``UsageError`` and ``user_errors`` print their first line (prefixed ``PROG: error:`` unless it
+    already starts with ``prog``) and return 2 (a ``UsageError`` may carry another code); Ctrl-C,
+    SIGTERM and SIGHUP print ``PROG: interrupted (...)`` and return 130 after the ``finally``
+    blocks of ``run`` have cleaned up."""
+    try:
+        with terminate_as_interrupt():  # kill PID cleans up like Ctrl-C
+            return run(argv)
+    except (UsageError, *user_errors) as exc:
+        message = str(exc).splitlines()[0] if str(exc) else f"{prog}: error"
+        if not message.startswith(prog):
+            message = f"{prog}: error: {message}"
+        print(message, file=sys.stderr)
+        return exc.code if isinstance(exc, UsageError) else 2
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted ({interrupted})", file=sys.stderr)
+        return 130
+
+
+__all__ = ["OneLineParser", "UsageError", "run_cli"]
