@@ -158,3 +158,18 @@ def test_excluded_quantities_are_checked_and_do_not_change_the_cache_key():
         summarise_runs(_runs(2), EvalConfig(n_bootstrap=50, exclude_quantities=("q1",)))
     assert cache_key("a" * 64, "b" * 64, EvalConfig()) == cache_key("a" * 64, "b" * 64,
                                                                     EvalConfig(exclude_quantities=("q1",)))
+
+
+def test_protocol_deviations_name_every_departure_from_the_paper_and_reach_the_table():
+    assert EvalConfig().protocol_deviations() == []
+    assert EvalConfig(draw_seed=3, stats_seed=4).protocol_deviations() == []  # seeds are not the protocol
+    cfg = EvalConfig(n_bootstrap=200, ridge_alpha=10.0, budgets=(2, 4, 8))
+    assert cfg.protocol_deviations() == ["ridge_alpha = 10 (paper: 0.001)", "budgets = 2,4,8 (paper: 6,12,24)",
+                                         "n_bootstrap = 200 (paper: 10000)"]
+    summary = summarise_runs(_runs(3), EvalConfig(n_bootstrap=200), NAMES)
+    text = markdown_report({"config": cfg.to_dict(), "protocol_deviations": cfg.protocol_deviations(),
+                            "dataset_manifest_sha256": "0" * 64, **summary})
+    assert "**Not the paper's protocol" in text and "ridge_alpha = 10 (paper: 0.001); budgets" in text
+    paper = markdown_report({"config": EvalConfig().to_dict(), "protocol_deviations": [],
+                             "dataset_manifest_sha256": "0" * 64, **summary})
+    assert "protocol" not in paper

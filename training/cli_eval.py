@@ -287,6 +287,7 @@ def run(argv: Sequence[str] | None) -> int:
         return 0
     results = {
         "config": cfg.to_dict(),
+        "protocol_deviations": cfg.protocol_deviations(),
         "dataset": str(Path(args.data).resolve()),
         "dataset_manifest_sha256": manifest_sha,
         "quantity_scales": scales[kept].tolist(),

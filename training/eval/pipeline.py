@@ -88,6 +88,14 @@ class EvalConfig:
             raise EvalConfigError("exclude_quantities leaves no quantity to evaluate")
         return kept
 
+    def protocol_deviations(self) -> list[str]:
+        """``"field = value (paper: default)"`` for every field that departs from the paper's protocol
+        (the defaults); the two seeds are not part of the protocol. Empty for the paper preset."""
+        paper = EvalConfig().to_dict()
+        return [f"{key} = {_setting(value)} (paper: {_setting(paper[key])})"
+                for key, value in self.to_dict().items()
+                if key not in ("draw_seed", "stats_seed") and value != paper[key]]
+
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (tuples as lists)."""
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
@@ -108,6 +116,13 @@ class EvalConfig:
         for key in ("auc_weights", "n_bootstrap", "confidence", "stats_seed", "exclude_quantities"):
             d.pop(key)
         return d
+
+
+def _setting(value: Any) -> str:
+    """A config value as written on the command line (``--set``): lists comma-separated."""
+    if isinstance(value, (list, tuple)):
+        return ",".join(map(str, value)) if value else "none"
+    return f"{value:g}" if isinstance(value, float) else str(value)
 
 
 def preset(name: str) -> EvalConfig:

@@ -107,6 +107,10 @@ def markdown_report(results: dict[str, Any]) -> str:
         "sign-flip test on the seed mean.",
         "",
     ]
+    deviations = results.get("protocol_deviations") or []
+    if deviations:
+        parts += [f"**Not the paper's protocol (a sensitivity analysis or a smaller preset):** "
+                  f"{'; '.join(deviations)}.", ""]
     excluded = results["config"].get("exclude_quantities") or []
     if excluded:
         parts += [f"**Sensitivity analysis, not the paper's protocol:** the endpoints average "
