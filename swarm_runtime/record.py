@@ -18,6 +18,7 @@ loads: ``load_record`` keeps whatever complete frames exist.
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -68,6 +69,15 @@ def read_json(path: Path) -> dict:
         return json.loads(path.read_text())
     except (OSError, ValueError):
         return {}
+
+
+def write_json_atomic(path: Path, data: dict, indent: int | None = None) -> None:
+    """Write ``data`` as JSON to ``path`` via a temporary file and a rename: a reader (or a run cut
+    short mid-write) sees the old file or the new one, never half of one."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data, indent=indent))
+    os.replace(tmp, path)
 
 
 def iter_stream(path: Path):

@@ -37,6 +37,7 @@ from swarm_runtime.config import RunConfig
 from swarm_runtime.controllers import CONTROLLERS
 from swarm_runtime.faults import FaultModel
 from swarm_runtime.inbox import MemoryInbox
+from swarm_runtime.record import write_json_atomic
 from swarm_runtime.stats import profiled
 
 SILENCE_S = 4.0
@@ -391,11 +392,7 @@ class RobotNode:
             "links": {str(j): v for j, v in sorted(self.link_totals.items())},
             "latency_us": lat.tolist()[-5000:],
         }
-        path = self.out_dir / "robots" / f"{self.me}.json"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(stats))
-        os.replace(tmp, path)
+        write_json_atomic(self.out_dir / "robots" / f"{self.me}.json", stats)
 
 
 def run_robot(me: int, cfg: RunConfig, port: int, agent, out_dir: str) -> None:

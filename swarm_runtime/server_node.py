@@ -31,6 +31,7 @@ import numpy as np
 from swarm_runtime import codec
 from swarm_runtime.bus import Keys, closing, key_index, open_client
 from swarm_runtime.config import RunConfig
+from swarm_runtime.record import write_json_atomic
 from swarm_runtime.stats import profiled
 
 SAVE_EVERY = 10
@@ -302,10 +303,7 @@ class ServerNode:
                      step_overruns=self.step_overruns,
                      rejected=self.rejected, deaths={str(k): v for k, v in self.deaths.items()},
                      never_started=never)
-        path = self.run_dir / "server.json"
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(stats, indent=1))
-        os.replace(tmp, path)
+        write_json_atomic(self.run_dir / "server.json", stats, indent=1)
 
 
 def main(argv: list[str] | None = None) -> int:

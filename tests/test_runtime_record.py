@@ -3,7 +3,7 @@
 import msgpack
 import numpy as np
 
-from swarm_runtime.record import iter_stream
+from swarm_runtime.record import iter_stream, read_json, write_json_atomic
 from swarm_runtime.stats import memory_wire_bytes, prediction_dispersion
 
 
@@ -25,3 +25,14 @@ def test_prediction_dispersion_and_wire_size():
     assert prediction_dispersion(z, mask) == 0.0
     assert np.isnan(prediction_dispersion(z, np.eye(2, 3, dtype=bool)))  # never two robots at once
     assert memory_wire_bytes() <= 300
+
+
+def test_json_is_written_atomically_and_read_back(tmp_path):
+    path = tmp_path / "robots" / "3.json"  # the folder does not exist yet
+    write_json_atomic(path, {"robot": 3, "sent": 1})
+    write_json_atomic(path, {"robot": 3, "sent": 2}, indent=1)
+    assert read_json(path) == {"robot": 3, "sent": 2}
+    assert sorted(p.name for p in path.parent.iterdir()) == ["3.json"]  # no temporary left behind
+    path.with_suffix(".tmp").write_text('{"robot": 3, "se')  # a writer killed mid-write...
+    assert read_json(path) == {"robot": 3, "sent": 2}  # ...leaves the last complete file
+    assert read_json(tmp_path / "missing.json") == {}
