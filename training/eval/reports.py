@@ -112,9 +112,10 @@ def markdown_report(results: dict[str, Any]) -> str:
         parts += [f"**Not the paper's protocol (a sensitivity analysis or a smaller preset):** "
                   f"{'; '.join(deviations)}.", ""]
     excluded = results["config"].get("exclude_quantities") or []
-    if excluded:
-        parts += [f"**Sensitivity analysis, not the paper's protocol:** the endpoints average "
-                  f"{len(results['quantity_names'])} quantities; left out: {', '.join(excluded)}.", ""]
+    if excluded:  # results written before protocol_deviations existed still get the label
+        label = "The" if deviations else "**Sensitivity analysis, not the paper's protocol:** the"
+        parts += [f"{label} endpoints average {len(results['quantity_names'])} quantities; left out: "
+                  f"{', '.join(excluded)}.", ""]
     for kind in ("z", "h"):
         parts += [f"## {KIND_LABELS[kind]}", "", effects_table(results, kind), "",
                   "Equal-weighted four-family absolute accuracy error:", "", curve_table(results, kind), "",
