@@ -31,6 +31,8 @@ from pathlib import Path
 import msgpack
 
 _T_IMPORT = time.monotonic()  # swarm-run start (this module is imported first)
+ROBOT_EXIT_S = 6.0  # after the server is done, how long the robots get to leave on their own
+PRED_QUIET_S = 0.3  # then record until no prediction arrived for this long (the last ones in flight)
 
 from agents.checkpoint import CheckpointError
 from swarm_runtime.config import CLOCKS, CONTROLLERS, FAULT_PRESETS, FaultConfig, RunConfig
@@ -189,9 +191,7 @@ class Launcher:
         (run_dir / "pids.json").write_text(json.dumps({"launcher": os.getpid(), "router": router.pid,
                                                        "server": server.pid, "robots": {p.name.split("-")[1]: p.pid for p in robots}}))
         fork_s = time.monotonic() - t_fork
-        self._monitor(server, router, t_fork, fork_s)
-        for p in robots:  # robots leave on the server's stop (or its disappearance)
-            p.join(max(0.1, 6.0 - (time.monotonic() - self._server_done)))
+        self._monitor(server, router, robots, t_fork, fork_s)
         for log in self.logs:
             log.close()
         if server.returncode != 0:
@@ -224,16 +224,21 @@ class Launcher:
             (self.run_dir / "config.json").write_text(json.dumps(self.cfg.to_dict(), indent=1))
         raise RuntimeError(f"the Zenoh router did not start on port {self.cfg.port}")
 
-    def _monitor(self, server: subprocess.Popen, router: subprocess.Popen, t_fork: float, fork_s: float) -> None:
+    def _monitor(self, server: subprocess.Popen, router: subprocess.Popen, robots: list, t_fork: float,
+                 fork_s: float) -> None:
+        """Record predictions and print progress until the server is done and the robots have left."""
         from swarm_runtime.bus import Keys, closing, open_client
 
         keys = Keys(self.cfg.run_id)
         stream = open(self.run_dir / "predictions.msgpack", "ab")
 
+        last_pred = [time.monotonic()]
+
         def on_pred(sample) -> None:
             raw = sample.payload.to_bytes()
             with self.pred_lock:
                 stream.write(msgpack.packb(raw, use_bin_type=True))
+                last_pred[0] = time.monotonic()
 
         def on_progress(sample) -> None:
             with contextlib.suppress(ValueError):
@@ -269,8 +274,15 @@ class Launcher:
                     self._print_progress()
                     last = time.monotonic()
             (self.run_dir / "launch.json").write_text(json.dumps(launch))
-            self._server_done = time.monotonic()
-            time.sleep(0.3)  # the last predictions in flight
+            server_done = time.monotonic()
+            # The server stops right after the last commands; each robot still finishes the agent
+            # steps it began and publishes their predictions before it leaves. Keep recording until
+            # every robot has gone and the bus has been quiet for a moment.
+            for p in robots:
+                p.join(max(0.1, ROBOT_EXIT_S - (time.monotonic() - server_done)))
+            while (time.monotonic() - last_pred[0] < PRED_QUIET_S
+                   and time.monotonic() - server_done < ROBOT_EXIT_S + 2.0):
+                time.sleep(0.05)
             token.undeclare()
             for s in subs:
                 s.undeclare()

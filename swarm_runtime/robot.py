@@ -347,7 +347,9 @@ class RobotNode:
 
         A state of the next step that arrives meanwhile is acted on at once (its command does not
         depend on the agent, so the server need not wait for this robot's memory chain); its agent
-        step is queued behind this one."""
+        step is queued behind this one. The server's stop (or its goodbye) is queued behind them
+        too: it comes right after the last commands, and the steps already begun must still be
+        recorded."""
         deadline = time.monotonic() + self.cfg.step_deadline_s
         deferred = []
         while self._still_missing(neighbors, step):
@@ -366,7 +368,7 @@ class RobotNode:
                     deferred.append(("think", st, 0))
                 elif st is not None:  # a new episode: everything of it waits for this step
                     deferred.append((kind, payload, extra))
-            elif kind == "think":
+            elif kind in ("think", "control", "server_alive"):
                 deferred.append((kind, payload, extra))
             else:
                 self._handle(kind, payload, extra)

@@ -14,6 +14,7 @@ import pytest
 
 from swarm_runtime import codec
 from swarm_runtime.bus import Keys, closing, open_client
+from swarm_runtime.faults import FaultModel
 from swarm_runtime.record import load_record
 from test_runtime_support import pid_alive, swarm  # noqa: F401  (fixture)
 
@@ -107,7 +108,12 @@ def test_lockstep_same_seed_identical_records_and_no_cross_talk(swarm):
         np.testing.assert_array_equal(value, b.episodes[0][key], err_msg=key)
     np.testing.assert_array_equal(a.z_hat, b.z_hat)
     np.testing.assert_array_equal(a.pred_used, b.pred_used)
-    assert a.predicted.sum() > 0 and (~a.predicted).sum() > 0  # combined faults: some skipped steps
+    # every step the fault model does not skip is in the record, the last one included
+    cfg = a.config
+    faults = FaultModel(cfg.fault, cfg.seed, 0, cfg.steps, cfg.ticks_per_step)
+    scheduled = np.array([[not faults.skips(i, t) for i in range(cfg.robots)] for t in range(cfg.steps)])
+    np.testing.assert_array_equal(a.predicted[0], scheduled)
+    assert scheduled.sum() > 0 and (~scheduled).sum() > 0  # combined faults: some skipped steps
     for r in runs:
         s = r.summary()
         assert s["lockstep_wait_timeouts"] == 0
