@@ -73,6 +73,17 @@ def open_client(port: int, retries: int = 50, wait_s: float = 0.1) -> zenoh.Sess
     raise ConnectionError(f"cannot reach the Zenoh router on {endpoint(port)}: {last}")
 
 
+def declare_data_publisher(session: zenoh.Session, key: str):
+    """Publisher of run data (states, commands, memories, predictions): congestion control BLOCK.
+
+    Zenoh's default (DROP) gives a message only ~1 ms to find room in a full transmit queue; a
+    burst of 9 kB predictions towards the recorder overflowed it and ~0.5 % of them were lost at
+    N = 16. Network faults are the fault model's business (applied at the receiver), so the bus
+    itself must not drop anything: a full queue makes the sender wait instead.
+    """
+    return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+
+
 @contextlib.contextmanager
 def closing(session: zenoh.Session):
     """Close the session on exit whatever happens."""

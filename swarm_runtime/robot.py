@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from swarm_runtime import codec
-from swarm_runtime.bus import Keys, closing, key_index, open_client
+from swarm_runtime.bus import Keys, closing, declare_data_publisher, key_index, open_client
 from swarm_runtime.config import RunConfig
 from swarm_runtime.controllers import CONTROLLERS
 from swarm_runtime.faults import FaultModel
@@ -128,9 +128,9 @@ class RobotNode:
         session = open_client(self.port)
         with closing(session):
             self.session = session
-            self.pub_mem = session.declare_publisher(self.keys.mem(self.me))
-            self.pub_cmd = session.declare_publisher(self.keys.cmd(self.me))
-            self.pub_pred = session.declare_publisher(self.keys.pred(self.me))
+            self.pub_mem = declare_data_publisher(session, self.keys.mem(self.me))
+            self.pub_cmd = declare_data_publisher(session, self.keys.cmd(self.me))
+            self.pub_pred = declare_data_publisher(session, self.keys.pred(self.me))
             decls = [
                 session.declare_subscriber(self.keys.state(self.me), self._on_state),
                 session.declare_subscriber(self.keys.control(), self._on_control),

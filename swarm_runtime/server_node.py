@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from swarm_runtime import codec
-from swarm_runtime.bus import Keys, closing, key_index, open_client
+from swarm_runtime.bus import Keys, closing, declare_data_publisher, key_index, open_client
 from swarm_runtime.config import RunConfig
 from swarm_runtime.record import write_json_atomic
 from swarm_runtime.stats import profiled
@@ -124,7 +124,7 @@ class ServerNode:
         session = open_client(self.port)
         with closing(session), SwarmEngine(engine_cfg) as engine:
             self.session = session
-            self.pub_state = [session.declare_publisher(self.keys.state(i)) for i in range(cfg.robots)]
+            self.pub_state = [declare_data_publisher(session, self.keys.state(i)) for i in range(cfg.robots)]
             self.pub_progress = session.declare_publisher(self.keys.progress())
             subs = [session.declare_subscriber(self.keys.cmd("*"), self._on_cmd),
                     session.liveliness().declare_subscriber(self.keys.all_robots_alive(), self._on_alive,

@@ -102,11 +102,16 @@ def summarize(rec: RunRecord) -> dict:
     srv = rec.server
     expected = srv.get("expected_commands", 0)
     silent = sorted(set(range(cfg.robots)) - set(rec.robots))
+    # Robots report how many predictions they published (one per model step); a robot that was
+    # killed wrote no stats, so only the reporting robots' recorded predictions are compared.
+    reporting = sorted(i for i in rec.robots if 0 <= i < cfg.robots)
+    recorded = int(rec.predicted[..., reporting].sum()) if reporting else 0
     summary = {
         "run_id": cfg.run_id, "robots": cfg.robots, "faults": cfg.faults, "clock": cfg.clock,
         "episodes_completed": len(srv.get("episodes_done", [])), "episodes": episodes,
         "messages": dict(totals, sent=sent, rejected=sum(rejected.values()), rejected_by_reason=rejected,
                          predictions_rejected=rec.pred_rejected),
+        "predictions": {"published": model_steps, "recorded": recorded},
         "memory_wire_bytes": wire,
         "payload_bytes_per_edge_per_step": wire * sent / model_steps if model_steps else 0.0,
         "memory_latency_ms": {"p50": float(np.percentile(lat, 50)) if lat.size else None,
@@ -135,6 +140,9 @@ def format_summary(s: dict) -> str:
     m = s["messages"]
     lines.append(f"  memory messages: sent {m['sent']}, received {m['received']}, delivered {m['delivered']}, "
                  f"dropped {m['dropped']}, late {m['late']}, rejected {m['rejected']} {m['rejected_by_reason'] or ''}")
+    p = s["predictions"]
+    lines.append(f"  predictions recorded {p['recorded']} of {p['published']} published"
+                 + ("" if p["recorded"] == p["published"] else "  (the record is incomplete)"))
     lat = s["memory_latency_ms"]
     if lat["p50"] is not None:
         lines.append(f"  memory latency p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms; "

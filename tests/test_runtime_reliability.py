@@ -121,6 +121,18 @@ def test_lockstep_same_seed_identical_records_and_no_cross_talk(swarm):
         assert s["messages"]["dropped"] > 0
 
 
+def test_record_holds_every_published_prediction_at_16_robots(swarm):
+    # 16 robots' 9 kB predictions in bursts once overflowed the recorder link (Zenoh's default
+    # congestion control drops): the record must hold every prediction a robot published.
+    run = swarm("complete", "--robots", "16", "--faults", "combined", "--steps", "80")
+    rc, out, err = run.finish()
+    assert rc == 0, err[-2000:]
+    s = run.summary()
+    assert s["predictions"]["published"] == 16 * 80 - sum(r["skipped"] for r in load_record(run.out).robots.values())
+    assert s["predictions"]["recorded"] == s["predictions"]["published"], s["predictions"]
+    assert "predictions recorded" in out and "incomplete" not in out
+
+
 def test_ctrl_c_stops_every_process(swarm):
     run = swarm("ctrlc", "--robots", "5", "--faults", "loss", "--steps", "400")
     pids = run.pids()
