@@ -150,10 +150,10 @@ def _pattern_worker(kind: str, me: int, n: int, steps: int, port: int, base_port
         send = lambda payload: [sock.sendto(payload, ("127.0.0.1", base_port + j)) for j in nbrs]
         close = sock.close
     else:
-        from swarm_runtime.bus import open_client
+        from swarm_runtime.bus import declare_data_publisher, open_client
 
         session = open_client(port)
-        pub = session.declare_publisher(f"bench/mem/{me}")
+        pub = declare_data_publisher(session, f"bench/mem/{me}")  # as the robots publish memories
         subs = [session.declare_subscriber(f"bench/mem/{j}", lambda s: inbox.put(s.payload.to_bytes()))
                 for j in nbrs]
         send = pub.put
