@@ -74,7 +74,7 @@ def open_client(port: int, retries: int = 50, wait_s: float = 0.1) -> zenoh.Sess
 
 
 def declare_data_publisher(session: zenoh.Session, key: str):
-    """Publisher of run data (states, commands, memories, predictions): congestion control BLOCK.
+    """Publisher of run data (states, commands, memories, predictions, control): congestion control BLOCK.
 
     Zenoh's default (DROP) gives a message only ~1 ms to find room in a full transmit queue; a
     burst of 9 kB predictions towards the recorder overflowed it and ~0.5 % of them were lost at

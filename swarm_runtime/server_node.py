@@ -125,7 +125,8 @@ class ServerNode:
         with closing(session), SwarmEngine(engine_cfg) as engine:
             self.session = session
             self.pub_state = [declare_data_publisher(session, self.keys.state(i)) for i in range(cfg.robots)]
-            self.pub_progress = session.declare_publisher(self.keys.progress())
+            self.pub_progress = session.declare_publisher(self.keys.progress())  # a lost update is harmless
+            self.pub_control = declare_data_publisher(session, self.keys.control())  # "stop" must arrive
             subs = [session.declare_subscriber(self.keys.cmd("*"), self._on_cmd),
                     session.liveliness().declare_subscriber(self.keys.all_robots_alive(), self._on_alive,
                                                             history=True),
@@ -158,7 +159,7 @@ class ServerNode:
 
     def _control(self, body: dict) -> None:
         body = dict(body, run=self.cfg.run_id)
-        self.session.put(self.keys.control(), json.dumps(body))
+        self.pub_control.put(json.dumps(body))
 
     def _wait_for_robots(self) -> float:
         t0 = time.monotonic()
