@@ -261,6 +261,15 @@ def main(argv: list[str] | None = None) -> int:
                   f"after swarm-run start), total PSS "
                   f"{np.median([x['launch']['pss']['bytes'] for x in big]) / 2**30:.2f} GiB (target < 3 GB) over "
                   f"{big[0]['launch']['pss']['processes']} processes")
+        # A figure from a run that lost predictions on the bus is not comparable (less work was done).
+        swarm_runs = {"realtime N=16": rt, "lockstep N=16": ls, **({} if args.skip_108 else {"lockstep N=108": big})}
+        lossy = [f"{label} run {r}: {x['summary']['predictions']['recorded']} of "
+                 f"{x['summary']['predictions']['published']}"
+                 for label, runs in swarm_runs.items() for r, x in enumerate(runs)
+                 if x["summary"]["predictions"]["recorded"] != x["summary"]["predictions"]["published"]]
+        n_runs = sum(len(runs) for runs in swarm_runs.values())
+        print(f"run records: every published prediction recorded in {n_runs - len(lossy)} of {n_runs} swarm runs"
+              + (f" (INCOMPLETE: {'; '.join(lossy)})" if lossy else ""))
     lat_steps = 50 if args.quick else 200
     z = [latency_pattern("zenoh", 16, lat_steps) for _ in range(repeats)]
     u = [latency_pattern("udp", 16, lat_steps) for _ in range(repeats)]
