@@ -25,6 +25,7 @@ import numpy as np
 
 from training.eval.budgets import LabelDraw, draw_label_subsets, union_of_draws
 from training.eval.endpoints import episode_endpoints
+from training.eval.feature_maps import PROBE_FEATURES, RandomFourierFitter, RandomFourierMap
 from training.eval.probes import RidgeStats, episode_stats, fit_ridge
 
 FEATURE_KINDS = ("z", "h")  # z: Z_hat(t+4) tokens (1105-D); h: recurrent memory h_t (64-D)
@@ -44,7 +45,10 @@ class EvalConfig:
     episode (N = 108: 181 x 108 x 1105 float32 = 86 MB of Z_hat) is the peak, not the split.
     ``exclude_quantities`` (names; default none, the paper's ten) leaves collective quantities out
     of the endpoints' mean over d -- a sensitivity analysis, not the paper's protocol. Scores are
-    cached per quantity, so it reuses every cached run.
+    cached per quantity, so it reuses every cached run. ``probe_features`` ``random_fourier``
+    (default ``linear``, the paper's) puts ``fourier_features`` random Fourier features of an RBF
+    kernel in front of the same ridge (``training.eval.feature_maps``; ``fourier_seed`` draws
+    them) -- a sensitivity analysis of the probe family, not the paper's protocol.
     """
 
     ridge_alpha: float = 1e-3
@@ -59,6 +63,9 @@ class EvalConfig:
     confidence: float = 0.95
     stats_seed: int = 0
     exclude_quantities: tuple[str, ...] = ()
+    probe_features: str = "linear"
+    fourier_features: int = 1024
+    fourier_seed: int = 0
 
     def __post_init__(self) -> None:
         if self.ridge_alpha <= 0:
@@ -75,6 +82,11 @@ class EvalConfig:
             raise EvalConfigError("families must not be empty")
         if len(set(self.exclude_quantities)) != len(self.exclude_quantities):
             raise EvalConfigError(f"exclude_quantities lists a name twice: {list(self.exclude_quantities)}")
+        if self.probe_features not in PROBE_FEATURES:
+            raise EvalConfigError(f"probe_features must be one of {', '.join(PROBE_FEATURES)}, "
+                                  f"got {self.probe_features!r}")
+        if self.fourier_features < 1:
+            raise EvalConfigError(f"fourier_features must be >= 1, got {self.fourier_features}")
 
     def kept_quantities(self, names: Sequence[str]) -> list[int]:
         """Indices into ``names`` of the quantities the endpoints average over; an unknown excluded
@@ -93,8 +105,16 @@ class EvalConfig:
         (the defaults); the two seeds are not part of the protocol. Empty for the paper preset."""
         paper = EvalConfig().to_dict()
         return [f"{key} = {_setting(value)} (paper: {_setting(paper[key])})"
-                for key, value in self.to_dict().items()
+                for key, value in self._effective_dict().items()
                 if key not in ("draw_seed", "stats_seed") and value != paper[key]]
+
+    def _effective_dict(self) -> dict[str, Any]:
+        """``to_dict`` without the Fourier settings when the probe is linear (they do nothing then)."""
+        d = self.to_dict()
+        if self.probe_features == "linear":
+            for key in ("fourier_features", "fourier_seed"):
+                d.pop(key)
+        return d
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (tuples as lists)."""
@@ -111,10 +131,14 @@ class EvalConfig:
         return cls(**values)
 
     def run_cache_key(self) -> dict[str, Any]:
-        """The fields that change a run's per-episode scores (statistics settings excluded)."""
-        d = self.to_dict()
+        """The fields that change a run's per-episode scores (statistics settings excluded). A linear
+        probe's key leaves the probe-feature fields out, so it equals the key before they existed
+        (caches stay valid)."""
+        d = self._effective_dict()
         for key in ("auc_weights", "n_bootstrap", "confidence", "stats_seed", "exclude_quantities"):
             d.pop(key)
+        if self.probe_features == "linear":
+            d.pop("probe_features")
         return d
 
 
@@ -168,13 +192,38 @@ def make_draws(source: PredictionSource, cfg: EvalConfig) -> list[LabelDraw]:
     return draw_label_subsets(source.episodes(cfg.label_split), cfg.budgets, cfg.n_draws, cfg.draw_seed)
 
 
-def _features(pred: WindowPredictionsLike) -> dict[str, np.ndarray]:
-    return {"z": np.asarray(pred.z_hat), "h": np.asarray(pred.h)}  # [W, N, 1105], [W, N, 64]
+FeatureMaps = dict[str, RandomFourierMap]  # kind -> map; empty for the linear probe
+
+
+def _features(pred: WindowPredictionsLike, maps: FeatureMaps) -> dict[str, np.ndarray]:
+    """Probe inputs of one episode per kind: [W, N, 1105] / [W, N, 64], or their mapped [W, N, M]."""
+    raw = {"z": np.asarray(pred.z_hat), "h": np.asarray(pred.h)}
+    return {kind: maps[kind](x) if kind in maps else x for kind, x in raw.items()}
+
+
+def fit_feature_maps(source: PredictionSource, cfg: EvalConfig, draws: Sequence[LabelDraw]) -> FeatureMaps:
+    """The probe feature maps of ``cfg`` for one run, fitted on the label pool's active-robot
+    feature rows (the union of the draws, in index order; labels are not read). Empty for linear."""
+    if cfg.probe_features == "linear":
+        return {}
+    metas = source.episodes(cfg.label_split)
+    position_of = {int(m.index): pos for pos, m in enumerate(metas)}
+    fitters = {kind: RandomFourierFitter(cfg.fourier_features, seed=cfg.fourier_seed * len(FEATURE_KINDS) + k)
+               for k, kind in enumerate(FEATURE_KINDS)}
+    for episode_index in union_of_draws(draws):  # one extra pass over the pool: nothing of it is held
+        pred = source.predict(cfg.label_split, position_of[episode_index])
+        active = np.asarray(pred.active, dtype=bool)  # [W, N]
+        for kind, feats in _features(pred, {}).items():
+            fitters[kind].add(feats[active])  # [R, D]
+    return {kind: fitter.fit() for kind, fitter in fitters.items()}
 
 
 def fit_probes(source: PredictionSource, cfg: EvalConfig, draws: Sequence[LabelDraw],
-               progress: Callable[[str], None] | None = None) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """Fit every (kind, budget, draw) probe; returns ``kind -> (weight [D_f, K*Dr*Q], bias [K*Dr*Q])``."""
+               progress: Callable[[str], None] | None = None,
+               maps: FeatureMaps | None = None) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Fit every (kind, budget, draw) probe on the (mapped) features; returns
+    ``kind -> (weight [D_f, K*Dr*Q], bias [K*Dr*Q])``."""
+    maps = maps or {}
     metas = source.episodes(cfg.label_split)
     position_of = {int(m.index): pos for pos, m in enumerate(metas)}
     stats: dict[str, list[list[RidgeStats]]] = {}
@@ -182,7 +231,7 @@ def fit_probes(source: PredictionSource, cfg: EvalConfig, draws: Sequence[LabelD
         pred = source.predict(cfg.label_split, position_of[episode_index])
         active = np.asarray(pred.active, dtype=bool)  # [W, N]
         labels = np.asarray(pred.labels, dtype=np.float64)  # [W, Q]
-        for kind, feats in _features(pred).items():
+        for kind, feats in _features(pred, maps).items():
             ep = episode_stats(feats, active, labels)
             if kind not in stats:
                 stats[kind] = [[RidgeStats.zeros(feats.shape[-1], labels.shape[-1]) for _ in draws]
@@ -206,7 +255,8 @@ def score_run(source: PredictionSource, cfg: EvalConfig, scales: np.ndarray,
               progress: Callable[[str], None] | None = None) -> RunScores:
     """Fit all probes of one run on the label pool and score every evaluation family."""
     draws = make_draws(source, cfg)
-    probes = fit_probes(source, cfg, draws, progress)
+    maps = fit_feature_maps(source, cfg, draws)
+    probes = fit_probes(source, cfg, draws, progress, maps)
     n_budgets, n_draws = len(cfg.budgets), len(draws)
     tasks: dict[str, list[str]] = {}
     acc: dict[str, np.ndarray] = {}
@@ -223,7 +273,7 @@ def score_run(source: PredictionSource, cfg: EvalConfig, scales: np.ndarray,
             w, n = active.shape
             q = labels.shape[-1]
             kind_acc, kind_agr = [], []
-            for kind, feats in _features(pred).items():
+            for kind, feats in _features(pred, maps).items():
                 weight, bias = probes[kind]
                 decoded = feats.reshape(w * n, -1).astype(np.float64) @ weight + bias  # [W*N, K*Dr*Q]
                 decoded = decoded.reshape(w, n, n_budgets, n_draws, q)  # [W, N, K, Dr, Q]
