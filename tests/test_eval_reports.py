@@ -5,17 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from training.eval.pipeline import (
-    EvalConfig,
-    EvalConfigError,
-    RunScores,
-    ScoredRun,
-    cache_key,
-    load_scores,
-    pair_runs,
-    save_scores,
-    summarise_runs,
-)
+from training.eval.cohort import ScoredRun, pair_runs, summarise_runs
+from training.eval.pipeline import EvalConfig, EvalConfigError, RunScores, cache_key, load_scores, save_scores
 from training.eval.reports import markdown_report, write_reports
 
 FAMILIES = ("id_test", "ring", "mutual_knn", "size_ood")

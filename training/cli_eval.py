@@ -23,18 +23,16 @@ from typing import Any, Sequence
 import numpy as np
 from tqdm import tqdm
 
+from training.eval.cohort import ScoredRun, pair_runs, summarise_runs
 from training.eval.pipeline import (
     EvalConfig,
     EvalConfigError,
-    ScoredRun,
     cache_key,
     load_scores,
     make_draws,
-    pair_runs,
     preset,
     save_scores,
     score_run,
-    summarise_runs,
 )
 from training.eval.budgets import union_of_draws
 from training.eval.reports import write_reports

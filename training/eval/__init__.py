@@ -7,15 +7,8 @@ docs/evaluation.md for the protocol and every formula.
 
 from training.eval.budgets import LabelDraw, draw_label_subsets, stratified_order, union_of_draws
 from training.eval.endpoints import budget_auc, episode_endpoints, task_balanced_mean, window_endpoints
-from training.eval.pipeline import (
-    EvalConfig,
-    EvalConfigError,
-    RunScores,
-    ScoredRun,
-    preset,
-    score_run,
-    summarise_runs,
-)
+from training.eval.cohort import ScoredRun, summarise_runs
+from training.eval.pipeline import EvalConfig, EvalConfigError, RunScores, preset, score_run
 from training.eval.probes import RidgeProbe, RidgeStats, episode_stats, fit_ridge
 from training.eval.statistics import PairedEffect, bootstrap_mean_ci, paired_effect, sign_flip_p_value
 
