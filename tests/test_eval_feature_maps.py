@@ -3,13 +3,12 @@ linear one cannot; config, cache key and protocol-deviation bookkeeping."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 import pytest
 
 from training.eval.feature_maps import RandomFourierFitter, fit_random_fourier
 from training.eval.pipeline import EvalConfig, EvalConfigError, cache_key, score_run
+from test_eval_endpoints import Meta, Pred  # the episode metadata / prediction stand-ins
 
 
 def _blocks(seed: int, n_blocks: int = 6, rows: int = 300, dim: int = 5) -> list[np.ndarray]:
@@ -43,22 +42,6 @@ def test_same_seed_same_map_other_seed_other_map_and_bad_input_is_refused():
         RandomFourierFitter(0, seed=0)
     with pytest.raises(ValueError, match="two feature rows"):
         fit_random_fourier([np.zeros((1, 5))], 8, seed=0)
-
-
-@dataclass
-class Meta:
-    index: int
-    task: str
-    n_robots: int
-
-
-@dataclass
-class Pred:
-    z_hat: np.ndarray
-    h: np.ndarray
-    active: np.ndarray
-    labels: np.ndarray
-    task: str
 
 
 class SquareSource:
