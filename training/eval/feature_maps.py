@@ -22,10 +22,11 @@ from typing import Iterable
 import numpy as np
 import scipy.spatial.distance
 
+from training.eval.probes import constant_features
+
 PROBE_FEATURES = ("linear", "random_fourier")
 SAMPLE_ROWS = 2048  # rows of the bandwidth subsample (2 M pairwise distances)
 ROWS_PER_EPISODE = 64  # at most this many rows of each episode enter the subsample
-STD_FLOOR = 1e-8  # a dimension with a smaller std is constant on the pool: it is not scaled
 
 
 @dataclass(frozen=True)
@@ -90,7 +91,7 @@ class RandomFourierFitter:
         rng = self.rng
         mean = self.total / self.count  # [D]
         std = np.sqrt(np.clip(self.total_sq / self.count - np.square(mean), 0.0, None))  # [D]
-        std = np.where(std < STD_FLOOR * np.maximum(1.0, np.abs(mean)), 1.0, std)
+        std = np.where(constant_features(mean, std), 1.0, std)  # a constant dimension is not scaled
         pool = np.concatenate(self.sample)  # [S', D]
         if pool.shape[0] > SAMPLE_ROWS:
             pool = pool[np.sort(rng.choice(pool.shape[0], size=SAMPLE_ROWS, replace=False))]

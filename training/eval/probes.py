@@ -22,6 +22,12 @@ import scipy.linalg
 STD_FLOOR = 1e-8
 
 
+def constant_features(mean: np.ndarray, std: np.ndarray) -> np.ndarray:
+    """``[D]`` bool: dimensions constant on the rows up to rounding of streamed sums
+    (std below ``STD_FLOOR * max(1, |mean|)``)."""
+    return std < STD_FLOOR * np.maximum(1.0, np.abs(mean))
+
+
 @dataclass
 class RidgeStats:
     """Additive sufficient statistics of (features, targets) rows, in float64."""
@@ -114,7 +120,7 @@ def fit_ridge(stats: RidgeStats, alpha: float) -> RidgeProbe:
     var = np.clip(np.diag(centred_xtx) / n, 0.0, None)  # [D] population variance
     std = np.sqrt(var)
     # Relative floor: a feature constant up to rounding of the streamed sums is dropped exactly.
-    constant = std < STD_FLOOR * np.maximum(1.0, np.abs(mean_x))  # [D]
+    constant = constant_features(mean_x, std)  # [D]
     scale = np.where(constant, 1.0, std)  # [D]
     gram = centred_xtx / np.outer(scale, scale)  # [D, D] Gram of standardised, centred rows
     rhs = centred_xty / scale[:, None]  # [D, Q]
