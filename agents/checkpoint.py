@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import zipfile
 from pathlib import Path
 from typing import IO, Any, Callable
 
@@ -68,6 +69,8 @@ def load_deploy(path: str | os.PathLike) -> dict[str, Any]:
     source = Path(path)
     if not source.is_file():
         raise CheckpointError(f"deployment checkpoint not found: {source}")
+    if not zipfile.is_zipfile(source):  # torch.save writes a zip archive; torch's own error is a page long
+        raise CheckpointError(f"{source} is not a torch checkpoint (not a zip archive: truncated or another file)")
     try:
         payload = torch.load(source, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises several types for truncated / foreign files

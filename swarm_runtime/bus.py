@@ -153,9 +153,13 @@ def run_router(port: int) -> int:
     import signal
     import threading
 
+    from swarm_runtime.lifeline import unblock_stop_signals, watch_launcher
+
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
+    unblock_stop_signals()
+    watch_launcher()  # nothing else would ever stop a router whose launcher was killed
     session = zenoh.open(router_config(port))
     with closing(session):
         while not stop.wait(0.2):

@@ -8,12 +8,16 @@ reject unknown keys.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field, fields, replace
 
 from swarm_runtime.controllers import CONTROLLERS
 
 FAULT_PRESETS = ("clean", "loss", "delay", "combined")
 CLOCKS = ("lockstep", "realtime")
+MAX_EPISODES = 1000
+MAX_STEPS = 100_000  # 10^4 s of simulated time per episode
+MAX_RECORD_FLOATS = 2 * 2**30  # 8 GiB of float32 predictions when the record is loaded back
 
 
 @dataclass(frozen=True)
@@ -49,6 +53,9 @@ class FaultConfig:
             value = getattr(self, name)
             if not 0.0 <= float(value) <= 1.0:
                 raise ValueError(f"fault parameter {name}={value} must lie in [0, 1]")
+        if self.skip_prob > 0 and not self.async_updates:
+            raise ValueError(f"fault parameter skip_prob={self.skip_prob} needs asynchronous updates "
+                             "(--async-updates, or --faults combined)")
         if int(self.delay_steps) < 0 or int(self.delay_steps) > 50:
             raise ValueError(f"fault parameter delay_steps={self.delay_steps} must lie in [0, 50]")
 
@@ -112,6 +119,8 @@ class RunConfig:
     absent: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
+        if not isinstance(self.fault, FaultConfig):
+            raise ValueError(f"fault must be a fault-parameter mapping, got {type(self.fault).__name__}")
         if not 2 <= self.robots <= 512:
             raise ValueError(f"--robots {self.robots} must lie in [2, 512]")
         if self.faults not in FAULT_PRESETS:
@@ -120,11 +129,24 @@ class RunConfig:
             raise ValueError(f"unknown clock {self.clock!r}; choose one of {', '.join(CLOCKS)}")
         if self.controller not in CONTROLLERS:
             raise ValueError(f"unknown controller {self.controller!r}; choose one of {', '.join(CONTROLLERS)}")
-        if self.episodes < 1 or self.steps < 1:
-            raise ValueError("--episodes and --steps must be >= 1")
+        # Upper bounds keep the run record loadable (load_record holds [E, T, N, 2, 17, 65] floats).
+        if not 1 <= self.episodes <= MAX_EPISODES:
+            raise ValueError(f"--episodes {self.episodes} must lie in [1, {MAX_EPISODES}]")
+        if not 1 <= self.steps <= MAX_STEPS:
+            raise ValueError(f"--steps {self.steps} must lie in [1, {MAX_STEPS}] (0.1 s each)")
+        record_floats = self.episodes * self.steps * self.robots * 2 * 17 * 65
+        if record_floats > MAX_RECORD_FLOATS:
+            raise ValueError(f"--episodes x --steps x --robots = {self.episodes} x {self.steps} x {self.robots} "
+                             f"predictions would need {record_floats * 4 / 2**30:.1f} GiB to load back; "
+                             f"the limit is {MAX_RECORD_FLOATS * 4 / 2**30:.0f} GiB (split it into several runs)")
+        if not 0 <= self.seed < 2**63:
+            raise ValueError(f"--seed {self.seed} must lie in [0, 2^63)")
+        for flag, value in (("--deadline", self.step_deadline_s), ("--startup-timeout", self.startup_timeout_s)):
+            if not (math.isfinite(value) and 0.0 < value <= 3600.0):
+                raise ValueError(f"{flag} {value} must be a positive number of seconds (at most 3600)")
         if not 1 <= self.ticks_per_step <= 24:
             raise ValueError("ticks_per_step must lie in [1, 24]")
-        if not 0.0 < self.command_deadline_s < 0.1:
+        if not (math.isfinite(self.command_deadline_s) and 0.0 < self.command_deadline_s < 0.1):
             raise ValueError(f"--command-deadline {self.command_deadline_s} must lie in (0, 0.1) s")
         object.__setattr__(self, "absent", tuple(int(i) for i in self.absent))
         if any(not 0 <= i < self.robots for i in self.absent):

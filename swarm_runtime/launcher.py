@@ -34,8 +34,8 @@ _T_IMPORT = time.monotonic()  # swarm-run start (this module is imported first)
 ROBOT_EXIT_S = 6.0  # after the server is done, how long the robots get to leave on their own
 PRED_QUIET_S = 0.3  # then record until no prediction arrived for this long (the last ones in flight)
 
-from agents.checkpoint import CheckpointError
 from swarm_runtime.config import CLOCKS, CONTROLLERS, FAULT_PRESETS, FaultConfig, RunConfig
+from swarm_runtime.lifeline import LAUNCHER_PID_ENV, stop_signals_held
 
 
 class _Parser(argparse.ArgumentParser):
@@ -142,7 +142,9 @@ class Launcher:
         self.cfg, self.run_dir, self.quiet, self.auto_port = cfg, run_dir, quiet, auto_port
         self.procs: list = []
         self.pred_lock = threading.Lock()
-        self.progress: dict = {}
+        self.progress_line = "starting"
+        self.rejected_progress = 0  # progress messages that were not the server's
+        self.rejected_predictions = 0  # oversized payloads on a prediction key
         self.t_launch = _T_IMPORT
         self.measure_memory = os.environ.get("SWARM_RUN_MEASURE_PSS") == "1"
 
@@ -169,12 +171,39 @@ class Launcher:
 
         cfg, run_dir = self.cfg, self.run_dir
         agent = self._prepare_agent()
-        env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+        env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1", **{LAUNCHER_PID_ENV: str(os.getpid())})
         self.logs = [open(run_dir / "router.log", "ab"), open(run_dir / "server.log", "ab")]
+        # Every child is started with SIGINT / SIGTERM held (it unblocks them itself, see
+        # lifeline.py): a Ctrl-C now waits until every child is tracked in self.procs, then fires.
+        os.environ[LAUNCHER_PID_ENV] = str(os.getpid())  # inherited by the forked robots
+        try:
+            with stop_signals_held():
+                router, server, robots, t_fork = self._start_children(run_robot, agent, env)
+        finally:
+            os.environ.pop(LAUNCHER_PID_ENV, None)
+        (run_dir / "pids.json").write_text(json.dumps({"launcher": os.getpid(), "router": router.pid,
+                                                       "server": server.pid, "robots": {p.name.split("-")[1]: p.pid for p in robots}}))
+        fork_s = time.monotonic() - t_fork
+        router_died = self._monitor(server, router, robots, t_fork, fork_s)
+        for log in self.logs:
+            log.close()
+        if router_died:
+            print(f"swarm-run: error: the Zenoh router exited unexpectedly (code {router.returncode}); "
+                  f"see {run_dir / 'router.log'}", file=sys.stderr)
+            return 1
+        if server.returncode != 0:
+            print(f"swarm-run: error: the server exited with code {server.returncode} "
+                  f"({_last_message(run_dir / 'server.log')}); see {run_dir / 'server.log'}", file=sys.stderr)
+            return 1
+        return 0
+
+    def _start_children(self, run_robot, agent, env: dict) -> tuple:
+        """Router, server, then the robots forked from this process, each in its own process group
+        and tracked in ``self.procs`` as soon as it exists; returns (router, server, robots, t_fork)."""
         router = self._start_router(env)
-        cfg = self.cfg  # the port may have changed
+        cfg, run_dir = self.cfg, self.run_dir  # the port may have changed
         server = subprocess.Popen([sys.executable, "-m", "swarm_runtime.server_node", str(run_dir), str(cfg.port)],
-                                  env=env, stdout=self.logs[1], stderr=subprocess.STDOUT)
+                                  env=env, stdout=self.logs[1], stderr=subprocess.STDOUT, process_group=0)
         self.procs.append(server)
         gc.collect()
         gc.freeze()  # objects built so far are never scanned again: the children's GC leaves their pages shared
@@ -186,21 +215,11 @@ class Launcher:
                 continue
             proc = ctx.Process(target=run_robot, args=(i, cfg, cfg.port, agent, str(run_dir)), name=f"robot-{i}")
             proc.start()
+            self.procs.append(proc)
             robots.append(proc)
-        self.procs.extend(robots)
-        (run_dir / "pids.json").write_text(json.dumps({"launcher": os.getpid(), "router": router.pid,
-                                                       "server": server.pid, "robots": {p.name.split("-")[1]: p.pid for p in robots}}))
-        fork_s = time.monotonic() - t_fork
-        self._monitor(server, router, robots, t_fork, fork_s)
-        for log in self.logs:
-            log.close()
-        if server.returncode != 0:
-            lines = (run_dir / "server.log").read_text(errors="replace").strip().splitlines()
-            reason = lines[-1] if lines else "no output"
-            print(f"swarm-run: error: the server exited with code {server.returncode} ({reason}); "
-                  f"see {run_dir / 'server.log'}", file=sys.stderr)
-            return 1
-        return 0
+            with contextlib.suppress(OSError):
+                os.setpgid(proc.pid, proc.pid)  # the child does the same: whichever runs first
+        return router, server, robots, t_fork
 
     def _start_router(self, env: dict) -> subprocess.Popen:
         """Start the router; with an auto-picked port, retry on another one if it was taken meanwhile."""
@@ -209,7 +228,7 @@ class Launcher:
         for attempt in range(3):
             port = self.cfg.port
             router = subprocess.Popen([sys.executable, "-m", "swarm_runtime.bus", "--router", str(port)], env=env,
-                                      stdout=self.logs[0], stderr=subprocess.STDOUT)
+                                      stdout=self.logs[0], stderr=subprocess.STDOUT, process_group=0)
             self.procs.append(router)
             deadline = time.monotonic() + 10.0
             while not _port_open(port) and router.poll() is None and time.monotonic() < deadline:
@@ -225,9 +244,12 @@ class Launcher:
         raise RuntimeError(f"the Zenoh router did not start on port {self.cfg.port}")
 
     def _monitor(self, server: subprocess.Popen, router: subprocess.Popen, robots: list, t_fork: float,
-                 fork_s: float) -> None:
-        """Record predictions and print progress until the server is done and the robots have left."""
-        from swarm_runtime.bus import Keys, closing, open_client
+                 fork_s: float) -> bool:
+        """Record predictions and print progress until the server is done and the robots have left;
+        returns whether the router died first."""
+        from swarm_runtime import codec
+        from swarm_runtime.bus import Keys, closing, key_index, open_client
+        from swarm_runtime.record import write_json_atomic
 
         keys = Keys(self.cfg.run_id)
         stream = open(self.run_dir / "predictions.msgpack", "ab")
@@ -236,13 +258,20 @@ class Launcher:
 
         def on_pred(sample) -> None:
             raw = sample.payload.to_bytes()
+            # Decoding is left to load_record; only what could break the stream is refused here.
+            if len(raw) > codec.MAX_BYTES["pred"]:
+                self.rejected_predictions += 1
+                return
+            entry = msgpack.packb([key_index(sample.key_expr), raw], use_bin_type=True)
             with self.pred_lock:
-                stream.write(msgpack.packb(raw, use_bin_type=True))
+                stream.write(entry)
                 last_pred[0] = time.monotonic()
 
         def on_progress(sample) -> None:
-            with contextlib.suppress(ValueError):
-                self.progress = json.loads(sample.payload.to_bytes())
+            try:
+                self.progress_line = progress_line(json.loads(sample.payload.to_bytes()), self.cfg)
+            except (ValueError, TypeError, KeyError):  # not our server's progress message
+                self.rejected_progress += 1
 
         expected = self.cfg.robots - len(self.cfg.absent)
         seen: set[str] = set()
@@ -261,19 +290,22 @@ class Launcher:
                     session.liveliness().declare_subscriber(keys.all_robots_alive(), on_alive, history=True)]
             token = session.liveliness().declare_token(keys.recorder_alive())
             last = 0.0
+            router_died = False
             while server.poll() is None:
                 time.sleep(0.1)
                 if router.poll() is not None:  # the bus is gone: the server cannot finish
+                    router_died = True
                     with contextlib.suppress(ProcessLookupError):
                         os.kill(server.pid, signal.SIGINT)
-                    server.wait(5.0)
+                    with contextlib.suppress(subprocess.TimeoutExpired):
+                        server.wait(5.0)
                     break
                 if launch["all_alive_s"] is not None and "pss" not in launch and self.measure_memory:
                     launch["pss"] = total_pss([p.pid for p in self.procs] + [os.getpid()])
                 if not self.quiet and time.monotonic() - last > 1.0:
                     self._print_progress()
                     last = time.monotonic()
-            (self.run_dir / "launch.json").write_text(json.dumps(launch))
+            write_json_atomic(self.run_dir / "launch.json", launch)
             server_done = time.monotonic()
             # The server stops right after the last commands; each robot still finishes the agent
             # steps it began and publishes their predictions before it leaves. Keep recording until
@@ -288,31 +320,66 @@ class Launcher:
                 s.undeclare()
         with self.pred_lock:
             stream.close()
+        launch["recorder_rejected"] = {"progress": self.rejected_progress,
+                                       "oversized_prediction": self.rejected_predictions}
+        write_json_atomic(self.run_dir / "launch.json", launch)
         if not self.quiet:
             print(file=sys.stderr)
+        return router_died
 
     def _print_progress(self) -> None:
-        p = self.progress
-        if p.get("kind") == "step":
-            line = (f"episode {p['episode'] + 1}/{self.cfg.episodes}  step {p['step']}/{self.cfg.steps}  "
-                    f"utility {p['utility']:+.3f}  alive {p['alive']}/{self.cfg.robots}  "
-                    f"speed {p['step'] * 0.1 / max(p['wall_s'], 1e-9):.2f}x")
-        elif p.get("kind") == "wait":
-            line = f"waiting for robots: {p['alive']}/{self.cfg.robots} alive"
-        else:
-            line = "starting"
-        print("\r" + line.ljust(90), end="", file=sys.stderr, flush=True)
+        print("\r" + self.progress_line.ljust(90), end="", file=sys.stderr, flush=True)
+
+
+def progress_line(p: object, cfg: RunConfig) -> str:
+    """The progress line for a server progress message; ValueError / TypeError / KeyError if the
+    message is not one (anyone on the bus can publish on the progress key)."""
+    if not isinstance(p, dict):
+        raise TypeError("not a dict")
+    if p["kind"] == "step":
+        episode, step, alive = (int(p[k]) for k in ("episode", "step", "alive"))
+        utility, wall_s = float(p["utility"]), float(p["wall_s"])
+        return (f"episode {episode + 1}/{cfg.episodes}  step {step}/{cfg.steps}  "
+                f"utility {utility:+.3f}  alive {alive}/{cfg.robots}  "
+                f"speed {step * 0.1 / max(wall_s, 1e-9):.2f}x")
+    if p["kind"] == "wait":
+        return f"waiting for robots: {int(p['alive'])}/{cfg.robots} alive"
+    raise ValueError(f"unknown progress kind {p['kind']!r}")
+
+
+def _last_message(log: Path) -> str:
+    """The last line of a child's log that says something (PyBullet prints a build banner)."""
+    with contextlib.suppress(OSError):
+        for line in reversed(log.read_text(errors="replace").strip().splitlines()):
+            if line.strip() and not line.startswith("pybullet build time"):
+                return line.strip()
+    return "no output"
 
 
 def main(argv: list[str] | None = None) -> int:
     """`swarm-run` entry point."""
+    previous = signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM cleans up like Ctrl-C
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # before any child exists (imports, checks): nothing to stop
+        print("\nswarm-run: interrupted", file=sys.stderr)
+        return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _main(argv: list[str] | None) -> int:
     args = build_parser().parse_args(argv)
+    from agents.checkpoint import CheckpointError  # imports torch: after the cheap flag checks
+
     try:
         cfg = config_from_args(args)
-        if args.agent is not None and not args.agent.is_file():
-            raise ValueError(f"--agent {args.agent}: no such file")
+        if args.agent is not None:
+            _check_agent(args.agent)
         _check_engine_config(cfg)
-    except ValueError as exc:
+        run_dir = args.out if args.out is not None else Path("runs") / cfg.run_id
+        _check_out_dir(run_dir)
+    except (ValueError, CheckpointError) as exc:
         print(f"swarm-run: error: {exc}", file=sys.stderr)
         return 2
     if cfg.port == 0:
@@ -322,13 +389,12 @@ def main(argv: list[str] | None = None) -> int:
     elif _port_open(cfg.port):
         print(f"swarm-run: error: port {cfg.port} is already in use", file=sys.stderr)
         return 2
-    run_dir = args.out if args.out is not None else Path("runs") / cfg.run_id
-    run_dir.mkdir(parents=True, exist_ok=True)
-    if (run_dir / "config.json").exists():
-        print(f"swarm-run: error: {run_dir} already holds a run record", file=sys.stderr)
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
+    except OSError as exc:
+        print(f"swarm-run: error: cannot write the run record to {run_dir}: {exc}", file=sys.stderr)
         return 2
-    (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
-    signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM cleans up like Ctrl-C
     launcher = Launcher(cfg, run_dir, quiet=args.quiet, auto_port=args.port == 0)
     code = 1
     try:
@@ -336,15 +402,40 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("\nswarm-run: interrupted, stopping every process", file=sys.stderr)
         code = 130
-    except CheckpointError as exc:
-        print(f"swarm-run: error: {exc}", file=sys.stderr)
-        return 2
     except Exception as exc:  # a failure of the run itself: one line, then clean up
         print(f"swarm-run: error: {type(exc).__name__}: {exc}", file=sys.stderr)
         code = 1
     finally:
+        # A second Ctrl-C must not cut the clean-up short: children would be left running.
+        handlers = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)}
         stop_processes(launcher.procs)
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
     return _finish(run_dir, code)
+
+
+def _check_agent(path: Path) -> None:
+    """Load the deploy checkpoint once before anything is written (CheckpointError if it is bad)."""
+    from agents.agent import Agent
+
+    if not path.is_file():
+        raise ValueError(f"--agent {path}: no such file")
+    Agent.load(path)
+
+
+def _check_out_dir(run_dir: Path) -> None:
+    """A run folder must be new or empty: an earlier record (or anything else) is never overwritten."""
+    if run_dir.exists() and not run_dir.is_dir():
+        raise ValueError(f"--out {run_dir} exists and is not a folder")
+    if (run_dir / "config.json").exists():
+        raise ValueError(f"{run_dir} already holds a run record")
+    if run_dir.is_dir() and any(run_dir.iterdir()):
+        raise ValueError(f"--out {run_dir} is not empty; give a new or an empty folder")
+    for parent in run_dir.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ValueError(f"--out {run_dir}: {parent} is not a folder")
+            break
 
 
 def _check_engine_config(cfg: RunConfig) -> None:
@@ -357,17 +448,25 @@ def _check_engine_config(cfg: RunConfig) -> None:
 
 def _finish(run_dir: Path, code: int) -> int:
     """Summarize the record (also a partial one), print and write summary.json."""
-    from swarm_runtime.record import load_record
+    from swarm_runtime.record import load_record, read_json
     from swarm_runtime.stats import format_summary, summarize
 
     try:
         summary = summarize(load_record(run_dir))
-    except (ValueError, OSError) as exc:
-        print(f"swarm-run: error: cannot summarize {run_dir}: {exc}", file=sys.stderr)
+    except (ValueError, OSError, TypeError, KeyError, AttributeError) as exc:  # a damaged record
+        print(f"swarm-run: error: cannot summarize {run_dir}: {type(exc).__name__}: {exc}", file=sys.stderr)
         return code or 1
+    messages = summary["messages"]
+    for reason, count in read_json(run_dir / "launch.json").get("recorder_rejected", {}).items():
+        if isinstance(count, int) and count:
+            messages["rejected_by_reason"][reason] = messages["rejected_by_reason"].get(reason, 0) + count
+            messages["rejected"] += count
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=1))
     print(format_summary(summary))
     print(f"run record: {run_dir}")
+    if code == 0 and summary["aborted"]:
+        print(f"swarm-run: error: the run was aborted ({summary['aborted']})", file=sys.stderr)
+        return 1
     return code
 
 

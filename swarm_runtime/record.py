@@ -6,19 +6,23 @@ Layout of a run folder::
     agent.pt                     the deployed weights every robot used (random-init export or a copy)
     pids.json                    router / server / robot process ids (for tests and tooling)
     episodes/episode_EEE.npz     the server's EngineRecord (states, commands, graph, quantities)
-    predictions.msgpack          stream of the robots' raw pred/<robot> messages (recorder)
+    predictions.msgpack          stream of [robot id of the key, raw pred/<robot> message] (recorder)
     robots/<id>.json             per-robot message stats (written by each robot at exit)
     server.json                  server stats (real-time factor, late commands, deaths)
     summary.json                 the summary the launcher printed
 
 Every file is written atomically or as an append-only stream, so a run that was cut short still
-loads: ``load_record`` keeps whatever complete frames exist.
+loads: ``load_record`` keeps whatever complete frames exist. A damaged or tampered record loads as
+far as it can: an unreadable episode file ends the episode list, an unreadable robot stats file is
+skipped (both are listed in ``RunRecord.skipped_files``), a corrupt stream tail is dropped; only a
+missing or invalid config.json is an error (ValueError).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -38,6 +42,8 @@ class RunRecord:
     pred_obs: [E, T, N, 10] observation each robot stepped; pred_h: [E, T, N, 64] its new memory.
     pred_adjacency: [E, T, N, N] bool, neighbours the server reported to robot i at step t.
     pred_used: [E, T, N, N] bool, neighbours whose memory entered robot i's mean at step t.
+    skipped_files: files of the record that exist but could not be used, path relative to run_dir
+        -> why (the first unreadable episode file, unreadable robot stats files).
     """
 
     run_dir: Path
@@ -51,6 +57,7 @@ class RunRecord:
     pred_rejected: int
     robots: dict[int, dict] = field(default_factory=dict)
     server: dict = field(default_factory=dict)
+    skipped_files: dict[str, str] = field(default_factory=dict)
 
     @property
     def predicted(self) -> np.ndarray:
@@ -64,11 +71,12 @@ class RunRecord:
 
 
 def read_json(path: Path) -> dict:
-    """A JSON file as a dict, {} if it is missing or half written."""
+    """A JSON file as a dict, {} if it is missing, half written or not a JSON object."""
     try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
+        data = json.loads(path.read_text())
+    except (OSError, ValueError, RecursionError):  # RecursionError: absurdly nested (tampered) JSON
         return {}
+    return data if isinstance(data, dict) else {}
 
 
 def write_json_atomic(path: Path, data: dict, indent: int | None = None) -> None:
@@ -81,36 +89,102 @@ def write_json_atomic(path: Path, data: dict, indent: int | None = None) -> None
 
 
 def iter_stream(path: Path):
-    """Yield the complete msgpack objects of an append-only stream (a torn tail is skipped)."""
+    """Yield the complete msgpack objects of an append-only stream; reading stops at a torn or
+    corrupt tail (including an object too large for the 64 MB buffer), keeping what came before."""
     if not path.exists():
         return
     unpacker = msgpack.Unpacker(raw=False, max_buffer_size=64 * 1024 * 1024)
     with open(path, "rb") as fh:
         while chunk := fh.read(1 << 20):
-            unpacker.feed(chunk)
+            try:
+                unpacker.feed(chunk)  # BufferFull here: an object larger than the buffer
+            except msgpack.UnpackException:
+                return
             while True:
                 try:
                     yield next(unpacker)
                 except StopIteration:
                     break
-                except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError):
+                except (msgpack.UnpackException, ValueError):
                     return
 
 
-def load_record(run_dir: str | Path) -> RunRecord:
-    """Read a run folder written by `swarm-run` (complete or cut short)."""
-    run_dir = Path(run_dir)
-    cfg_dict = read_json(run_dir / "config.json")
-    if not cfg_dict:
+def _read_config(run_dir: Path) -> RunConfig:
+    """The RunConfig of a record; a missing or invalid config.json -> one-line ValueError."""
+    path = run_dir / "config.json"
+    if not path.is_file():
         raise ValueError(f"{run_dir} is not a swarm-run record (no config.json)")
-    cfg = RunConfig.from_dict(cfg_dict)
+    try:
+        values = json.loads(path.read_text())
+    except (OSError, ValueError, RecursionError) as exc:
+        raise ValueError(f"{path} is unreadable: not valid JSON ({exc})") from None
+    if not isinstance(values, dict):
+        raise ValueError(f"{path} is invalid: not a JSON object")
+    # from_dict does not check types; these fields size the arrays and hash the messages below,
+    # and checking them first names the field instead of a bare comparison TypeError.
+    for name in ("robots", "episodes", "steps"):
+        value = values.get(name, 1)
+        if not isinstance(value, int) or isinstance(value, bool):
+            raise ValueError(f"{path} is invalid: {name}={value!r} is not an integer")
+    if not isinstance(values.get("run_id", ""), str):
+        raise ValueError(f"{path} is invalid: run_id={values['run_id']!r} is not a string")
+    try:
+        return RunConfig.from_dict(values)
+    except (TypeError, ValueError, KeyError) as exc:
+        raise ValueError(f"{path} is invalid: {exc}") from None
+
+
+# Arrays that readers of an episode use (replay, stats.summarize), by shape: T frames, N robots.
+_EPISODE_ARRAYS = {"positions": ("T", "N", 2), "active": ("T", "N"), "utility": ("T",),
+                   "quantities": ("T", 10)}
+
+
+def _load_episode(path: Path, n_robots: int) -> dict[str, np.ndarray]:
+    """All arrays of one episode file; unreadable file, missing array or wrong shape -> ValueError."""
+    try:
+        data = np.load(path, allow_pickle=False)
+        if not isinstance(data, np.lib.npyio.NpzFile):  # a bare .npy array under the .npz name
+            raise ValueError("not an .npz archive")
+        with data:
+            arrays = {k: data[k] for k in data.files}
+    except (OSError, EOFError, ValueError, zipfile.BadZipFile) as exc:
+        raise ValueError(f"cannot read ({exc})") from None
+    missing = [name for name in _EPISODE_ARRAYS if name not in arrays]
+    if missing:
+        raise ValueError(f"missing array(s) {missing}")
+    frames = arrays["positions"].shape[0] if arrays["positions"].ndim else 0
+    if frames < 1:
+        raise ValueError(f"positions has shape {arrays['positions'].shape}, expected at least one frame")
+    for name, dims in _EPISODE_ARRAYS.items():
+        expected = tuple({"T": frames, "N": n_robots}.get(d, d) for d in dims)
+        arr = arrays[name]
+        if arr.shape != expected:
+            raise ValueError(f"{name} has shape {arr.shape}, expected {expected}")
+        kind_ok = arr.dtype == bool if name == "active" else np.issubdtype(arr.dtype, np.number)
+        if not kind_ok:
+            raise ValueError(f"{name} has dtype {arr.dtype}")
+    return arrays
+
+
+def load_record(run_dir: str | Path) -> RunRecord:
+    """Read a run folder written by `swarm-run` (complete, cut short or damaged: see module
+    docstring); a missing or invalid config.json -> ValueError."""
+    run_dir = Path(run_dir)
+    cfg = _read_config(run_dir)
+    skipped: dict[str, str] = {}
     episodes = []
+    if (run_dir / "episodes").exists() and not (run_dir / "episodes").is_dir():
+        skipped["episodes"] = "not a folder"
     for e in range(cfg.episodes):
         path = run_dir / "episodes" / f"episode_{e:03d}.npz"
         if not path.exists():
             break
-        with np.load(path) as data:
-            episodes.append({k: data[k] for k in data.files})
+        try:
+            episodes.append(_load_episode(path, cfg.robots))
+        except ValueError as exc:
+            # Episodes are saved in order, so nothing after an unreadable one counts as complete.
+            skipped[str(path.relative_to(run_dir))] = str(exc)
+            break
     e_n, t_n, n = cfg.episodes, cfg.steps, cfg.robots
     z_hat = np.full((e_n, t_n, n) + codec.Z_SHAPE, np.nan, dtype=np.float32)  # [E, T, N, 2, 17, 65]
     pred_obs = np.full((e_n, t_n, n, codec.OBS_DIM), np.nan, dtype=np.float32)  # [E, T, N, 10]
@@ -119,12 +193,20 @@ def load_record(run_dir: str | Path) -> RunRecord:
     used = np.zeros((e_n, t_n, n, n), dtype=bool)  # [E, T, N, N]
     rh = codec.run_hash(cfg.run_id)
     rejected = 0
-    for raw in iter_stream(run_dir / "predictions.msgpack"):
+    stream_path = run_dir / "predictions.msgpack"
+    stream = iter_stream(stream_path)
+    if stream_path.exists() and not stream_path.is_file():
+        skipped["predictions.msgpack"] = "not a file"
+        stream = ()
+    for entry in stream:
+        # [key sender, payload] (the recorder keeps the key's robot id); a bare payload in older records.
+        key_sender, raw = entry if isinstance(entry, list) and len(entry) == 2 else (None, entry)
         try:
             p = codec.decode_prediction(raw, rh, n) if isinstance(raw, bytes) else None
         except codec.MessageRejected:
             p = None
-        if p is None or not (0 <= p.episode < e_n and 0 <= p.step < t_n):
+        if (p is None or not (0 <= p.episode < e_n and 0 <= p.step < t_n)
+                or (key_sender is not None and key_sender != p.sender)):  # published under another robot's key
             rejected += 1
             continue
         z_hat[p.episode, p.step, p.sender] = p.z_hat
@@ -135,7 +217,10 @@ def load_record(run_dir: str | Path) -> RunRecord:
     robots = {}
     for path in sorted((run_dir / "robots").glob("*.json")):
         data = read_json(path)
-        if data:
-            robots[int(data["robot"])] = data
+        robot = data.get("robot")
+        if not isinstance(robot, int) or isinstance(robot, bool) or not 0 <= robot < n:
+            skipped[str(path.relative_to(run_dir))] = f"not robot stats (robot={robot!r})"
+            continue
+        robots[robot] = data
     return RunRecord(run_dir, cfg, episodes, z_hat, pred_obs, pred_h, adjacency, used, rejected,
-                     robots, read_json(run_dir / "server.json"))
+                     robots, read_json(run_dir / "server.json"), skipped)

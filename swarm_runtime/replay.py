@@ -2,7 +2,7 @@
 
 ``python -m swarm_runtime.replay RECORD --out plot.png [--episode E]``: the robots' planar paths
 (start o, end x; a robot that died is drawn dashed), and below them the utility and the robots'
-prediction dispersion over time.
+prediction dispersion over time. An ``--out`` without an extension gets ``.png``.
 """
 
 from __future__ import annotations
@@ -21,7 +21,15 @@ class _Parser(argparse.ArgumentParser):
 
 
 def plot_record(run_dir: Path, out: Path, episode: int = 0) -> Path:
-    """Draw episode ``episode`` of the record in ``run_dir`` to ``out`` (PNG)."""
+    """Draw episode ``episode`` of the record in ``run_dir`` to ``out`` (PNG; ``.png`` is appended
+    to a name without an extension) and return the path written. A directory as ``out``, an
+    unreadable record or an episode it does not hold -> ValueError."""
+    out = Path(out)
+    if out.is_dir():
+        raise ValueError(f"--out {out} is a directory; give a file name such as {out / 'plot.png'}")
+    if not out.suffix:
+        # matplotlib would append .png itself; do it here so the returned path is the file written.
+        out = out.with_name(out.name + ".png")
     import matplotlib
 
     matplotlib.use("Agg")
@@ -32,7 +40,9 @@ def plot_record(run_dir: Path, out: Path, episode: int = 0) -> Path:
 
     rec = load_record(run_dir)
     if not 0 <= episode < len(rec.episodes):
-        raise ValueError(f"episode {episode} not in the record ({len(rec.episodes)} episode(s) saved)")
+        why = "".join(f"; {name}: {reason}" for name, reason in rec.skipped_files.items()
+                      if not name.startswith("robots"))
+        raise ValueError(f"episode {episode} not in the record ({len(rec.episodes)} episode(s) saved{why})")
     ep = rec.episodes[episode]
     pos = ep["positions"]  # [T+1, N, 2]
     active = ep["active"]  # [T+1, N]

@@ -37,6 +37,7 @@ from swarm_runtime.config import RunConfig
 from swarm_runtime.controllers import CONTROLLERS
 from swarm_runtime.faults import FaultModel
 from swarm_runtime.inbox import MemoryInbox
+from swarm_runtime.lifeline import ignore_stop_signals, unblock_stop_signals, watch_launcher
 from swarm_runtime.record import write_json_atomic
 from swarm_runtime.stats import profiled
 
@@ -145,6 +146,7 @@ class RobotNode:
             except _Stop:
                 pass
             finally:
+                ignore_stop_signals()  # a second stop signal must not cut the stats file short
                 self._write_stats()
                 token.undeclare()
                 for d in decls + list(self.subscribers.values()):
@@ -213,7 +215,14 @@ class RobotNode:
             return
         if msg.sender == self.me:
             return
+        if not (0 <= msg.episode < self.cfg.episodes and 0 <= msg.step < self.cfg.steps):
+            self._reject("out_of_range")
+            return
         if msg.episode > self.episode:
+            # Early memories of the next episode are kept for its start; a flood of them is not.
+            if len(self.pending) >= 4 * self.cfg.robots:
+                self._reject("backlog")
+                return
             self.pending.append(msg)
         elif msg.episode == self.episode and self.inbox is not None:
             self._offer(msg)
@@ -295,6 +304,11 @@ class RobotNode:
         if st.sender != self.me:
             with self.lock:
                 self._reject("sender_mismatch")
+            return None
+        # Episodes only move forward and steps stay inside the run: anything else is not our server.
+        if not (max(self.episode, 0) <= st.episode < self.cfg.episodes and -1 <= st.step < self.cfg.steps):
+            with self.lock:
+                self._reject("out_of_range")
             return None
         self.last_server, self.heard_server = time.monotonic(), True
         self.states += 1
@@ -408,9 +422,12 @@ def run_robot(me: int, cfg: RunConfig, port: int, agent, out_dir: str) -> None:
     os.environ.setdefault("ZENOH_RUNTIME", ZENOH_ROBOT_RUNTIME)
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
-    node = RobotNode(me, cfg, port, agent, Path(out_dir))
     with profiled(Path(out_dir) / "robots" / f"{me}.prof", me == 0):
         try:
+            os.setpgid(0, 0)  # own process group: a terminal Ctrl-C reaches only the launcher
+            unblock_stop_signals()  # blocked by the launcher while it forked
+            watch_launcher()
+            node = RobotNode(me, cfg, port, agent, Path(out_dir))
             node.run()
         except (KeyboardInterrupt, ConnectionError):
             pass

@@ -31,6 +31,7 @@ import numpy as np
 from swarm_runtime import codec
 from swarm_runtime.bus import Keys, closing, declare_data_publisher, key_index, open_client
 from swarm_runtime.config import RunConfig
+from swarm_runtime.lifeline import ignore_stop_signals, unblock_stop_signals, watch_launcher
 from swarm_runtime.record import write_json_atomic
 from swarm_runtime.stats import profiled
 
@@ -58,6 +59,8 @@ class ServerNode:
         # SimpleQueue (C): every command of every robot passes through it, ~2 N hand-offs per step.
         self.events: queue.SimpleQueue = queue.SimpleQueue()
         self.alive: set[int] = set()
+        # The robots the launcher starts; liveliness tokens of any other id are ignored (and counted).
+        self.expected_robots: frozenset[int] = frozenset(range(cfg.robots)) - frozenset(cfg.absent)
         self.ever_alive: set[int] = set()
         self.deaths: dict[int, dict] = {}
         self.rejected: dict[str, int] = {}
@@ -90,7 +93,8 @@ class ServerNode:
         except queue.Empty:
             return
         if kind == "alive":
-            if who is None:
+            if who is None or who not in self.expected_robots:  # not a robot this run started
+                self.rejected["unknown_robot_token"] = self.rejected.get("unknown_robot_token", 0) + 1
                 return
             if payload.endswith("DELETE"):
                 if who in self.alive:
@@ -151,6 +155,7 @@ class ServerNode:
                          "real_time_factor": sim_s / self.stepping_s if self.stepping_s > 0 else None,
                          "real_time_factor_with_resets": sim_s / wall if wall > 0 else None}
             finally:
+                ignore_stop_signals()  # a second stop signal must not cut server.json short
                 self._control({"kind": "stop"})
                 self._write_stats(stats)
                 token.undeclare()
@@ -165,7 +170,7 @@ class ServerNode:
         t0 = time.monotonic()
         deadline = t0 + self.cfg.startup_timeout_s
         last_beat = 0.0
-        while ((len(self.alive) < self.cfg.robots or not self.recorder_up)
+        while ((self.alive < self.expected_robots or not self.recorder_up)
                and time.monotonic() < deadline):
             if time.monotonic() - last_beat > 0.5:
                 self._control({"kind": "wait"})
@@ -314,9 +319,11 @@ def main(argv: list[str] | None = None) -> int:
         print("usage: python -m swarm_runtime.server_node RUN_DIR PORT", file=sys.stderr)
         return 2
     run_dir = Path(argv[0])
-    cfg = RunConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
     try:
+        unblock_stop_signals()
+        watch_launcher()
+        cfg = RunConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
         with profiled(run_dir / "server.prof"):
             ServerNode(cfg, int(argv[1]), run_dir).run()
     except (KeyboardInterrupt, ConnectionError):

@@ -121,6 +121,8 @@ def summarize(rec: RunRecord) -> dict:
         "real_time_factor": srv.get("real_time_factor"),
         "wall_s": srv.get("wall_s"), "startup_s": srv.get("startup_s"),
         "late_command_share": srv.get("missing_commands", 0) / expected if expected else None,
+        "commands": {"expected": expected, "missing": srv.get("missing_commands", 0),
+                     "late": srv.get("late_commands", 0)},
         "step_overruns": srv.get("step_overruns"),
         "dead_robots": srv.get("deaths", {}), "never_started": srv.get("never_started", []),
         "robots_without_stats": silent, "aborted": srv.get("aborted", ""),
@@ -141,24 +143,35 @@ def format_summary(s: dict) -> str:
     lines.append(f"  memory messages: sent {m['sent']}, received {m['received']}, delivered {m['delivered']}, "
                  f"dropped {m['dropped']}, late {m['late']}, rejected {m['rejected']} {m['rejected_by_reason'] or ''}")
     p = s["predictions"]
-    lines.append(f"  predictions recorded {p['recorded']} of {p['published']} published"
-                 + ("" if p["recorded"] == p["published"] else "  (the record is incomplete)"))
+    if p["recorded"] < p["published"]:
+        note = "  (the record is incomplete)"
+    elif p["recorded"] > p["published"]:
+        note = "  (more than the reporting robots published: some robots wrote no stats)"
+    else:
+        note = ""
+    lines.append(f"  predictions recorded {p['recorded']} of {p['published']} published{note}")
     lat = s["memory_latency_ms"]
     if lat["p50"] is not None:
         lines.append(f"  memory latency p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms; "
                      f"{s['memory_wire_bytes']} B per memory message, "
                      f"{s['payload_bytes_per_edge_per_step']:.0f} B per edge per step")
+    rtf, share = s["real_time_factor"], s["late_command_share"]
+    cmd = s.get("commands", {})
     if s["clock"] == "realtime":
-        share = s["late_command_share"]
-        lines.append(f"  real-time factor {s['real_time_factor'] or 0:.3f}, late commands "
-                     f"{100 * (share or 0):.2f} %, server step overruns {s['step_overruns']}")
+        lines.append(f"  real-time factor {'n/a' if rtf is None else f'{rtf:.3f}'}, late commands "
+                     f"{'n/a' if share is None else f'{100 * share:.2f} %'}, server step overruns {s['step_overruns']}")
     else:
-        rtf = s["real_time_factor"]
-        lines.append(f"  lockstep speed {rtf or 0:.2f}x real time, wait timeouts {s['lockstep_wait_timeouts']}")
+        missing = (f", commands missing at the deadline {cmd['missing']} of {cmd['expected']}"
+                   if cmd.get("missing") else "")
+        lines.append(f"  lockstep speed {'n/a' if rtf is None else f'{rtf:.2f}x'} real time, "
+                     f"wait timeouts {s['lockstep_wait_timeouts']}{missing}")
     if s["aborted"]:
         lines.append(f"  run aborted: {s['aborted']}")
     if s["dead_robots"]:
         lines.append(f"  robots that died (inactive from then on): {s['dead_robots']}")
     if s["never_started"]:
         lines.append(f"  robots that never started: {s['never_started']}")
+    silent = [i for i in s.get("robots_without_stats", []) if i not in s["never_started"]]
+    if silent:
+        lines.append(f"  robots that wrote no stats (killed?): {silent}")
     return "\n".join(lines)

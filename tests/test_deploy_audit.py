@@ -106,12 +106,12 @@ def test_strict_load_rejects_bad_files(tmp_path, good_payload):
     _assert_one_line_error(tmp_path / "missing.pt", "not found")
     garbage = tmp_path / "garbage.pt"
     garbage.write_bytes(b"this is not a checkpoint")
-    _assert_one_line_error(garbage, "cannot read")
+    _assert_one_line_error(garbage, "not a torch checkpoint")
     good = tmp_path / "full.pt"
     torch.save(good_payload, good)
     truncated = tmp_path / "truncated.pt"
     truncated.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
-    _assert_one_line_error(truncated, "cannot read")
+    _assert_one_line_error(truncated, "not a torch checkpoint")
     plain = tmp_path / "plain.pt"
     torch.save(Agent(seed=1).state_dict(), plain)  # a bare state dict, not a deployment export
     _assert_one_line_error(plain, "kind")

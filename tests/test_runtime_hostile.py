@@ -1,0 +1,152 @@
+"""The runtime against hostile input and a launcher that dies: well-formed but wrong bus messages,
+bad flags and folders, absent robots, process groups, kill -9 of `swarm-run`."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from swarm_runtime import codec, lifeline
+from swarm_runtime.bus import Keys, closing, open_client
+from swarm_runtime.launcher import main as swarm_run_main
+from test_runtime_support import pid_alive, swarm  # noqa: F401  (fixture)
+
+
+def _state(rh: int, robot: int, episode: int, step: int) -> bytes:
+    empty = np.zeros((0, 2), dtype=np.float32)
+    return codec.encode_state(rh, robot, episode, step, np.ones(codec.OBS_DIM, dtype=np.float32), [], empty,
+                              empty, empty, [], False)
+
+
+def test_well_formed_but_wrong_messages_are_rejected_and_counted(swarm):
+    run = swarm("hostile", "--robots", "5", "--faults", "clean", "--steps", "80")
+    run.pids()
+    run.wait_for(run.saved_steps, what="10 model steps")
+    cfg = json.loads((run.out / "config.json").read_text())
+    keys, rh = Keys(cfg["run_id"]), codec.run_hash(cfg["run_id"])
+    z = np.zeros(codec.Z_SIZE, dtype=np.float32)
+    session = open_client(cfg["port"])
+    with closing(session):
+        session.put(keys.state(0), _state(rh, 0, -5, 3))  # negative episode (crashed the robot)
+        session.put(keys.state(0), _state(rh, 0, 2**40, 3))  # far-future episode (reset the robot)
+        session.put(keys.state(1), _state(rh, 1, 0, 10**6))  # step outside the run
+        session.put(keys.mem(2), codec.encode_memory(rh, 2, 7, 3, 0, np.zeros(64, dtype=np.float32)))
+        session.put(keys.progress(), json.dumps({"kind": "step"}))  # aborted the launcher
+        session.put(keys.progress(), b"\xff not json")
+        for step in range(5):  # robot 0's predictions published on robot 1's key
+            session.put(keys.pred(1), codec.encode_prediction(rh, 0, 0, step, z, np.ones(codec.OBS_DIM),
+                                                               [], [], np.zeros(64)))
+        session.put(keys.pred(0), b"\0" * (codec.MAX_BYTES["pred"] + 1))
+        token = session.liveliness().declare_token(keys.robot_alive(99))  # made the server wait
+        time.sleep(0.5)
+        token.undeclare()
+    rc, out, err = run.finish()
+    assert rc == 0, err[-2000:]
+    assert "Traceback" not in err
+    s = run.summary()
+    assert s["episodes_completed"] == 1 and not s["dead_robots"]
+    by_reason = s["messages"]["rejected_by_reason"]
+    assert by_reason.get("out_of_range", 0) >= 4, by_reason  # 3 states + >= 1 memory receiver
+    assert by_reason.get("unknown_robot_token", 0) >= 1, by_reason
+    assert by_reason.get("progress", 0) == 2 and by_reason.get("oversized_prediction", 0) == 1, by_reason
+    assert s["messages"]["predictions_rejected"] == 5  # the spoofed ones, by key
+    assert s["predictions"]["recorded"] == s["predictions"]["published"]
+    assert s["commands"]["missing"] == 0  # nobody waited on robot 99
+
+
+def test_absent_robot_is_not_waited_for(swarm):
+    run = swarm("absent", "--robots", "5", "--faults", "clean", "--steps", "5", "--absent", "3",
+                "--startup-timeout", "30")
+    rc, out, err = run.finish()
+    assert rc == 0, err[-2000:]
+    server = json.loads((run.out / "server.json").read_text())
+    assert server["startup_s"] < 15.0, server["startup_s"]  # the old server waited the full 30 s
+    assert run.summary()["never_started"] == [3]
+
+
+def test_children_have_own_process_groups_and_leave_after_kill_9_of_the_launcher(swarm):
+    run = swarm("orphans", "--robots", "5", "--faults", "clean", "--steps", "2000")
+    pids = run.pids()
+    run.wait_for(run.saved_steps, what="10 model steps")
+    children = [pids["router"], pids["server"], *pids["robots"].values()]
+    launcher_group = os.getpgid(run.proc.pid)
+    # A terminal Ctrl-C goes to the launcher's group only; the launcher then stops the children.
+    assert all(os.getpgid(pid) not in (launcher_group,) for pid in children)
+    os.kill(run.proc.pid, signal.SIGKILL)
+    run.proc.wait(5)
+    t_kill = time.monotonic()
+    while any(pid_alive(pid) for pid in children) and time.monotonic() - t_kill < 15:
+        time.sleep(0.1)
+    left = [pid for pid in children if pid_alive(pid)]
+    assert not left, f"still running {time.monotonic() - t_kill:.1f} s after the launcher died: {left}"
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--deadline", "-1"], "--deadline"),
+    (["--deadline", "nan"], "--deadline"),
+    (["--startup-timeout", "0"], "--startup-timeout"),
+    (["--seed", "-1"], "--seed"),
+    (["--steps", "200000"], "--steps"),
+    (["--episodes", "1000", "--steps", "100000"], "GiB"),
+    (["--faults", "loss", "--skip-prob", "0.5"], "asynchronous"),
+])
+def test_bad_flags_are_one_line_errors(capsys, tmp_path, flags, message):
+    out = tmp_path / "run"
+    assert swarm_run_main(["--robots", "5", "--out", str(out), *flags]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("swarm-run: error:") and message in err[0], err
+    assert not out.exists()
+
+
+def test_out_folder_is_never_reused_or_clobbered(capsys, tmp_path):
+    a_file = tmp_path / "file"
+    a_file.write_text("keep me")
+    full = tmp_path / "full"
+    full.mkdir()
+    (full / "agent.pt").write_bytes(b"earlier work")
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"not a checkpoint")
+    cases = [(["--out", str(a_file)], "not a folder"), (["--out", str(a_file / "sub")], "not a folder"),
+             (["--out", str(full)], "not empty"),
+             (["--out", str(tmp_path / "new"), "--agent", str(garbage)], "not a torch checkpoint")]
+    for flags, message in cases:
+        assert swarm_run_main(["--robots", "5", *flags]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and message in err[0], err
+    assert a_file.read_text() == "keep me" and (full / "agent.pt").read_bytes() == b"earlier work"
+    assert not (tmp_path / "new").exists()  # a bad --agent leaves no folder that blocks a retry
+
+
+def test_a_stop_signal_is_held_until_the_start_phase_ends():
+    with pytest.raises(KeyboardInterrupt):
+        with lifeline.stop_signals_held():
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)
+            reached = True  # not interrupted inside the block
+    assert reached
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handlers restored
+    with lifeline.stop_signals_held():  # and nothing is raised when no signal came
+        pass
+
+
+def test_watch_launcher_stops_a_child_whose_launcher_died(tmp_path):
+    # launcher (a shell that exits at once) -> child python that watches it
+    code = ("import time, signal, sys; from swarm_runtime.lifeline import watch_launcher; "
+            "signal.signal(signal.SIGTERM, lambda *_: sys.exit(7)); "
+            "assert watch_launcher(0.05) is not None; time.sleep(30)")
+    script = tmp_path / "launcher.sh"
+    script.write_text(f'export {lifeline.LAUNCHER_PID_ENV}=$$\n'
+                      f'"{sys.executable}" -c "{code}" > /dev/null 2>&1 &\necho $!\nsleep 0.5\n')
+    proc = subprocess.run(["sh", str(script)], capture_output=True, text=True, timeout=30)
+    child = int(proc.stdout.split()[0])
+    t0 = time.monotonic()
+    while pid_alive(child) and time.monotonic() - t0 < 10:
+        time.sleep(0.05)
+    assert not pid_alive(child), "the child outlived its launcher"
