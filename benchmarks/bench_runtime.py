@@ -96,7 +96,7 @@ def run_swarm(out: Path, robots: int, clock: str, steps: int, faults: str = "com
     """One `swarm-run` in a subprocess (its own session); returns summary, server and launch figures,
     and with ``cpu`` the steady-state CPU per model step by role (``cpu_per_step``, seconds)."""
     env = dict(os.environ, SWARM_RUN_MEASURE_PSS="1")
-    cmd = [sys.executable, "-m", "swarm_runtime.launcher", "--robots", str(robots), "--faults", faults,
+    cmd = [sys.executable, "-m", "swarm_runtime.run_cli", "--robots", str(robots), "--faults", faults,
            "--clock", clock, "--steps", str(steps), "--out", str(out), "--quiet", "--startup-timeout", "60"]
     t0 = time.monotonic()
     with tempfile.TemporaryFile("w+") as errors:

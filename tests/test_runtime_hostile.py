@@ -15,7 +15,7 @@ import pytest
 
 from swarm_runtime import codec, lifeline
 from swarm_runtime.bus import Keys, closing, open_client
-from swarm_runtime.launcher import main as swarm_run_main
+from swarm_runtime.run_cli import main as swarm_run_main
 from test_runtime_support import pid_alive, swarm  # noqa: F401  (fixture)
 
 

@@ -19,7 +19,7 @@ class SwarmRun:
 
     def __init__(self, out: Path, *args: str):
         self.out = out
-        cmd = [sys.executable, "-m", "swarm_runtime.launcher", "--out", str(out), "--quiet", *args]
+        cmd = [sys.executable, "-m", "swarm_runtime.run_cli", "--out", str(out), "--quiet", *args]
         self.proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE,
                                      stderr=subprocess.PIPE, text=True)
 

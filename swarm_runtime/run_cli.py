@@ -1,0 +1,190 @@
+"""The `swarm-run` command line: flags -> a validated RunConfig and run folder, then ``Launcher``.
+
+Everything that can be refused is refused here, before a child process exists or a file is
+written: flags, the deploy checkpoint (``--agent``), the world settings, the run folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import secrets
+import signal
+import sys
+import time
+from dataclasses import fields
+from pathlib import Path
+
+from swarm_runtime.config import CLOCKS, CONTROLLERS, FAULT_PRESETS, FaultConfig, RunConfig
+from swarm_runtime.launcher import Launcher, _port_open, stop_processes
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, exit 2
+        print(f"swarm-run: error: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The `swarm-run` command line."""
+    p = _Parser(prog="swarm-run", description="Run a CS-JEPA swarm on the Zenoh bus.")
+    p.add_argument("--robots", type=int, default=16)
+    p.add_argument("--faults", choices=FAULT_PRESETS, default="combined")
+    p.add_argument("--controller", choices=CONTROLLERS, default="nominal")
+    p.add_argument("--clock", choices=CLOCKS, default="lockstep")
+    p.add_argument("--episodes", type=int, default=1)
+    p.add_argument("--steps", type=int, default=200, help="model steps per episode (0.1 s each)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=None, help="run folder (default runs/<run id>)")
+    p.add_argument("--gui", action="store_true")
+    p.add_argument("--agent", type=Path, default=None, help="deploy checkpoint (default: random init from --seed)")
+    p.add_argument("--port", type=int, default=0, help="router port (default: a free one)")
+    p.add_argument("--task", default="flocking")
+    p.add_argument("--graph", default="small_world")
+    p.add_argument("--deadline", type=float, default=2.0, help="lockstep wait per model step, seconds")
+    p.add_argument("--command-deadline", type=float, default=0.05,
+                   help="realtime: commands are due this long after each model-step boundary, seconds")
+    p.add_argument("--startup-timeout", type=float, default=30.0)
+    p.add_argument("--absent", type=int, nargs="*", default=[],
+                   help="fault injection: robot ids that are never started")
+    g = p.add_argument_group("fault parameters (override the preset)")
+    for f in fields(FaultConfig):
+        flag = "--" + f.name.replace("_", "-")
+        if f.type in (bool, "bool"):
+            g.add_argument(flag, dest=f"fault_{f.name}", action=argparse.BooleanOptionalAction, default=None)
+        else:
+            g.add_argument(flag, dest=f"fault_{f.name}", type=int if f.type in (int, "int") else float, default=None)
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> RunConfig:
+    """Resolve the command line into a RunConfig (ValueError on a bad combination)."""
+    overrides = {f.name: getattr(args, f"fault_{f.name}") for f in fields(FaultConfig)
+                 if getattr(args, f"fault_{f.name}") is not None}
+    fault = FaultConfig.from_dict({**vars(FaultConfig.preset(args.faults)), **overrides})
+    run_id = f"{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(3)}"
+    return RunConfig(robots=args.robots, faults=args.faults, fault=fault, controller=args.controller,
+                     clock=args.clock, episodes=args.episodes, steps=args.steps, seed=args.seed,
+                     task=args.task, graph=args.graph, gui=args.gui,
+                     agent=str(args.agent) if args.agent else None, port=args.port, run_id=run_id,
+                     step_deadline_s=args.deadline, command_deadline_s=args.command_deadline, startup_timeout_s=args.startup_timeout,
+                     absent=tuple(args.absent))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`swarm-run` entry point."""
+    previous = signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM cleans up like Ctrl-C
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # before any child exists (imports, checks): nothing to stop
+        print("\nswarm-run: interrupted", file=sys.stderr)
+        return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _main(argv: list[str] | None) -> int:
+    args = build_parser().parse_args(argv)
+    from agents.checkpoint import CheckpointError  # imports torch: after the cheap flag checks
+
+    try:
+        cfg = config_from_args(args)
+        if args.agent is not None:
+            _check_agent(args.agent)
+        _check_engine_config(cfg)
+        run_dir = args.out if args.out is not None else Path("runs") / cfg.run_id
+        _check_out_dir(run_dir)
+    except (ValueError, CheckpointError) as exc:
+        print(f"swarm-run: error: {exc}", file=sys.stderr)
+        return 2
+    if cfg.port == 0:
+        from swarm_runtime.bus import free_port
+
+        cfg = cfg.with_(port=free_port())
+    elif _port_open(cfg.port):
+        print(f"swarm-run: error: port {cfg.port} is already in use", file=sys.stderr)
+        return 2
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
+    except OSError as exc:
+        print(f"swarm-run: error: cannot write the run record to {run_dir}: {exc}", file=sys.stderr)
+        return 2
+    launcher = Launcher(cfg, run_dir, quiet=args.quiet, auto_port=args.port == 0)
+    code = 1
+    try:
+        code = launcher.run()
+    except KeyboardInterrupt:
+        print("\nswarm-run: interrupted, stopping every process", file=sys.stderr)
+        code = 130
+    except Exception as exc:  # a failure of the run itself: one line, then clean up
+        print(f"swarm-run: error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        code = 1
+    finally:
+        # A second Ctrl-C must not cut the clean-up short: children would be left running.
+        handlers = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)}
+        stop_processes(launcher.procs)
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
+    return _finish(run_dir, code)
+
+
+def _check_agent(path: Path) -> None:
+    """Load the deploy checkpoint once before anything is written (CheckpointError if it is bad)."""
+    from agents.agent import Agent
+
+    if not path.is_file():
+        raise ValueError(f"--agent {path}: no such file")
+    Agent.load(path)
+
+
+def _check_out_dir(run_dir: Path) -> None:
+    """A run folder must be new or empty: an earlier record (or anything else) is never overwritten."""
+    if run_dir.exists() and not run_dir.is_dir():
+        raise ValueError(f"--out {run_dir} exists and is not a folder")
+    if (run_dir / "config.json").exists():
+        raise ValueError(f"{run_dir} already holds a run record")
+    if run_dir.is_dir() and any(run_dir.iterdir()):
+        raise ValueError(f"--out {run_dir} is not empty; give a new or an empty folder")
+    for parent in run_dir.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ValueError(f"--out {run_dir}: {parent} is not a folder")
+            break
+
+
+def _check_engine_config(cfg: RunConfig) -> None:
+    """Reject settings the world engine would refuse (unknown task/graph, too few robots) up front."""
+    from physics_server.server import EngineConfig
+
+    EngineConfig(n_robots=cfg.robots, task=cfg.task, graph=cfg.graph, seed=cfg.seed,
+                 control_hz=int(round(cfg.ticks_per_step / 0.1)), gui=cfg.gui)
+
+
+def _finish(run_dir: Path, code: int) -> int:
+    """Summarize the record (also a partial one), print and write summary.json."""
+    from swarm_runtime.record import load_record, read_json
+    from swarm_runtime.stats import format_summary, summarize
+
+    try:
+        summary = summarize(load_record(run_dir))
+    except (ValueError, OSError, TypeError, KeyError, AttributeError) as exc:  # a damaged record
+        print(f"swarm-run: error: cannot summarize {run_dir}: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return code or 1
+    messages = summary["messages"]
+    for reason, count in read_json(run_dir / "launch.json").get("recorder_rejected", {}).items():
+        if isinstance(count, int) and count:
+            messages["rejected_by_reason"][reason] = messages["rejected_by_reason"].get(reason, 0) + count
+            messages["rejected"] += count
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=1))
+    print(format_summary(summary))
+    print(f"run record: {run_dir}")
+    if code == 0 and summary["aborted"]:
+        print(f"swarm-run: error: the run was aborted ({summary['aborted']})", file=sys.stderr)
+        return 1
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
