@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import random
 from pathlib import Path
@@ -63,6 +64,54 @@ def load_checkpoint(path: str | os.PathLike, expected_kind: str | tuple[str, ...
         found = data.get("kind") if isinstance(data, dict) else type(data).__name__
         raise CheckpointError(f"{path} is not a {'/'.join(kinds)} checkpoint (kind={found!r})")
     return data
+
+
+class TrainingDiverged(RuntimeError):
+    """A training or model-selection loss is NaN / inf: the epoch is not saved (one-line message)."""
+
+
+def check_finite_loss(value: float, epoch: int, what: str) -> None:
+    """Raise ``TrainingDiverged`` when ``value`` (a loss of ``epoch``) is not finite.
+
+    Stopping before the epoch is saved keeps last.pt, best.pt and the log at the last good epoch
+    and the log valid JSON; a diverged run would otherwise train on NaN weights to the end."""
+    if not math.isfinite(value):
+        raise TrainingDiverged(
+            f"training diverged at epoch {epoch} (non-finite loss: {what} is {value}); nothing of epoch "
+            f"{epoch} was saved and a rerun diverges again: lower lr (or check the data) and use a new --out"
+        )
+
+
+def load_resume_state(path: str | os.PathLike, kind: str) -> dict[str, Any]:
+    """``load_checkpoint`` of a resume file plus a check of the keys resuming reads (one line)."""
+    data = load_checkpoint(path, kind)
+    epoch = data.get("epoch")
+    if (not isinstance(epoch, int) or isinstance(epoch, bool) or epoch < 0 or not isinstance(data.get("state"), dict)
+            or not isinstance(data.get("log"), list) or not isinstance(data.get("rng"), dict)):
+        raise CheckpointError(f"{path} is a damaged {kind} checkpoint (missing epoch/state/log/rng); use a new --out")
+    return data
+
+
+def restore_training_state(model: torch.nn.Module, optimizer: torch.optim.Optimizer, resume: dict[str, Any],
+                           path: str | os.PathLike) -> None:
+    """Load model, optimiser and RNG states from a resume file; a damaged one is a CheckpointError."""
+    try:
+        model.load_state_dict(resume["state"]["model"])
+        optimizer.load_state_dict(resume["state"]["optimizer"])
+        restore_rng_state(resume["rng"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:  # load_state_dict raises all of these
+        reason = " ".join(str(exc).split())[:160]
+        raise CheckpointError(f"{path} does not match this run's model ({reason}); use a new --out") from None
+
+
+def prepare_run_dir(run: Path) -> None:
+    """Create the run folder; an unusable ``--out`` (a file, unwritable) is a one-line CheckpointError."""
+    try:
+        run.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CheckpointError(f"cannot create run folder {run}: {exc.strerror or type(exc).__name__}") from None
+    if not os.access(run, os.W_OK | os.X_OK):
+        raise CheckpointError(f"run folder {run} is not writable")
 
 
 def capture_rng_state() -> dict[str, Any]:
@@ -137,8 +186,20 @@ def epoch_bar(total: int, description: str, enabled: bool):
 
 
 def write_log(path: str | os.PathLike, records: list[dict[str, Any]]) -> None:
-    """Rewrite a JSONL log from the records of completed epochs (drops a killed epoch's line)."""
-    atomic_write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in records), path)
+    """Rewrite a JSONL log from the records of completed epochs (drops a killed epoch's line).
+
+    A non-finite float is written as null: bare NaN / Infinity is not JSON."""
+    atomic_write_text("".join(json.dumps(_json_safe(r), sort_keys=True, allow_nan=False) + "\n" for r in records), path)
+
+
+def _json_safe(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
 
 
 __all__ = [
@@ -146,6 +207,11 @@ __all__ = [
     "epoch_bar",
     "write_log",
     "CheckpointError",
+    "TrainingDiverged",
+    "check_finite_loss",
+    "load_resume_state",
+    "prepare_run_dir",
+    "restore_training_state",
     "atomic_save",
     "atomic_write_text",
     "load_checkpoint",

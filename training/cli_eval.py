@@ -6,8 +6,10 @@
 Method and seed come from each ``RUN/config.json``; runs are paired by seed.  Writes
 ``OUT/results.json`` (everything), ``OUT/table.md`` (paper Table III layout) and three PNG figures;
 per-run probe scores are cached in ``OUT/cache/<run>.npz`` keyed by the run's ``deploy.pt`` sha256,
-the dataset manifest sha256 and the score-relevant eval config.  Refusals (unknown or corrupt run,
-dataset mismatch, pair without a shared stage-0 encoder) are one line and exit code 2.
+the dataset manifest sha256 and the score-relevant eval config (a damaged cache file is noted and
+recomputed).  Refusals (unknown or corrupt run, a run whose ``config.json`` and ``deploy.pt`` disagree
+on method or seed, dataset mismatch or a dataset file that fails its manifest sha256, pair without a
+shared stage-0 encoder, bad config value, ``--out`` not a folder) are one line and exit code 2.
 """
 
 from __future__ import annotations
@@ -95,6 +97,7 @@ class RunRecord:
     deploy_sha256: str
     manifest_sha256: str | None
     stage0_sha256: str | None
+    max_horizon: int = 4  # the agent's furthest horizon: decides which windows predict_episode scores
 
 
 def _find(record: dict[str, Any], keys: Sequence[str]) -> Any:
@@ -124,12 +127,36 @@ def read_run(path: Path) -> RunRecord:
     if not isinstance(record, dict):
         raise UsageError(f"swarm-eval: error: {config_path} is not a JSON object")
     method, seed = _find(record, ("method",)), _find(record, ("seed",))
-    if not isinstance(method, str) or not isinstance(seed, int):
+    if not isinstance(method, str) or isinstance(seed, bool) or not isinstance(seed, int):
         raise UsageError(f"swarm-eval: error: {config_path} records no stage-1 method and seed")
+    meta, horizons = _deploy_meta(deploy_path)
+    # Pairing is by (method, seed): an edited or copied config.json must not relabel a checkpoint.
+    for name, recorded in (("method", method), ("seed", seed)):
+        own = meta.get(name)
+        if own is not None and own != recorded:
+            raise UsageError(f"swarm-eval: error: run {path}: config.json says {name} {recorded!r} but deploy.pt "
+                             f"was trained with {name} {own!r}; refusing a mislabelled run")
     return RunRecord(run_id=path.resolve().name, path=path, method=method, seed=seed,
                      deploy_sha256=file_sha256(deploy_path),
                      manifest_sha256=_find(record, (MANIFEST_KEY,)),
-                     stage0_sha256=_find(record, STAGE0_KEYS))
+                     stage0_sha256=_find(record, STAGE0_KEYS),
+                     max_horizon=max(horizons) if horizons else 4)
+
+
+def _deploy_meta(deploy_path: Path) -> tuple[dict[str, Any], list[int]]:
+    """``(meta, horizons)`` of a deployment checkpoint (``Agent.load_meta`` and its agent config, one
+    read); a file ``agents`` rejects is a one-line ``UsageError``."""
+    from agents.checkpoint import load_deploy
+
+    try:
+        payload = load_deploy(deploy_path)  # what Agent.load_meta reads, plus the agent config
+        meta, horizons = payload["meta"], list(payload["agent_config"].get("horizons") or ())
+        if not isinstance(meta, dict) or not all(isinstance(h, int) for h in horizons):
+            raise ValueError("malformed meta or agent_config")
+    except Exception as exc:  # load_deploy raises one-line CheckpointErrors; anything else is a bad file too
+        line = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise UsageError(f"swarm-eval: error: cannot load {deploy_path}: {line}") from None
+    return meta, horizons
 
 
 def load_agent(record: RunRecord):
@@ -161,6 +188,10 @@ def check_runs(records: Sequence[RunRecord], manifest_sha256: str, *, paired: bo
                              f"({' / '.join(STAGE0_KEYS)})")
     if not paired:
         return
+    horizons = sorted({r.max_horizon for r in records})
+    if len(horizons) > 1:  # predict_episode's last window is T-1-max_horizon: the runs would score different frames
+        raise UsageError(f"swarm-eval: error: the runs predict up to different horizons ({horizons}), so they are "
+                         f"scored on different windows and cannot be compared")
     stub = [ScoredRun(r.run_id, r.method, r.seed, scores=None) for r in records]  # type: ignore[arg-type]
     by_id = {r.run_id: r for r in records}
     try:
@@ -208,18 +239,57 @@ def _finite_or_null(value: Any) -> Any:
     return value
 
 
-def _label_spread(dataset: Any, families: Sequence[str], scales: np.ndarray, kept: Sequence[int]) -> dict[str, list]:
+def scored_label_frames(n_frames: int, active: np.ndarray, stride: int, max_horizon: int) -> np.ndarray:
+    """Frame indices whose labels the endpoints score: t+4 for every window end t that
+    ``training.predict.predict_episode`` evaluates (t = 15 .. T-1-max_horizon, every ``stride``-th)
+    and that has an active robot at t (``episode_endpoints`` skips the others). ``active [T, N]``."""
+    from training.predict import CONTEXT_FRAMES, PREDICTED_HORIZON
+    from training.windows import window_end_frames
+
+    ends = window_end_frames(n_frames, CONTEXT_FRAMES, max_horizon)[::stride]  # [W], as predict_episode
+    valid = np.asarray(active, dtype=bool)[ends].any(axis=1)  # [W]
+    return ends[valid] + PREDICTED_HORIZON
+
+
+def _label_spread(dataset: Any, families: Sequence[str], scales: np.ndarray, kept: Sequence[int],
+                  stride: int = 1, max_horizon: int = 4) -> dict[str, list]:
     """Per evaluation family (and their mean, ``equal_weighted``): the variance of every kept
-    quantity's per-frame labels in units of its scale (how much it can weigh in E_acc)."""
+    quantity's labels in units of its scale (how much it can weigh in E_acc), over exactly the
+    frames that are scored (``scored_label_frames``), not every frame of the episodes."""
     from training.eval.endpoints import scaled_label_variance
 
     spread = {}
     for family in families:
         split = dataset.split(family)
-        labels = np.concatenate([split.load(i).labels for i in range(len(split.episodes))])  # [frames, 10]
-        spread[family] = scaled_label_variance(labels, scales)[list(kept)]
+        parts = []
+        for i in range(len(split.episodes)):
+            episode = split.load(i)
+            frames = scored_label_frames(episode.n_steps, episode.active, stride, max_horizon)
+            parts.append(np.asarray(episode.labels)[frames])  # [W_valid, 10]
+        spread[family] = scaled_label_variance(np.concatenate(parts), scales)[list(kept)]
     spread["equal_weighted"] = np.mean([spread[f] for f in families], axis=0)
     return {k: v.tolist() for k, v in spread.items()}
+
+
+def _check_out(out: Path) -> None:
+    """Refuse an ``--out`` (or its ``cache`` folder) that exists and is not a folder, or sits under a
+    file, before any work is done."""
+    for path in (out, out / "cache"):
+        if path.exists() and not path.is_dir():
+            raise UsageError(f"swarm-eval: error: --out {out}: {path} exists and is not a folder")
+    for parent in out.absolute().parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise UsageError(f"swarm-eval: error: --out {out}: {parent} is not a folder")
+            break
+
+
+def _make_out(out: Path) -> None:
+    """Create ``OUT/cache`` (one-line ``UsageError`` if that is impossible) before any scoring."""
+    try:
+        (out / "cache").mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"swarm-eval: error: cannot create {out / 'cache'}: {exc.strerror or exc}") from None
 
 
 def run(argv: Sequence[str] | None) -> int:
@@ -236,10 +306,16 @@ def run(argv: Sequence[str] | None) -> int:
     except Exception as exc:  # the reader raises one-line errors for a missing or malformed dataset
         line = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise UsageError(f"swarm-eval: error: cannot open dataset {args.data}: {line}") from None
+    out = Path(args.out)
+    _check_out(out)  # before any work: a file in the way would otherwise fail after all the scoring
     manifest_sha = dataset.manifest_sha256
     records = [read_run(Path(p)) for p in args.runs]
     check_runs(records, manifest_sha, paired=not args.score_only)
-    out = Path(args.out)
+    try:  # scores and the label statistics read these files: an edited one must not pass as this dataset
+        dataset.verify()
+    except Exception as exc:
+        line = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise UsageError(f"swarm-eval: error: dataset {args.data} does not match its manifest: {line}") from None
     scales = np.asarray(QUANTITY_SCALES, dtype=np.float64)  # [10]
     say = (lambda msg: None) if args.no_progress else (lambda msg: print(f"[swarm-eval] {msg}", file=sys.stderr))
     missing = [name for name in (cfg.label_split, *cfg.families) if name not in dataset.splits]
@@ -250,8 +326,15 @@ def run(argv: Sequence[str] | None) -> int:
     except ValueError as exc:
         raise UsageError(f"swarm-eval: error: {exc}") from None
     keys = {rec.run_id: cache_key(rec.deploy_sha256, manifest_sha, cfg) for rec in records}
+    _make_out(out)
+    for rec in records:
+        entry = out / "cache" / f"{rec.run_id}.npz"
+        if entry.exists() and not entry.is_file():  # the cache write would fail after the scoring
+            raise UsageError(f"swarm-eval: error: {entry} exists and is not a file")
+    note = lambda msg: print(f"[swarm-eval] note: {msg}", file=sys.stderr)  # noqa: E731 (shown even with --no-progress)
     cached_scores = {} if args.no_cache else {
-        rec.run_id: load_scores(out / "cache" / f"{rec.run_id}.npz", keys[rec.run_id], cfg.families)
+        rec.run_id: load_scores(out / "cache" / f"{rec.run_id}.npz", keys[rec.run_id], cfg.families,
+                                on_damaged=note)
         for rec in records}
     # Load every checkpoint that must be scored before any compute: a bad file refuses at once.
     agents = {rec.run_id: load_agent(rec) for rec in records if cached_scores.get(rec.run_id) is None}
@@ -289,7 +372,8 @@ def run(argv: Sequence[str] | None) -> int:
         "dataset": str(Path(args.data).resolve()),
         "dataset_manifest_sha256": manifest_sha,
         "quantity_scales": scales[kept].tolist(),
-        "label_variance_in_scale_units": _label_spread(dataset, cfg.families, scales, kept),
+        "label_variance_in_scale_units": _label_spread(dataset, cfg.families, scales, kept, cfg.window_stride,
+                                                       records[0].max_horizon),
         "draws": [{"draw": d.draw, "subsets": {str(k): list(v) for k, v in d.subsets.items()}} for d in draws],
         "runs": run_meta,
         **summarise_runs(scored, cfg, QUANTITY_NAMES),

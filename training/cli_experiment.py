@@ -5,14 +5,19 @@
 
 Runs data -> stage 0 -> stage 1 (CS-JEPA and Future-Recon per seed) -> evaluation by calling the
 other CLIs' ``main(argv)``.  Layout: ``ROOT/data``, ``ROOT/stage0``, ``ROOT/runs/<method>-seed<S>``,
-``ROOT/eval``.  A rerun skips every finished artefact (dataset with a manifest, ``stage0.pt``, run
-folders with ``deploy.pt`` + ``config.json``, an evaluation whose runs are unchanged); unfinished
-training steps are re-invoked and resume from their own ``last.pt``.
+``ROOT/eval``, ``ROOT/experiment.json`` (the settings the artefacts were made with) and
+``ROOT/timings.jsonl`` (one line per finished step, appended as it finishes).  A rerun skips every
+finished artefact (dataset with a manifest, ``stage0.pt``, run folders with ``deploy.pt`` +
+``config.json``, an evaluation whose runs are unchanged); unfinished training steps are re-invoked
+and resume from their own ``last.pt``.  A rerun with another ``--preset``, ``--data-seed`` or
+``--stage0-seed`` than ``experiment.json`` records is refused (one line, exit 2): the finished
+artefacts would be reused under the wrong settings.  Other seeds and ``--jobs`` may change.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -24,6 +29,12 @@ from training.config import METHODS
 from training.cli_common import OneLineParser, UsageError, run_cli
 
 PROG = "swarm-experiment"
+SETTINGS_FILE = "experiment.json"
+# The settings that decide what ROOT's artefacts are: data, stage 0 and every run depend on them.
+# Seeds only name run folders (each run is a function of these and its seed), and --jobs changes
+# nothing computed, so those may differ between invocations.
+LOCKED_SETTINGS = ("experiment", "preset", "data_seed", "stage0_seed")
+_FLAGS = {"experiment": "experiment", "preset": "--preset", "data_seed": "--data-seed", "stage0_seed": "--stage0-seed"}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -53,6 +64,105 @@ def _run_finished(path: Path) -> bool:
     return (path / "deploy.pt").is_file() and (path / "config.json").is_file()
 
 
+def _describe(settings: dict) -> str:
+    """``--preset smoke --data-seed 0 --stage0-seed 0`` (the locked settings as flags)."""
+    return " ".join(f"{_FLAGS[k]} {settings[k]}" for k in LOCKED_SETTINGS if k != "experiment")
+
+
+def _infer_settings(root: Path) -> dict:
+    """What the artefacts of a ROOT without ``experiment.json`` (made before it existed) say about
+    the locked settings; a setting they do not reveal is left out."""
+    from training.config import config_to_dict, preset as train_preset
+    from training.data.config import preset as data_preset
+
+    found: dict = {}
+
+    def read(path: Path):
+        try:
+            return json.loads(path.read_text())
+        except (OSError, ValueError):
+            return None
+
+    manifest = read(root / "data" / "manifest.json")
+    data_cfg = manifest.get("config") if isinstance(manifest, dict) else None
+    if isinstance(data_cfg, dict) and isinstance(data_cfg.get("seed"), int):
+        found["data_seed"] = data_cfg["seed"]
+        for name in ("paper", "smoke"):
+            if {**data_preset(name).to_dict(), "seed": data_cfg["seed"]} == data_cfg:
+                found["preset"] = name
+    stage0 = read(root / "stage0" / "stage0_config.json")
+    stage0_cfg = stage0.get("config") if isinstance(stage0, dict) else None
+    if isinstance(stage0_cfg, dict) and isinstance(stage0_cfg.get("seed"), int):
+        found["stage0_seed"] = stage0_cfg["seed"]
+        # Older checkpoints may lack newer fields: compare the fields both know.
+        for name in ("paper", "smoke"):
+            expected = config_to_dict(train_preset(name, "stage0"))
+            if all(expected[k] == v for k, v in stage0_cfg.items() if k in expected and k != "seed"):
+                found.setdefault("stage0_preset", name)
+    return found
+
+
+def _check_settings(root: Path, settings: dict, seeds: Sequence[int]) -> None:
+    """Refuse a rerun into ``root`` whose locked settings differ from what made its artefacts, then
+    record them (and the union of the seeds run so far) in ``ROOT/experiment.json``."""
+    path = root / SETTINGS_FILE
+    if root.exists() and not root.is_dir():
+        raise UsageError(f"{PROG}: error: --out {root} exists and is not a folder")
+    if path.exists():
+        try:
+            recorded = json.loads(path.read_text())
+            if not isinstance(recorded, dict) or any(k not in recorded for k in LOCKED_SETTINGS):
+                raise ValueError("not a settings record")
+        except (OSError, ValueError) as exc:
+            raise UsageError(f"{PROG}: error: {path} is unreadable ({str(exc).splitlines()[0][:100]}); "
+                             f"restore it or use a new --out") from None
+        if any(recorded[k] != settings[k] for k in LOCKED_SETTINGS):
+            raise UsageError(f"{PROG}: error: {root} was made with {_describe(recorded)} ({path}), not "
+                             f"{_describe(settings)}: use a new --out for other settings")
+    else:
+        recorded = dict(settings)
+        found = _infer_settings(root) if root.is_dir() else {}
+        for key, where in (("preset", "data"), ("data_seed", "data"), ("stage0_seed", "stage0"),
+                           ("stage0_preset", "stage0")):
+            want = settings["preset" if key == "stage0_preset" else key]
+            if key in found and found[key] != want:
+                flag = _FLAGS["preset" if key == "stage0_preset" else key]
+                raise UsageError(f"{PROG}: error: {root / where} was made with {flag} {found[key]}, not "
+                                 f"{flag} {want}: use a new --out for other settings")
+        recorded["seeds"] = []
+    merged = sorted({*recorded.get("seeds", []), *seeds})
+    if path.exists() and merged == recorded.get("seeds"):
+        return  # unchanged: a plain rerun rewrites nothing
+    record = {**{k: settings[k] for k in LOCKED_SETTINGS}, "seeds": merged}
+    root.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(record, indent=1) + "\n")
+    tmp.replace(path)
+
+
+def _check_seeds(preset_name: str, data_seed: int, stage0_seed: int, seeds: Sequence[int]) -> None:
+    """Refuse, before ``experiment.json`` records them, seeds that a step's own config would refuse
+    (a rerun with a corrected seed would otherwise be refused as another experiment)."""
+    from training.config import preset as train_preset
+    from training.data.config import preset as data_preset
+
+    checks = [("--data-seed", data_seed, lambda: dataclasses.replace(data_preset(preset_name), seed=data_seed).validate()),
+              ("--stage0-seed", stage0_seed, lambda: train_preset(preset_name, "stage0").replace(seed=stage0_seed))]
+    checks += [("--seed-offset / --seeds", seed, lambda seed=seed: train_preset(preset_name, "stage1").replace(seed=seed))
+               for seed in (min(seeds), max(seeds))]
+    for flag, value, check in checks:
+        try:
+            check()
+        except ValueError as exc:  # both config modules raise one-line ConfigErrors (ValueError)
+            raise UsageError(f"{PROG}: error: {flag}: seed {value} is refused ({str(exc).splitlines()[0]})") from None
+
+
+def _log_timing(root: Path, row: dict) -> None:
+    """Append one finished step's time to ``ROOT/timings.jsonl`` at once (a later kill keeps it)."""
+    with (root / "timings.jsonl").open("a") as handle:
+        handle.write(json.dumps(row) + "\n")
+
+
 def _eval_up_to_date(eval_dir: Path, runs: Sequence[Path], preset_name: str) -> bool:
     """True when ``results.json`` covers exactly these runs (current ``deploy.pt``) under this preset."""
     from training.checkpointing import file_sha256
@@ -70,8 +180,9 @@ def _eval_up_to_date(eval_dir: Path, runs: Sequence[Path], preset_name: str) -> 
 
 
 def _train_in_parallel(training: list[tuple[str, bool, list[str], Path]], jobs: int,
-                       say: Callable[[str], None]) -> list[dict]:
-    """Unfinished stage-1 steps as ``jobs`` child processes (``ROOT/runs/<run>.log`` each)."""
+                       say: Callable[[str], None], log: Callable[[dict], None] = lambda row: None) -> list[dict]:
+    """Unfinished stage-1 steps as ``jobs`` child processes (``ROOT/runs/<run>.log`` each); ``log``
+    gets each child's time as it finishes."""
     from training.parallel_steps import ChildStep, run_child_steps
 
     threads = max(1, (os.cpu_count() or 1) // jobs)
@@ -85,7 +196,19 @@ def _train_in_parallel(training: list[tuple[str, bool, list[str], Path]], jobs: 
         return []
     say(f"{len(children)} stage-1 run(s), {jobs} at a time, {threads} thread(s) each")
     started = time.perf_counter()
-    codes = run_child_steps(children, jobs, say)
+    names = {child.name for child in children}
+
+    def report(message: str) -> None:
+        # run_child_steps says "NAME: finished in S s" as each child ends: record it then, not at the end.
+        name, sep, rest = message.partition(": finished in ")
+        if sep and name in names and rest.endswith(" s"):
+            try:
+                log({"step": name, "seconds": round(float(rest[:-2]), 2), "jobs": jobs})
+            except ValueError:
+                pass
+        say(message)
+
+    codes = run_child_steps(children, jobs, report)
     failed = [name for name, code in codes.items() if code != 0]
     if failed or len(codes) < len(children):
         first = failed[0] if failed else "a stage-1 step"
@@ -107,6 +230,10 @@ def label_efficiency(args: argparse.Namespace, say: Callable[[str], None]) -> in
     root = Path(args.out)
     data, stage0_dir, eval_dir = root / "data", root / "stage0", root / "eval"
     seeds = list(range(args.seed_offset, args.seed_offset + args.seeds))
+    _check_seeds(args.preset, args.data_seed, args.stage0_seed, seeds)
+    _check_settings(root, {"experiment": "label-efficiency", "preset": args.preset, "data_seed": args.data_seed,
+                           "stage0_seed": args.stage0_seed}, seeds)
+    log = lambda row: _log_timing(root, row)  # noqa: E731
     quiet = ["--no-progress"] if args.no_progress else []
     steps: list[tuple[str, bool, Callable[[], int]]] = [
         ("dataset", (data / "manifest.json").is_file(),
@@ -127,7 +254,6 @@ def label_efficiency(args: argparse.Namespace, say: Callable[[str], None]) -> in
     if args.jobs == 1:
         steps += [(name, done, lambda argv=argv: cli_train.main([*argv, *quiet])) for name, done, argv, _ in training]
     runs = [run_dir(root, m, s) for s in seeds for m in METHODS]
-    timings = []
     total = len(steps) + (len(training) if args.jobs > 1 else 0) + 1
     for i, (name, done, action) in enumerate(steps, start=1):
         if done:
@@ -140,10 +266,11 @@ def label_efficiency(args: argparse.Namespace, say: Callable[[str], None]) -> in
         if code != 0:
             raise UsageError(f"{PROG}: error: step '{name}' failed with exit code {code} "
                              f"(fix it and rerun; finished steps are kept)", code=code)
-        timings.append({"step": name, "seconds": round(elapsed, 2)})
+        log({"step": name, "seconds": round(elapsed, 2)})
         say(f"[{i}/{total}] {name}: finished in {elapsed:.1f} s")
     if args.jobs > 1:
-        timings += _train_in_parallel(training, args.jobs, say)
+        for row in _train_in_parallel(training, args.jobs, say, log):
+            log(row)
     if _eval_up_to_date(eval_dir, runs, args.preset):
         say(f"[{total}/{total}] evaluation: up to date, skipped")
     else:
@@ -153,12 +280,9 @@ def label_efficiency(args: argparse.Namespace, say: Callable[[str], None]) -> in
                               "--preset", args.preset, *quiet])
         if code != 0:
             raise UsageError(f"{PROG}: error: step 'evaluation' failed with exit code {code}", code=code)
-        timings.append({"step": "evaluation", "seconds": round(time.perf_counter() - start, 2)})
-        say(f"[{total}/{total}] evaluation: finished in {timings[-1]['seconds']:.1f} s")
-    log = root / "timings.jsonl"
-    with log.open("a") as handle:  # one line per executed step, across resumed invocations
-        for row in timings:
-            handle.write(json.dumps(row) + "\n")
+        elapsed = time.perf_counter() - start
+        log({"step": "evaluation", "seconds": round(elapsed, 2)})
+        say(f"[{total}/{total}] evaluation: finished in {elapsed:.1f} s")
     say(f"results: {eval_dir / 'results.json'}, table: {eval_dir / 'table.md'}")
     return 0
 

@@ -9,14 +9,16 @@ Usage::
 
 ``--threads T`` sets torch's intra-op thread count (``swarm-experiment --jobs`` runs several
 stage-1 trainings side by side with one share of the cores each). Every config field can be overridden with ``--set`` (e.g. ``--set epochs=3 --set lr=1e-3``).
-User errors (bad flag, unknown key, missing/incompatible checkpoint or dataset) print one line
-and exit 2. Running a finished run again is a no-op that says so; an interrupted run resumes
+User errors (bad flag, unknown key, missing/incompatible checkpoint or dataset, a dataset whose
+files or manifest were edited) print one line and exit 2; a diverged run (non-finite loss) stops
+with one line and exit 1. Running a finished run again is a no-op that says so; an interrupted run resumes
 from its last completed epoch.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from typing import Sequence
 
@@ -39,7 +41,8 @@ def build_parser() -> argparse.ArgumentParser:
         )
         p.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
         p.add_argument("--threads", type=int, default=0, metavar="T",
-                       help="torch intra-op threads (default: torch's choice); bitwise resume needs the same T")
+                       help="torch intra-op threads, 1..4 per CPU core (at most 256; default: torch's choice); "
+                            "bitwise resume needs the same T")
 
     p0 = sub.add_parser("stage0", help="mean-target JEPA pretraining of the local encoder")
     common(p0)
@@ -70,13 +73,29 @@ def _resolve_config(args: argparse.Namespace, stage: str):
     return cfg.with_overrides(args.overrides)
 
 
+# More intra-op threads than this only oversubscribes the cores; far more crashes or hangs torch.
+MAX_THREADS_PER_CPU, MAX_THREADS = 4, 256
+
+
+def thread_limit() -> int:
+    """Largest accepted ``--threads``: 4 per CPU core, at most 256."""
+    return max(1, min(MAX_THREADS, MAX_THREADS_PER_CPU * (os.cpu_count() or 1)))
+
+
 def _open_dataset(path: str):
+    """Open and fully verify a dataset: manifest consistent with its config, every file's sha256.
+
+    Checkpoints record the manifest sha256 as the dataset's identity, so an edited data file or
+    manifest must be refused before training (hashing the paper dataset, ~70 MB, takes < 1 s)."""
     from training.data import DatasetError, open_dataset
 
     try:
-        return open_dataset(path)
+        dataset = open_dataset(path)
+        dataset.check_manifest()
+        dataset.verify()
     except DatasetError as exc:
         raise UsageError(f"swarm-train: error: {exc}") from None
+    return dataset
 
 
 def run(argv: Sequence[str] | None) -> int:
@@ -87,10 +106,12 @@ def run(argv: Sequence[str] | None) -> int:
 
         print(describe_text())
         return 0
-    from training.checkpointing import CheckpointError
+    from training.checkpointing import CheckpointError, TrainingDiverged
+    from training.data import DatasetError
 
-    if args.threads < 0:
-        raise UsageError(f"swarm-train: error: --threads must be >= 1 (or 0 for torch's default), got {args.threads}")
+    if not 0 <= args.threads <= thread_limit():
+        raise UsageError(f"swarm-train: error: --threads must be 1..{thread_limit()} (4 per CPU core, at most "
+                         f"{MAX_THREADS}; 0 = torch's default), got {args.threads}")
     if args.threads:
         import torch
 
@@ -108,8 +129,10 @@ def run(argv: Sequence[str] | None) -> int:
             result = train_stage1(
                 cfg, _open_dataset(args.data), args.stage0, args.out, progress=not args.no_progress
             )
-    except (ConfigError, CheckpointError) as exc:
+    except (ConfigError, CheckpointError, DatasetError) as exc:  # DatasetError: e.g. a split the run needs
         raise UsageError(f"swarm-train: error: {exc}") from None
+    except TrainingDiverged as exc:  # not bad input: the run failed (exit 1), its last good epoch is kept
+        raise UsageError(f"swarm-train: error: {exc}", code=1) from None
     print(result.summary)
     return 0
 

@@ -17,6 +17,12 @@ METHODS = ("cs-jepa", "future-recon")
 PRESETS = ("paper", "smoke")
 
 
+# Seeds feed numpy SeedSequence (>= 0 only) and torch.Generator.manual_seed(seed + stream offset
+# of a few million, < 2**64), so 0 .. 2**63 - 1 is safe for every consumer.
+MAX_SEED = 2**63 - 1
+_INT64 = 2**63
+
+
 class ConfigError(ValueError):
     """A configuration value or key is invalid (message is one line, fit for a CLI)."""
 
@@ -76,6 +82,17 @@ class _Base:
 
     def validate(self) -> None:
         """Check value ranges shared by both stages."""
+        for f in fields(self):
+            value = getattr(self, f.name)
+            # `x <= 0` is False for NaN, so range checks below would let NaN / inf through.
+            if isinstance(value, float) and not math.isfinite(value):
+                raise ConfigError(f"{self.stage}.{f.name} must be a finite number, got {value}")
+            # torch / numpy take seeds and sizes as 64-bit integers; bigger ones overflow later.
+            items = value if isinstance(value, tuple) else (value,)
+            if any(isinstance(v, int) and not -_INT64 <= v < _INT64 for v in items):
+                raise ConfigError(f"{self.stage}.{f.name} is out of range, got {value!r}")
+        if not 0 <= self.seed <= MAX_SEED:
+            raise ConfigError(f"seed must be an integer in 0..{MAX_SEED}, got {self.seed}")
         if self.epochs < 1:
             raise ConfigError(f"epochs must be >= 1, got {self.epochs}")
         if self.batch_size < 1:
@@ -123,6 +140,8 @@ class Stage0Config(_Base):
 
     def validate(self) -> None:
         super().validate()
+        if self.weight_decay < 0:
+            raise ConfigError(f"weight_decay must be >= 0, got {self.weight_decay}")
         if not 0.0 <= self.ema_start <= self.ema_end <= 1.0:
             raise ConfigError("need 0 <= ema_start <= ema_end <= 1")
         if self.variance_weight < 0 or self.variance_floor <= 0 or self.covariance_weight < 0:
@@ -249,6 +268,7 @@ def _parse_text(stage: str, name: str, hint: Any, raw: str) -> Any:
 
 
 __all__ = [
+    "MAX_SEED",
     "METHODS",
     "PRESETS",
     "ConfigError",

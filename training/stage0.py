@@ -36,20 +36,22 @@ from training.checkpointing import (
     atomic_save,
     atomic_write_text,
     capture_rng_state,
+    check_finite_loss,
     check_resume_compatible,
     epoch_bar,
     kill_point,
-    load_checkpoint,
+    load_resume_state,
     maybe_kill,
-    restore_rng_state,
+    prepare_run_dir,
+    restore_training_state,
     write_log,
 )
 from training.collapse import collapse_metrics, ema_update, variance_hinge
-from training.config import Stage0Config, config_to_dict
+from training.config import ConfigError, Stage0Config, Stage1Config, config_to_dict
 from training.heads import MeanTargetHead
 from training.objectives import mean_target_loss
 from training.selection import evaluate_split_loss
-from training.windows import WindowSet, build_window_set, split_episodes
+from training.windows import WindowSet, build_window_set, split_episodes, window_end_frames
 
 STAGE0_FILE, RESUME_FILE, LOG_FILE, CONFIG_FILE = "stage0.pt", "stage0_last.pt", "stage0_log.jsonl", "stage0_config.json"
 _COLLAPSE_ROWS = 20_000  # active robot-frames of the selection split used for the collapse metric
@@ -141,6 +143,24 @@ def _collapse_record(model: Stage0Model, windows: WindowSet) -> dict[str, float]
             "target_std": target["std_mean"], "target_effective_rank": target["effective_rank"]}
 
 
+def check_split_windows(dataset, cfg: Stage0Config | Stage1Config) -> None:
+    """Refuse up front a dataset / config that leaves ``train`` or ``model_selection`` without windows.
+
+    Both splits must exist (DatasetError otherwise) and hold at least one window of
+    ``cfg.context`` frames + ``max(cfg.horizons)``; zero windows would only fail after the run
+    folder is written. Cheap: episodes are memory-mapped, nothing is computed."""
+    horizon = max(cfg.horizons)
+    for name, limit in (("train", cfg.max_train_episodes), ("model_selection", cfg.max_selection_episodes)):
+        frames = [episode.n_steps for episode in split_episodes(dataset.split(name), limit)]
+        if not frames:
+            raise ConfigError(f"split {name} of {dataset.root} has no episodes; nothing to train on")
+        if sum(len(window_end_frames(t, cfg.context, horizon)) for t in frames) == 0:
+            raise ConfigError(
+                f"no {name} windows: context {cfg.context} + horizon {horizon} needs episodes of at least "
+                f"{cfg.context + horizon} frames, but the {name} episodes of {dataset.root} have {max(frames)}"
+            )
+
+
 def train_stage0(cfg: Stage0Config, dataset, out_dir: str | Path, *, progress: bool = True,
                  agent_cfg: AgentConfig | None = None) -> Stage0Result:
     """Train (or resume, or confirm finished) stage 0 into ``out_dir``/stage0.pt."""
@@ -149,22 +169,21 @@ def train_stage0(cfg: Stage0Config, dataset, out_dir: str | Path, *, progress: b
     sha = dataset.manifest_sha256
     identity = {**config_to_dict(cfg), "agent_config": agent_cfg.to_dict()}
     final_path, last_path = run / STAGE0_FILE, run / RESUME_FILE
-    resume = load_checkpoint(last_path, "stage0-epoch") if last_path.exists() else None
+    resume = load_resume_state(last_path, "stage0-epoch") if last_path.exists() else None
     if resume is not None:
         check_resume_compatible(resume, identity, sha, last_path)
         if resume["epoch"] + 1 >= cfg.epochs and final_path.exists():
             return Stage0Result(run, final_path, 0, f"{run}: stage 0 already finished ({cfg.epochs} epochs); "
                                                      f"nothing to do -> {final_path}")
+    check_split_windows(dataset, cfg)
     model = Stage0Model(agent_cfg, cfg.seed)
     optimizer = torch.optim.Adam(model.online_parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     records: list[dict[str, Any]] = []
     start_epoch = 0
     if resume is not None:
-        model.load_state_dict(resume["state"]["model"])
-        optimizer.load_state_dict(resume["state"]["optimizer"])
+        restore_training_state(model, optimizer, resume, last_path)
         records, start_epoch = list(resume["log"]), int(resume["epoch"]) + 1
-        restore_rng_state(resume["rng"])
-    run.mkdir(parents=True, exist_ok=True)
+    prepare_run_dir(run)
     atomic_write_text(json.dumps({"config": config_to_dict(cfg), "dataset_manifest_sha256": sha,
                                   "agent_config": agent_cfg.to_dict()}, indent=2) + "\n", run / CONFIG_FILE)
     write_log(run / LOG_FILE, records)
@@ -186,6 +205,7 @@ def train_stage0(cfg: Stage0Config, dataset, out_dir: str | Path, *, progress: b
             for index, (n_robots, ids) in enumerate(batches):
                 maybe_kill(kill_at, epoch, index)
                 losses = batch_losses(model, train, n_robots, ids, cfg)
+                check_finite_loss(float(losses["total"].detach()), epoch, f"train batch {index}")
                 optimizer.zero_grad(set_to_none=True)
                 losses["total"].backward()
                 nn.utils.clip_grad_norm_(model.online_parameters(), cfg.grad_clip)
@@ -199,6 +219,7 @@ def train_stage0(cfg: Stage0Config, dataset, out_dir: str | Path, *, progress: b
         model.eval()
         sel = evaluate_split_loss(lambda n, ids: batch_losses(model, select, n, ids, cfg),
                                   select.ordered_batches(cfg.batch_size))
+        check_finite_loss(sel["total"], epoch, "model-selection loss")
         records.append({
             "epoch": epoch,
             "train_loss": sums["total"] / train.n_windows,
@@ -234,5 +255,5 @@ def train_stage0(cfg: Stage0Config, dataset, out_dir: str | Path, *, progress: b
     return Stage0Result(run, final_path, cfg.epochs - start_epoch, summary)
 
 
-__all__ = ["Stage0Model", "Stage0Result", "train_stage0", "ema_decay_at", "batch_losses", "covariance_penalty",
-           "STAGE0_FILE", "RESUME_FILE", "LOG_FILE", "CONFIG_FILE"]
+__all__ = ["Stage0Model", "Stage0Result", "train_stage0", "check_split_windows", "ema_decay_at", "batch_losses",
+           "covariance_penalty", "STAGE0_FILE", "RESUME_FILE", "LOG_FILE", "CONFIG_FILE"]

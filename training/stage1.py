@@ -34,13 +34,16 @@ from training.checkpointing import (
     atomic_save,
     atomic_write_text,
     capture_rng_state,
+    check_finite_loss,
     check_resume_compatible,
     epoch_bar,
     file_sha256,
     kill_point,
     load_checkpoint,
+    load_resume_state,
     maybe_kill,
-    restore_rng_state,
+    prepare_run_dir,
+    restore_training_state,
     write_log,
 )
 from training.config import ConfigError, Stage1Config, config_to_dict
@@ -48,6 +51,7 @@ from training.heads import AnchorHead, RawDecoder
 from training.fused_target_loss import fused_target_loss
 from training.objectives import ObjectiveConfig, anchor_loss, stage1_loss
 from training.selection import SelectionState, evaluate_split_loss
+from training.stage0 import check_split_windows
 from training.tokenizer import raw_field, tokenize
 from training.windows import WindowSet, build_window_set, split_episodes
 
@@ -88,10 +92,40 @@ class Stage1Result:
 def load_stage0(path: str | Path) -> dict[str, Any]:
     """Read a stage-0 checkpoint (kind "stage0"), one-line ``CheckpointError`` otherwise."""
     data = load_checkpoint(path, "stage0")
-    state = data.get("state", {})
-    if "context_encoder" not in state or "target_encoder" not in state or "agent_config" not in data:
+    state = data.get("state")
+    if (not isinstance(state, dict) or not isinstance(state.get("context_encoder"), dict)
+            or not isinstance(state.get("target_encoder"), dict) or "agent_config" not in data):
         raise CheckpointError(f"{path} lacks the context/target encoders of a stage-0 checkpoint")
     return data
+
+
+def _stage0_agent_config(stage0: dict[str, Any], path: str | Path) -> AgentConfig:
+    """The agent config a stage-0 checkpoint records (one-line CheckpointError if unusable)."""
+    try:
+        return AgentConfig.from_dict(stage0["agent_config"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"{path}: bad agent_config in the stage-0 checkpoint ({_one_line(exc)})") from None
+
+
+def _load_stage0_encoders(model: "Stage1Model", target_encoder: LocalEncoder, stage0: dict[str, Any],
+                          path: str | Path) -> None:
+    """Load the stage-0 encoders into ``model`` (frozen) and ``target_encoder``.
+
+    Tensors that are empty, mis-shaped or non-finite are one CheckpointError line instead of a
+    load_state_dict traceback (or a NaN run)."""
+    for part in ("context_encoder", "target_encoder"):
+        if not all(torch.is_tensor(t) and (not t.is_floating_point() or bool(torch.isfinite(t).all()))
+                   for t in stage0["state"][part].values()):
+            raise CheckpointError(f"{path}: the stage-0 {part} holds non-tensor or non-finite weights")
+    try:
+        model.freeze_encoder(stage0["state"]["context_encoder"])
+        target_encoder.load_state_dict(stage0["state"]["target_encoder"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise CheckpointError(f"{path}: the stage-0 encoders do not match its agent config ({_one_line(exc)})") from None
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split())[:160] or type(exc).__name__
 
 
 def _episode_arrays(encoder: LocalEncoder, target_encoder: LocalEncoder, method: str):
@@ -160,35 +194,44 @@ def train_stage1(cfg: Stage1Config, dataset, stage0_path: str | Path, out_dir: s
     stage0 = load_stage0(stage0_path)
     identity = _identity(cfg, file_sha256(stage0_path))
     sha = dataset.manifest_sha256
+    # The frozen encoder and the targets come from stage 0, trained on this dataset's train split;
+    # a stage 0 of other data would silently pair its encoder with another dataset's windows.
+    if stage0.get("dataset_manifest_sha256") != sha:
+        raise CheckpointError(
+            f"{stage0_path} was trained on dataset {str(stage0.get('dataset_manifest_sha256'))[:12]}..., not "
+            f"{sha[:12]}... (--data {dataset.root}); train stage 0 on this dataset"
+        )
     last_path, best_path, deploy_path = run / "last.pt", run / "best.pt", run / "deploy.pt"
-    resume = load_checkpoint(last_path, "stage1-epoch") if last_path.exists() else None
+    resume = load_resume_state(last_path, "stage1-epoch") if last_path.exists() else None
     if resume is not None:
         check_resume_compatible(resume, identity, sha, last_path)
-        if resume["epoch"] + 1 >= cfg.epochs and deploy_path.exists():
+        try:
             sel = SelectionState.from_dict(resume["selection"])
+        except (KeyError, TypeError, ValueError):
+            raise CheckpointError(f"{last_path} is a damaged stage1-epoch checkpoint (no selection state); "
+                                  f"use a new --out") from None
+        if resume["epoch"] + 1 >= cfg.epochs and deploy_path.exists():
             return Stage1Result(run, sel.best_epoch, sel.best_loss, 0,
                                 f"{run}: already finished ({cfg.epochs} epochs, selected epoch "
                                 f"{sel.best_epoch}); nothing to do")
 
-    agent_cfg = AgentConfig.from_dict(stage0["agent_config"])
+    agent_cfg = _stage0_agent_config(stage0, stage0_path)
     if tuple(cfg.horizons) != tuple(agent_cfg.horizons):
         raise ConfigError(f"horizons {list(cfg.horizons)} differ from the stage-0 agent's {list(agent_cfg.horizons)}")
+    check_split_windows(dataset, cfg)
     model = Stage1Model(agent_cfg, cfg.method, cfg.seed)
-    model.freeze_encoder(stage0["state"]["context_encoder"])
     target_encoder = LocalEncoder(agent_cfg)
-    target_encoder.load_state_dict(stage0["state"]["target_encoder"])
+    _load_stage0_encoders(model, target_encoder, stage0, stage0_path)
     target_encoder.requires_grad_(False)
     optimizer = torch.optim.Adam(model.trainable_parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay_at(0))
     objective = ObjectiveConfig(anchor_weight=cfg.anchor_weight, agreement_weight=cfg.agreement_weight)
     selection, records, start_epoch = SelectionState(), [], 0
     if resume is not None:
-        model.load_state_dict(resume["state"]["model"])
-        optimizer.load_state_dict(resume["state"]["optimizer"])
+        restore_training_state(model, optimizer, resume, last_path)
         selection = SelectionState.from_dict(resume["selection"])
         records, start_epoch = list(resume["log"]), int(resume["epoch"]) + 1
-        restore_rng_state(resume["rng"])
 
-    run.mkdir(parents=True, exist_ok=True)
+    prepare_run_dir(run)
     atomic_write_text(json.dumps({"config": config_to_dict(cfg), "dataset_manifest_sha256": sha,
                                   "stage0": str(stage0_path), "stage0_sha256": identity["stage0_sha256"],
                                   "agent_config": agent_cfg.to_dict()}, indent=2) + "\n", run / "config.json")
@@ -215,6 +258,7 @@ def train_stage1(cfg: Stage1Config, dataset, stage0_path: str | Path, out_dir: s
             for index, (n_robots, ids) in enumerate(batches):
                 maybe_kill(kill_at, epoch, index)
                 losses = batch_losses(model, train, n_robots, ids, objective)
+                check_finite_loss(float(losses["total"].detach()), epoch, f"train batch {index}")
                 optimizer.zero_grad(set_to_none=True)
                 losses["total"].backward()
                 nn.utils.clip_grad_norm_(model.trainable_parameters(), cfg.grad_clip)
@@ -227,6 +271,7 @@ def train_stage1(cfg: Stage1Config, dataset, stage0_path: str | Path, out_dir: s
         sel_losses = evaluate_split_loss(
             lambda n, ids: batch_losses(model, select, n, ids, objective), select.ordered_batches(cfg.batch_size)
         )
+        check_finite_loss(sel_losses["total"], epoch, "model-selection loss")
         record = _epoch_record(cfg, epoch, sums, train.n_windows, sel_losses, optimizer, time.perf_counter() - t0)
         records.append(record)
         if selection.update(epoch, record["selection_loss"]):
@@ -277,7 +322,8 @@ def _export_selected(best_path: Path, deploy_path: Path, agent_cfg: AgentConfig,
     model.load_state_dict(best["state"]["model"])
     model.agent.export(deploy_path, {"method": cfg.method, "seed": cfg.seed, "epoch": int(best["epoch"]),
                                      "selection_loss": float(best["selection_loss"]),
-                                     "dataset_manifest_sha256": sha, "stage0_sha256": stage0_sha})
+                                     "dataset_manifest_sha256": sha, "stage0_sha256": stage0_sha,
+                                     "training_config": config_to_dict(cfg)})  # the resolved config, as in every checkpoint
 
 
 __all__ = ["Stage1Model", "Stage1Result", "train_stage1", "batch_losses", "load_stage0"]

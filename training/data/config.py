@@ -9,6 +9,7 @@ the resolved config is recorded in the manifest and the same config gives byte-i
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
@@ -107,6 +108,9 @@ class DataConfig:
         for key in ("steps", "process_noise"):
             if key in self.pointmass:
                 raise ConfigError(f"pointmass override {key!r} duplicates the DataConfig field; set {key} directly")
+        for key, value in self.pointmass.items():
+            if not _all_finite(value):  # NaN / inf would simulate everything, then fail writing the manifest
+                raise ConfigError(f"pointmass override {key!r} must be finite, got {value!r}")
         return self
 
     def split(self, name: str) -> SplitSpec:
@@ -175,6 +179,15 @@ def _split_from_dict(data: Any) -> SplitSpec:
     if not isinstance(data["sizes"], (list, tuple)):
         raise ConfigError(f"split sizes must be a list, got {data['sizes']!r}")
     return SplitSpec(name=data["name"], graph=data["graph"], sizes=tuple(data["sizes"]), episodes=data["episodes"])
+
+
+def _all_finite(value: Any) -> bool:
+    """False if ``value`` is, or (in a list / tuple) holds, a NaN or infinite number."""
+    if isinstance(value, (list, tuple)):
+        return all(_all_finite(v) for v in value)
+    if isinstance(value, float):
+        return math.isfinite(value)
+    return True
 
 
 def _jsonable(value: Any) -> Any:

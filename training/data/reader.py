@@ -143,6 +143,58 @@ class Dataset:
     def __repr__(self) -> str:
         return f"Dataset({str(self.root)!r}, splits={self.splits}, manifest_sha256={self.manifest_sha256[:12]})"
 
+    def check_manifest(self) -> None:
+        """Check the manifest against its own ``config``; DatasetError (one line) on a mismatch.
+
+        File hashes (``verify``) cannot catch an edited manifest, whose sha256 is the dataset's
+        identity: the splits, groups, episode seeds and file shapes it lists must be exactly what
+        ``plan_splits(config)`` derives, so an edited config (seed, steps, sizes, ...) or episode
+        entry is refused. Fields not derived from the config (pointmass_config, provenance) are
+        not covered. Cheap: no data file is read.
+        """
+        from training.data.config import DataConfig
+        from training.data.manifest import field_shape, plan_splits
+
+        where = self.root / MANIFEST_NAME
+        try:
+            cfg = DataConfig.from_dict(self.manifest["config"])
+            plan = plan_splits(cfg)
+        except (ValueError, TypeError, KeyError, AttributeError) as exc:  # DataConfig's ConfigError is a ValueError
+            raise DatasetError(f"{where}: invalid config ({_one_line(exc)}); the manifest is corrupt") from None
+        expected_files: dict[str, tuple[str, list[int]]] = {}
+        expected_splits = []
+        for spec in cfg.splits:  # the same records, in the same order, as the writer's manifest
+            groups = plan[spec.name]
+            expected_splits.append({
+                "name": spec.name, "graph": spec.graph, "sizes": list(spec.sizes), "n_episodes": spec.episodes,
+                "groups": [{"dir": g.dirname, "task": g.task, "n_robots": g.n_robots, "graph": g.graph,
+                            "n_episodes": len(g.episodes)} for g in groups],
+                "episodes": sorted(({"index": m.index, "task": m.task, "n_robots": m.n_robots, "graph": m.graph,
+                                     "seed": m.seed, "group": g.dirname, "row": row}
+                                    for g in groups for row, m in enumerate(g.episodes)), key=lambda e: e["index"]),
+            })
+            for g in groups:
+                for name, (dtype, _) in EPISODE_FIELDS.items():
+                    shape = list(field_shape(name, len(g.episodes), cfg.steps, g.n_robots))
+                    expected_files[file_path(spec.name, g.dirname, name)] = (dtype, shape)
+        listed = self.manifest["splits"]
+        if [s.get("name") if isinstance(s, dict) else s for s in listed] != [s["name"] for s in expected_splits]:
+            raise DatasetError(f"{where}: its split list does not match its config; the manifest was edited")
+        for have, want in zip(listed, expected_splits):
+            for key, value in want.items():
+                if have.get(key) != value:
+                    raise DatasetError(f"{where}: split {want['name']}: {key!r} does not match the manifest's config "
+                                       f"(seed {cfg.seed}, steps {cfg.steps}); the manifest was edited")
+        files = self.manifest["files"]
+        for rel, (dtype, shape) in expected_files.items():
+            entry = files.get(rel)
+            if not isinstance(entry, dict) or entry.get("dtype") != dtype or entry.get("shape") != shape:
+                raise DatasetError(f"{where}: entry {rel} does not match the manifest's config "
+                                   f"(want {dtype}{shape}); the manifest was edited")
+        extra = sorted(set(files) - set(expected_files))
+        if extra:
+            raise DatasetError(f"{where}: lists {extra[0]}, which its config does not produce; the manifest was edited")
+
     def verify(self) -> int:
         """Check every listed file's sha256; DatasetError on the first mismatch. Returns files checked."""
         for rel, entry in self.manifest["files"].items():
@@ -203,3 +255,8 @@ def _check_structure(root: Path, manifest: dict[str, Any]) -> None:
             raise DatasetError(f"{path}: missing; the dataset is incomplete (verify or regenerate it)") from None
         if size != entry.get("bytes"):
             raise DatasetError(f"{path}: {size} bytes, manifest says {entry.get('bytes')}; the dataset is corrupt")
+
+
+def _one_line(exc: BaseException) -> str:
+    """An exception's message on one line (at most 160 characters)."""
+    return " ".join(str(exc).split())[:160] or type(exc).__name__

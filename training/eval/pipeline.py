@@ -18,6 +18,8 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
+import numbers
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Protocol, Sequence
@@ -69,25 +71,39 @@ class EvalConfig:
     fourier_seed: int = 0
 
     def __post_init__(self) -> None:
+        _check_number("ridge_alpha", self.ridge_alpha)
         if self.ridge_alpha <= 0:
             raise EvalConfigError(f"ridge_alpha must be > 0, got {self.ridge_alpha}")
+        for value in self.budgets:
+            _check_integer("budgets", value)
+        for value in self.auc_weights:
+            _check_number("auc_weights", value)
+            if value < 0:
+                raise EvalConfigError(f"auc_weights must be >= 0, got {list(self.auc_weights)}")
         if len(self.budgets) != len(self.auc_weights) or not np.isclose(sum(self.auc_weights), 1.0):
             raise EvalConfigError("need one AUC weight per budget, summing to 1")
-        if list(self.budgets) != sorted(set(self.budgets)) or min(self.budgets) < 1:
+        if not self.budgets or list(self.budgets) != sorted(set(self.budgets)) or min(self.budgets) < 1:
             raise EvalConfigError(f"budgets must be increasing positive integers, got {list(self.budgets)}")
-        if self.n_draws < 1 or self.window_stride < 1 or self.n_bootstrap < 1:
-            raise EvalConfigError("n_draws, window_stride and n_bootstrap must be >= 1")
+        for key in ("n_draws", "window_stride", "n_bootstrap", "fourier_features"):
+            _check_integer(key, getattr(self, key), minimum=1)
+        for key in ("draw_seed", "stats_seed", "fourier_seed"):
+            _check_integer(key, getattr(self, key), minimum=0)  # numpy refuses negative seeds, late
+        _check_number("confidence", self.confidence)
         if not 0.0 < self.confidence < 1.0:
             raise EvalConfigError(f"confidence must be in (0, 1), got {self.confidence}")
+        if not isinstance(self.label_split, str) or not self.label_split:
+            raise EvalConfigError(f"label_split must be a split name, got {self.label_split!r}")
         if not self.families:
             raise EvalConfigError("families must not be empty")
+        if not all(isinstance(f, str) and f for f in self.families) or len(set(self.families)) != len(self.families):
+            raise EvalConfigError(f"families must be distinct split names, got {list(self.families)}")
+        if not all(isinstance(q, str) for q in self.exclude_quantities):
+            raise EvalConfigError(f"exclude_quantities must be quantity names, got {list(self.exclude_quantities)}")
         if len(set(self.exclude_quantities)) != len(self.exclude_quantities):
             raise EvalConfigError(f"exclude_quantities lists a name twice: {list(self.exclude_quantities)}")
         if self.probe_features not in PROBE_FEATURES:
             raise EvalConfigError(f"probe_features must be one of {', '.join(PROBE_FEATURES)}, "
                                   f"got {self.probe_features!r}")
-        if self.fourier_features < 1:
-            raise EvalConfigError(f"fourier_features must be >= 1, got {self.fourier_features}")
 
     def kept_quantities(self, names: Sequence[str]) -> list[int]:
         """Indices into ``names`` of the quantities the endpoints average over; an unknown excluded
@@ -141,6 +157,22 @@ class EvalConfig:
         if self.probe_features == "linear":
             d.pop("probe_features")
         return d
+
+
+def _check_number(key: str, value: Any) -> None:
+    """``EvalConfigError`` unless ``value`` is a finite real number (NaN / inf pass every ``<``
+    test and would fail late, far from the cause)."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
+        raise EvalConfigError(f"{key} must be a finite number, got {value!r}")
+
+
+def _check_integer(key: str, value: Any, minimum: int | None = None) -> None:
+    """``EvalConfigError`` unless ``value`` is an integer (not a bool) >= ``minimum``."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise EvalConfigError(f"{key} must be an integer, got {value!r}")
+    if minimum is not None and value < minimum:
+        kind = "a non-negative integer" if minimum == 0 else f"an integer >= {minimum}"
+        raise EvalConfigError(f"{key} must be {kind}, got {value}")
 
 
 def _setting(value: Any) -> str:
@@ -312,16 +344,31 @@ def save_scores(path: Path, key: str, scores: RunScores) -> None:
     tmp.replace(path)
 
 
-def load_scores(path: Path, key: str, families: Sequence[str]) -> RunScores | None:
-    """Cached scores at ``path`` if present, readable and made under the same ``key``; else None."""
+def load_scores(path: Path, key: str, families: Sequence[str],
+                on_damaged: Callable[[str], None] | None = None) -> RunScores | None:
+    """Cached scores at ``path`` if present, readable and made under the same ``key``; else None.
+
+    A file that exists but cannot be read as a score cache (truncated, overwritten, wrong arrays)
+    is reported through ``on_damaged`` (one line) and treated as absent, so it is recomputed."""
+    if not path.exists():
+        return None
     try:
         with np.load(path, allow_pickle=False) as data:
             if str(data["key"]) != key:
-                return None
-            return RunScores(
+                return None  # stale (other checkpoint, dataset or config): silently recomputed
+            scores = RunScores(
                 tasks={f: [str(t) for t in data[f"tasks/{f}"]] for f in families},
                 acc={f: data[f"acc/{f}"] for f in families},
                 agr={f: data[f"agr/{f}"] for f in families},
             )
-    except (OSError, KeyError, ValueError):
+        for f in families:  # [E, F, K, Dr, Q], one task per episode
+            shape = scores.acc[f].shape
+            if (len(shape) != 5 or shape[0] != len(scores.tasks[f]) or shape[1] != len(FEATURE_KINDS)
+                    or scores.agr[f].shape != shape):
+                raise ValueError(f"{f} scores have shape {list(shape)}")
+        return scores
+    except Exception as exc:  # zipfile, zlib, npy and key errors alike: a cache entry is disposable
+        if on_damaged is not None:
+            line = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            on_damaged(f"{path} is damaged ({type(exc).__name__}: {line[:120]}); recomputing it")
         return None
