@@ -22,13 +22,13 @@ from __future__ import annotations
 
 import json
 import os
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import msgpack
 import numpy as np
 
+from physics_server.engine_record import RECORD_FIELDS, EngineRecord
 from swarm_runtime import codec
 from swarm_runtime.config import RunConfig
 
@@ -142,13 +142,10 @@ _EPISODE_ARRAYS = {"positions": ("T", "N", 2), "active": ("T", "N"), "utility": 
 def _load_episode(path: Path, n_robots: int) -> dict[str, np.ndarray]:
     """All arrays of one episode file; unreadable file, missing array or wrong shape -> ValueError."""
     try:
-        data = np.load(path, allow_pickle=False)
-        if not isinstance(data, np.lib.npyio.NpzFile):  # a bare .npy array under the .npz name
-            raise ValueError("not an .npz archive")
-        with data:
-            arrays = {k: data[k] for k in data.files}
-    except (OSError, EOFError, ValueError, zipfile.BadZipFile) as exc:
-        raise ValueError(f"cannot read ({exc})") from None
+        record = EngineRecord.load(path)  # the server wrote it with EngineRecord.save
+    except ValueError as exc:
+        raise ValueError(str(exc).replace(f"{path}: ", "")) from None
+    arrays = {name: getattr(record, name) for name in RECORD_FIELDS}
     missing = [name for name in _EPISODE_ARRAYS if name not in arrays]
     if missing:
         raise ValueError(f"missing array(s) {missing}")

@@ -27,12 +27,9 @@ def _state(rh: int, robot: int, episode: int, step: int) -> bytes:
 
 def test_well_formed_but_wrong_messages_are_rejected_and_counted(swarm):
     run = swarm("hostile", "--robots", "5", "--faults", "clean", "--steps", "80")
-    run.pids()
-    run.wait_for(run.saved_steps, what="10 model steps")
-    cfg = json.loads((run.out / "config.json").read_text())
-    keys, rh = Keys(cfg["run_id"]), codec.run_hash(cfg["run_id"])
+    port, keys, rh = run.started_bus()
     z = np.zeros(codec.Z_SIZE, dtype=np.float32)
-    session = open_client(cfg["port"])
+    session = open_client(port)
     with closing(session):
         session.put(keys.state(0), _state(rh, 0, -5, 3))  # negative episode (crashed the robot)
         session.put(keys.state(0), _state(rh, 0, 2**40, 3))  # far-future episode (reset the robot)

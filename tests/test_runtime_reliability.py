@@ -60,10 +60,7 @@ def test_server_or_router_death_stops_every_robot(swarm, victim):
 
 def test_garbage_on_the_bus_is_rejected_and_counted(swarm):
     run = swarm("garbage", "--robots", "5", "--faults", "clean", "--steps", "50")
-    run.pids()
-    run.wait_for(run.saved_steps, what="10 model steps")
-    cfg = json.loads((run.out / "config.json").read_text())
-    keys, rh = Keys(cfg["run_id"]), codec.run_hash(cfg["run_id"])
+    port, keys, rh = run.started_bus()
     h = np.zeros(64, dtype=np.float32)
     bad_mem = [
         os.urandom(280),  # random bytes
@@ -75,7 +72,7 @@ def test_garbage_on_the_bus_is_rejected_and_counted(swarm):
         codec.encode_memory(codec.run_hash("another-run"), 1, 0, 20, 0, h),  # other run
         os.urandom(1 << 20),  # 1 MB
     ]
-    session = open_client(cfg["port"])
+    session = open_client(port)
     with closing(session):
         for payload in bad_mem:
             session.put(keys.mem(1), payload)

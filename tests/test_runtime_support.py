@@ -41,6 +41,16 @@ class SwarmRun:
         time.sleep(0.05)
         return json.loads(path.read_text())
 
+    def started_bus(self) -> tuple:
+        """Once the first 10 model steps are saved: (router port, the run's keys, its run hash)."""
+        from swarm_runtime import codec
+        from swarm_runtime.bus import Keys
+
+        self.pids()
+        self.wait_for(self.saved_steps, what="10 model steps")
+        cfg = json.loads((self.out / "config.json").read_text())
+        return cfg["port"], Keys(cfg["run_id"]), codec.run_hash(cfg["run_id"])
+
     def saved_steps(self) -> bool:
         """True once the server saved the first partial episode record (>= 10 model steps)."""
         return (self.out / "episodes" / "episode_000.npz").exists()
