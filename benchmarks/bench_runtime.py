@@ -12,7 +12,7 @@ Prints (medians over repeats):
 - wire bytes per memory message (target <= 300);
 - start-up time and total PSS of all processes at N = 16 and N = 108 (targets N = 108: < 10 s, < 3 GB).
 
-Usage: ``python benchmarks/bench_runtime.py [--quick]`` (quick: shorter runs, one repeat).
+Usage: ``python benchmarks/bench_runtime.py [--quick] [--skip-108]`` (quick: shorter runs, one repeat; skip-108: no N = 108 runs).
 """
 
 from __future__ import annotations

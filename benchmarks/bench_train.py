@@ -16,7 +16,7 @@ the ratio uses the smaller count.
 Elementwise work (GELU, gates, losses, Adam) is not counted, so the ratio is a lower bound on
 matmul efficiency.
 
-Usage: python benchmarks/bench_train.py [--method cs-jepa|future-recon] [--repeats 5] [--profile]
+Usage: python benchmarks/bench_train.py [--method cs-jepa|future-recon] [--repeats 5] [--threads 2] [--profile]
 """
 
 from __future__ import annotations
