@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import statistics
 import time
 
@@ -137,6 +138,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--profile", action="store_true", help="print the top ops of one N = 18 step")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
+    load = os.getloadavg()[0]
+    if load > 0.5 * (os.cpu_count() or 1):
+        # Other processes take cores away from the step but hardly from the one big matmul measured
+        # alongside, so the ratio reads low (0.08 instead of 0.52 was seen under a test run).
+        print(f"warning: load average {load:.1f} on {os.cpu_count()} cores; figures are only meaningful on an idle machine")
     torch.manual_seed(0)
     cfg = AgentConfig()
     target_dim = (17, 65) if args.method == "cs-jepa" else (17, 7)
