@@ -111,6 +111,7 @@ class Launcher:
 
     def run(self) -> int:
         """Start, run, stop; returns the exit code."""
+        from swarm_runtime.record import write_json_atomic
         from swarm_runtime.robot import run_robot
 
         run_dir = self.run_dir
@@ -125,8 +126,8 @@ class Launcher:
                 router, server, robots, t_fork = self._start_children(run_robot, agent, env)
         finally:
             os.environ.pop(LAUNCHER_PID_ENV, None)
-        (run_dir / "pids.json").write_text(json.dumps({"launcher": os.getpid(), "router": router.pid,
-                                                       "server": server.pid, "robots": {p.name.split("-")[1]: p.pid for p in robots}}))
+        write_json_atomic(run_dir / "pids.json", {"launcher": os.getpid(), "router": router.pid, "server": server.pid,
+                                                  "robots": {p.name.split("-")[1]: p.pid for p in robots}})
         fork_s = time.monotonic() - t_fork
         router_died = self._monitor(server, router, robots, t_fork, fork_s)
         for log in self.logs:

@@ -37,8 +37,7 @@ class SwarmRun:
     def pids(self) -> dict:
         """pids.json of the run (waits for it)."""
         path = self.out / "pids.json"
-        self.wait_for(path.exists, what="pids.json")
-        time.sleep(0.05)
+        self.wait_for(path.exists, what="pids.json")  # written atomically: whole once it exists
         return json.loads(path.read_text())
 
     def started_bus(self) -> tuple:

@@ -16,7 +16,15 @@ from training.data.writer import write_dataset
 from training.objectives import ObjectiveConfig
 from training.predict import load_run_agent, predict_episode
 from training.stage0 import Stage0Model, train_stage0
-from training.stage1 import Stage1Model, _episode_arrays, batch_losses, load_stage0, train_stage1
+from training.stage0 import batch_losses as stage0_batch_losses
+from training.stage1 import (
+    Stage1Model,
+    _episode_arrays,
+    batch_losses,
+    load_stage0,
+    shared_state_sha256,
+    train_stage1,
+)
 from training.tokenizer import tokenize
 from training.windows import build_window_set, episode_observations, split_episodes
 from training.checkpointing import (
@@ -202,7 +210,7 @@ def _selection_loss(model, dataset, stage0_state, cfg):
     windows = build_window_set(split_episodes(dataset.split("model_selection"), cfg.max_selection_episodes),
                                _episode_arrays(model.agent.encoder, target_encoder, cfg.method), 16, (2, 4))
     return evaluate_split_loss(lambda n, ids: batch_losses(model, windows, n, ids, ObjectiveConfig()),
-                               windows.ordered_batches(64))["total"]
+                               windows.ordered_batches(64))
 
 
 def test_stage0_writes_both_encoder_copies_and_logs_collapse_metrics(smoke_runs):
@@ -223,12 +231,16 @@ def test_smoke_training_reduces_the_self_supervised_loss(smoke_runs, method):
     initial = Stage1Model(AgentConfig(), method, cfg.seed)
     initial.freeze_encoder(ckpt["state"]["context_encoder"])
     before = _selection_loss(initial, dataset, ckpt, cfg)
-    assert result.best_loss < 0.8 * before  # the selected epoch clearly beats the initialisation
+    assert result.best_loss < 0.8 * before["total"]  # the selected epoch clearly beats the initialisation
     log = [json.loads(line) for line in (result.run_dir / "log.jsonl").read_text().splitlines()]
     assert [r["epoch"] for r in log] == [0, 1, 2]
     assert log[-1]["train_loss"] < log[0]["train_loss"]
-    component = "train_L_CS" if method == "cs-jepa" else "train_L_FR"
-    assert component in log[0] and "train_L_anchor" in log[0] and "selection_L_anchor" in log[0]
+    component = "L_CS" if method == "cs-jepa" else "L_FR"
+    assert f"train_{component}" in log[0] and "train_L_anchor" in log[0] and "selection_L_anchor" in log[0]
+    # both terms are trained, not just their sum: each beats the initialisation on the selection split
+    best = log[result.best_epoch]
+    assert best[f"selection_{component}"] < 0.9 * before["target"], (best, before)
+    assert best["selection_L_anchor"] < 0.9 * before["anchor"], (best, before)
     assert result.best_epoch == int(np.argmin([r["selection_loss"] for r in log]))
     deployed = load_run_agent(result.run_dir)
     assert deployed.deployed_parameter_count() == Agent(AgentConfig()).deployed_parameter_count()
@@ -282,3 +294,72 @@ def test_predict_episode_matches_a_per_window_reference_unroll(smoke_runs):
             z = agent.predict_collective(h)[0, :, 1].reshape(n, -1)  # [N, 1105]
         assert np.allclose(pred.z_hat[k], z.numpy(), atol=1e-5)
         assert np.allclose(pred.h[k], h[0].numpy(), atol=1e-6)
+
+
+def test_paired_runs_of_one_seed_start_from_the_same_shared_state(smoke_runs):
+    """What train_stage1 actually built (recorded in config.json), not just the constructor."""
+    _, stage0, runs = smoke_runs
+    shas = {m: json.loads((result.run_dir / "config.json").read_text())["initial_shared_state_sha256"]
+            for m, (_, result) in runs.items()}
+    assert shas["cs-jepa"] == shas["future-recon"]
+    other = Stage1Model(AgentConfig(), "cs-jepa", 2)  # another seed, same frozen encoder
+    other.freeze_encoder(load_stage0(stage0.checkpoint)["state"]["context_encoder"])
+    assert shared_state_sha256(other) != shas["cs-jepa"]
+
+
+def test_stage0_reduces_its_selection_loss(smoke_runs):
+    dataset, stage0, _ = smoke_runs
+    cfg = preset("smoke", "stage0").replace(epochs=1, **TINY)  # as in the fixture
+    select = build_window_set(split_episodes(dataset.split("model_selection"), cfg.max_selection_episodes),
+                              lambda episode, obs: {"obs": obs}, cfg.context, cfg.horizons)
+    untrained = Stage0Model(AgentConfig(), cfg.seed)
+    with torch.no_grad():
+        before = evaluate_split_loss(lambda n, ids: stage0_batch_losses(untrained, select, n, ids, cfg),
+                                     select.ordered_batches(64))
+    log = [json.loads(line) for line in (stage0.run_dir / "stage0_log.jsonl").read_text().splitlines()]
+    assert log[-1]["selection_loss"] < 0.95 * before["total"], (log[-1]["selection_loss"], before)  # 0.90 measured
+
+
+def test_every_checkpoint_carries_the_resolved_config(smoke_runs):
+    _, stage0, runs = smoke_runs
+    stage0_cfg = preset("smoke", "stage0").replace(epochs=1, **TINY)
+    assert load_checkpoint(stage0.checkpoint, "stage0")["config"] == config_to_dict(stage0_cfg)
+    for method, (cfg, result) in runs.items():
+        resolved = config_to_dict(cfg)
+        assert load_checkpoint(result.run_dir / "best.pt", "stage1")["config"] == resolved
+        assert json.loads((result.run_dir / "config.json").read_text())["config"] == resolved
+        meta = Agent.load_meta(result.run_dir / "deploy.pt")
+        assert meta["training_config"] == json.loads(json.dumps(resolved)), method  # tuples -> lists
+        assert meta["method"] == method and meta["seed"] == cfg.seed
+
+
+def test_a_training_batch_reads_no_frame_after_its_window_but_the_targets(smoke_runs):
+    """Poison every frame a window must not see (context arrays after its last frame, the future
+    embeddings and activity between the horizons): the losses stay bitwise the same."""
+    dataset, stage0, runs = smoke_runs
+    cfg, _ = runs["cs-jepa"]
+    ckpt = load_stage0(stage0.checkpoint)
+    model = Stage1Model(AgentConfig(), "cs-jepa", cfg.seed)
+    model.freeze_encoder(ckpt["state"]["context_encoder"])
+    target_encoder = Stage0Model(AgentConfig(), 0).target_encoder
+    target_encoder.load_state_dict(ckpt["state"]["target_encoder"])
+    windows = build_window_set(split_episodes(dataset.split("train"), cfg.max_train_episodes),
+                               _episode_arrays(model.agent.encoder, target_encoder, "cs-jepa"), 16, (2, 4))
+    n_robots, group = next(iter(windows.groups.items()))
+    # one window per episode (the earliest), so poisoning one window's future spares the others
+    first = {int(ep): i for i, ep in reversed(list(enumerate(group.window_episode)))}
+    ids = np.array(sorted(first.values()))
+    clean = batch_losses(model, windows, n_robots, ids, ObjectiveConfig())
+    for i in ids:
+        ep, end = int(group.window_episode[i]), int(group.window_end[i])
+        group.arrays["adjacency"][ep, end + 1:] = float("nan")
+        for name in ("e", "target"):
+            for frame in range(end + 1, group.arrays[name].shape[1]):
+                if frame - end not in (2, 4):
+                    group.arrays[name][ep, frame] = float("nan")
+        for frame in range(end + 1, group.arrays["active"].shape[1]):
+            if frame - end not in (2, 4):
+                group.arrays["active"][ep, frame] = ~group.arrays["active"][ep, frame]
+    poisoned = batch_losses(model, windows, n_robots, ids, ObjectiveConfig())
+    for name, value in clean.items():
+        assert torch.equal(value, poisoned[name]), name

@@ -16,6 +16,7 @@ Run layout (docs/contracts.md): ``RUN/last.pt`` (resume state after every comple
 
 from __future__ import annotations
 
+import hashlib
 import json
 import time
 from dataclasses import dataclass
@@ -223,6 +224,7 @@ def train_stage1(cfg: Stage1Config, dataset, stage0_path: str | Path, out_dir: s
     target_encoder = LocalEncoder(agent_cfg)
     _load_stage0_encoders(model, target_encoder, stage0, stage0_path)
     target_encoder.requires_grad_(False)
+    initial_sha = shared_state_sha256(model)  # before a resume overwrites the weights
     optimizer = torch.optim.Adam(model.trainable_parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay_at(0))
     objective = ObjectiveConfig(anchor_weight=cfg.anchor_weight, agreement_weight=cfg.agreement_weight)
     selection, records, start_epoch = SelectionState(), [], 0
@@ -234,7 +236,8 @@ def train_stage1(cfg: Stage1Config, dataset, stage0_path: str | Path, out_dir: s
     prepare_run_dir(run)
     atomic_write_text(json.dumps({"config": config_to_dict(cfg), "dataset_manifest_sha256": sha,
                                   "stage0": str(stage0_path), "stage0_sha256": identity["stage0_sha256"],
-                                  "agent_config": agent_cfg.to_dict()}, indent=2) + "\n", run / "config.json")
+                                  "agent_config": agent_cfg.to_dict(),
+                                  "initial_shared_state_sha256": initial_sha}, indent=2) + "\n", run / "config.json")
     write_log(run / "log.jsonl", records)
 
     started = time.perf_counter()
@@ -312,6 +315,18 @@ def _epoch_record(cfg: Stage1Config, epoch: int, sums: dict[str, float], n_windo
         "windows": n_windows,
         "seconds": round(seconds, 3),
     }
+
+
+def shared_state_sha256(model: "Stage1Model") -> str:
+    """sha256 of the parameters CS-JEPA and Future-Recon share (agent, frozen encoder included,
+    and anchor head; not the Future-Recon decoder), in state-dict order: equal for the two methods
+    of one seed when they start from bitwise-identical shared state."""
+    digest = hashlib.sha256()
+    for name, value in model.state_dict().items():
+        if not name.startswith("raw_decoder."):
+            digest.update(name.encode())
+            digest.update(value.detach().contiguous().numpy().tobytes())
+    return digest.hexdigest()
 
 
 def _export_selected(best_path: Path, deploy_path: Path, agent_cfg: AgentConfig, cfg: Stage1Config,
