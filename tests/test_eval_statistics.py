@@ -57,3 +57,30 @@ def test_paired_effect_sign_convention_and_counts():
     assert m == 2.0 and lo < m < hi
     with pytest.raises(ValueError):
         paired_effect(np.ones(3), np.ones(4))
+
+
+def test_a_different_seed_gives_a_different_bootstrap_interval():
+    deltas = np.array([0.5, 1.0, 1.5, 3.0, 0.2, 0.9])
+    a = bootstrap_mean_ci(deltas, n_resamples=2000, seed=0)
+    b = bootstrap_mean_ci(deltas, n_resamples=2000, seed=1)
+    assert a != b  # the seed reaches the resampling generator
+    assert a == pytest.approx(b, abs=0.2)  # ...and only moves the Monte Carlo error
+    ref = np.array([2.0, 3.0, 1.0, 4.0, 2.0])
+    cand = np.array([1.0, 1.0, 1.5, 1.0, 1.0])
+    e0 = paired_effect(ref, cand, n_resamples=2000, seed=0)
+    e1 = paired_effect(ref, cand, n_resamples=2000, seed=1)
+    assert (e0.ci_low, e0.ci_high) != (e1.ci_low, e1.ci_high)
+    # 5 seeds: the exact sign-flip p-value enumerates all patterns, nothing is seeded
+    assert e0.p_value == e1.p_value == pytest.approx(4 / 32)
+    assert mean_ci(ref, n_resamples=2000, seed=0) != mean_ci(ref, n_resamples=2000, seed=1)
+
+
+def test_sign_flip_seed_only_matters_for_the_monte_carlo_path():
+    # n <= EXACT_MAX_SEEDS: exact enumeration, the seed is unused.
+    few = np.random.default_rng(1).normal(0.3, 1.0, 12)
+    assert sign_flip_p_value(few, seed=0) == sign_flip_p_value(few, seed=5)
+    # n > EXACT_MAX_SEEDS: seeded Monte-Carlo permutation test -> another seed, another estimate.
+    many = np.random.default_rng(0).normal(0.3, 1.0, 24)
+    a = sign_flip_p_value(many, n_resamples=20_000, seed=3)
+    b = sign_flip_p_value(many, n_resamples=20_000, seed=4)
+    assert a != b and a == pytest.approx(b, abs=0.02)

@@ -144,16 +144,23 @@ def test_ctrl_c_stops_every_process(swarm):
 
 
 def test_realtime_clock_paces_model_steps_and_counts_late_commands(swarm):
-    run = swarm("rt", "--robots", "5", "--faults", "loss", "--clock", "realtime", "--steps", "20")
+    run = swarm("rt", "--robots", "5", "--faults", "loss", "--clock", "realtime", "--steps", "40")
+    pids = run.pids()
+    run.wait_for(run.saved_steps, what="10 model steps")
+    os.kill(pids["robots"]["2"], signal.SIGSTOP)  # robot 2 misses ~5 command deadlines ...
+    time.sleep(0.5)
+    os.kill(pids["robots"]["2"], signal.SIGCONT)  # ... then catches up (its token never lapsed)
     rc, _, err = run.finish()
     assert rc == 0, err[-2000:]
     server = json.loads((run.out / "server.json").read_text())
-    assert server["ticks"] == 4 * 20 and server["expected_commands"] == 5 * 20
-    # paced: the 20 steps cannot take less than their 2 s of simulated time
-    assert server["stepping_wall_s"] >= 2.0 and server["real_time_factor"] <= 1.0
-    assert 0 <= server["missing_commands"] <= server["expected_commands"]
-    assert server["step_overruns"] >= 0 and server["late_commands"] >= 0
+    assert server["ticks"] == 4 * 40 and server["expected_commands"] == 5 * 40
+    # paced: the 40 steps cannot take less than their 4 s of simulated time
+    assert server["stepping_wall_s"] >= 4.0 and server["real_time_factor"] <= 1.0
+    assert 3 <= server["missing_commands"] <= server["expected_commands"] // 2, server["missing_commands"]
+    assert not server["deaths"]
     summary = run.summary()
-    assert summary["clock"] == "realtime" and 0.0 <= summary["late_command_share"] <= 1.0
+    assert summary["clock"] == "realtime"
+    assert summary["late_command_share"] == server["missing_commands"] / server["expected_commands"]
+    assert summary["commands"]["missing"] == server["missing_commands"]
     rec = load_record(run.out)
-    assert rec.episodes[0]["positions"].shape[0] == 20 + 1  # frame 0 + one frame per model step
+    assert rec.episodes[0]["positions"].shape[0] == 40 + 1  # frame 0 + one frame per model step
