@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     load = os.getloadavg()[0]
-    if load > 0.5 * (os.cpu_count() or 1):
+    if load > (os.cpu_count() or 1):  # this script itself keeps ~1-2 cores busy
         # Other processes take cores away from the step but hardly from the one big matmul measured
         # alongside, so the ratio reads low (0.08 instead of 0.52 was seen under a test run).
         print(f"warning: load average {load:.1f} on {os.cpu_count()} cores; figures are only meaningful on an idle machine")
