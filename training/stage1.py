@@ -204,10 +204,11 @@ def train_stage1(cfg: Stage1Config, dataset, stage0_path: str | Path, out_dir: s
         )
     last_path, best_path, deploy_path = run / "last.pt", run / "best.pt", run / "deploy.pt"
     resume = load_resume_state(last_path, "stage1-epoch") if last_path.exists() else None
+    selection = SelectionState()
     if resume is not None:
         check_resume_compatible(resume, identity, sha, last_path)
         try:
-            sel = SelectionState.from_dict(resume["selection"])
+            selection = sel = SelectionState.from_dict(resume["selection"])
         except (KeyError, TypeError, ValueError):
             raise CheckpointError(f"{last_path} is a damaged stage1-epoch checkpoint (no selection state); "
                                   f"use a new --out") from None
@@ -227,10 +228,9 @@ def train_stage1(cfg: Stage1Config, dataset, stage0_path: str | Path, out_dir: s
     initial_sha = shared_state_sha256(model)  # before a resume overwrites the weights
     optimizer = torch.optim.Adam(model.trainable_parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay_at(0))
     objective = ObjectiveConfig(anchor_weight=cfg.anchor_weight, agreement_weight=cfg.agreement_weight)
-    selection, records, start_epoch = SelectionState(), [], 0
+    records, start_epoch = [], 0
     if resume is not None:
         restore_training_state(model, optimizer, resume, last_path)
-        selection = SelectionState.from_dict(resume["selection"])
         records, start_epoch = list(resume["log"]), int(resume["epoch"]) + 1
 
     prepare_run_dir(run)
