@@ -196,19 +196,8 @@ def _train_in_parallel(training: list[tuple[str, bool, list[str], Path]], jobs: 
         return []
     say(f"{len(children)} stage-1 run(s), {jobs} at a time, {threads} thread(s) each")
     started = time.perf_counter()
-    names = {child.name for child in children}
-
-    def report(message: str) -> None:
-        # run_child_steps says "NAME: finished in S s" as each child ends: record it then, not at the end.
-        name, sep, rest = message.partition(": finished in ")
-        if sep and name in names and rest.endswith(" s"):
-            try:
-                log({"step": name, "seconds": round(float(rest[:-2]), 2), "jobs": jobs})
-            except ValueError:
-                pass
-        say(message)
-
-    codes = run_child_steps(children, jobs, report)
+    codes = run_child_steps(children, jobs, say,
+                            finished=lambda name, seconds: log({"step": name, "seconds": round(seconds, 2), "jobs": jobs}))
     failed = [name for name, code in codes.items() if code != 0]
     if failed or len(codes) < len(children):
         first = failed[0] if failed else "a stage-1 step"

@@ -51,17 +51,20 @@ def _stop(process: subprocess.Popen) -> None:
             continue
 
 
-def run_child_steps(steps: Sequence[ChildStep], jobs: int, say: Callable[[str], None]) -> dict[str, int]:
-    """Run ``steps`` with at most ``jobs`` at once; returns {name: exit code}. The first failure
-    stops launching new steps (running ones finish); KeyboardInterrupt, SIGTERM or SIGHUP stops
-    every child and is re-raised (SIGTERM/SIGHUP as training.termination.Terminated)."""
+def run_child_steps(steps: Sequence[ChildStep], jobs: int, say: Callable[[str], None],
+                    finished: Callable[[str, float], None] = lambda name, seconds: None) -> dict[str, int]:
+    """Run ``steps`` with at most ``jobs`` at once; returns {name: exit code}. ``finished(name,
+    seconds)`` is called as each step succeeds. The first failure stops launching new steps
+    (running ones finish); KeyboardInterrupt, SIGTERM or SIGHUP stops every child and is re-raised
+    (SIGTERM/SIGHUP as training.termination.Terminated)."""
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {jobs}")
     with terminate_as_interrupt():
-        return _run(steps, jobs, say)
+        return _run(steps, jobs, say, finished)
 
 
-def _run(steps: Sequence[ChildStep], jobs: int, say: Callable[[str], None]) -> dict[str, int]:
+def _run(steps: Sequence[ChildStep], jobs: int, say: Callable[[str], None],
+         finished: Callable[[str, float], None]) -> dict[str, int]:
     pending = list(steps)
     running: dict[str, tuple[subprocess.Popen, float, object]] = {}
     codes: dict[str, int] = {}
@@ -86,8 +89,11 @@ def _run(steps: Sequence[ChildStep], jobs: int, say: Callable[[str], None]) -> d
                 handle.close()
                 del running[name]
                 codes[name] = code
+                seconds = time.perf_counter() - started
                 state = "finished" if code == 0 else f"FAILED (exit {code})"
-                say(f"{name}: {state} in {time.perf_counter() - started:.1f} s")
+                say(f"{name}: {state} in {seconds:.1f} s")
+                if code == 0:
+                    finished(name, seconds)
             time.sleep(_POLL_S)
     finally:
         for process, _, handle in running.values():
