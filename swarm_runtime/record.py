@@ -134,7 +134,8 @@ def _read_config(run_dir: Path) -> RunConfig:
         raise ValueError(f"{path} is invalid: {exc}") from None
 
 
-# Arrays that readers of an episode use (replay, stats.summarize), by shape: T frames, N robots.
+# Arrays that readers of an episode use (replay, stats.summarize), by shape: T frames, N robots
+# (all of them EngineRecord fields, so EngineRecord.load has already required them).
 _EPISODE_ARRAYS = {"positions": ("T", "N", 2), "active": ("T", "N"), "utility": ("T",),
                    "quantities": ("T", 10)}
 
@@ -145,10 +146,7 @@ def _load_episode(path: Path, n_robots: int) -> dict[str, np.ndarray]:
         record = EngineRecord.load(path)  # the server wrote it with EngineRecord.save
     except ValueError as exc:
         raise ValueError(str(exc).replace(f"{path}: ", "")) from None
-    arrays = {name: getattr(record, name) for name in RECORD_FIELDS}
-    missing = [name for name in _EPISODE_ARRAYS if name not in arrays]
-    if missing:
-        raise ValueError(f"missing array(s) {missing}")
+    arrays = {name: getattr(record, name) for name in RECORD_FIELDS}  # load() requires every field
     frames = arrays["positions"].shape[0] if arrays["positions"].ndim else 0
     if frames < 1:
         raise ValueError(f"positions has shape {arrays['positions'].shape}, expected at least one frame")

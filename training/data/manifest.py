@@ -8,6 +8,7 @@ schema constants below; docs/data_format.md describes the same layout for humans
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 from dataclasses import dataclass
 
@@ -112,6 +113,18 @@ def plan_episodes(cfg: DataConfig) -> dict[str, list[EpisodeMeta]]:
     """Every episode of every split of `cfg`, in split-index order, as Split.episodes lists them."""
     return {name: sorted((m for g in groups for m in g.episodes), key=lambda m: m.index)
             for name, groups in plan_splits(cfg).items()}
+
+
+def split_record(spec: SplitSpec, groups: list[PlannedGroup]) -> dict:
+    """The manifest's record of one split (its groups and episodes), as the writer stores it and
+    ``Dataset.check_manifest`` rebuilds it from the config."""
+    return {
+        "name": spec.name, "graph": spec.graph, "sizes": list(spec.sizes), "n_episodes": spec.episodes,
+        "groups": [{"dir": g.dirname, "task": g.task, "n_robots": g.n_robots, "graph": g.graph,
+                    "n_episodes": len(g.episodes)} for g in groups],
+        "episodes": sorted(({**dataclasses.asdict(m), "group": g.dirname, "row": row}
+                            for g in groups for row, m in enumerate(g.episodes)), key=lambda e: e["index"]),
+    }
 
 
 def field_shape(name: str, n_episodes: int, steps: int, n_robots: int) -> tuple[int, ...]:

@@ -153,7 +153,7 @@ class Dataset:
         not covered. Cheap: no data file is read.
         """
         from training.data.config import DataConfig
-        from training.data.manifest import field_shape, plan_splits
+        from training.data.manifest import field_shape, plan_splits, split_record
 
         where = self.root / MANIFEST_NAME
         try:
@@ -165,14 +165,7 @@ class Dataset:
         expected_splits = []
         for spec in cfg.splits:  # the same records, in the same order, as the writer's manifest
             groups = plan[spec.name]
-            expected_splits.append({
-                "name": spec.name, "graph": spec.graph, "sizes": list(spec.sizes), "n_episodes": spec.episodes,
-                "groups": [{"dir": g.dirname, "task": g.task, "n_robots": g.n_robots, "graph": g.graph,
-                            "n_episodes": len(g.episodes)} for g in groups],
-                "episodes": sorted(({"index": m.index, "task": m.task, "n_robots": m.n_robots, "graph": m.graph,
-                                     "seed": m.seed, "group": g.dirname, "row": row}
-                                    for g in groups for row, m in enumerate(g.episodes)), key=lambda e: e["index"]),
-            })
+            expected_splits.append(split_record(spec, groups))
             for g in groups:
                 for name, (dtype, _) in EPISODE_FIELDS.items():
                     shape = list(field_shape(name, len(g.episodes), cfg.steps, g.n_robots))

@@ -37,6 +37,7 @@ from training.data.manifest import (
     field_shape,
     file_path,
     plan_splits,
+    split_record,
 )
 
 # simulate(cfg, *, task, n_robots, graph, n_episodes, rng) -> EpisodeBatch (docs/contracts.md)
@@ -203,7 +204,6 @@ def _generate_into(tmp: Path, cfg: DataConfig, pm_cfg: Any, plan: dict[str, list
     with tqdm(total=total, desc="swarm-data", unit="ep", file=sys.stderr, disable=not progress,
               dynamic_ncols=True) as bar:
         for spec in cfg.splits:
-            groups_meta = []
             for group in plan[spec.name]:
                 bar.set_postfix_str(f"{spec.name}/{group.dirname}", refresh=False)
                 arrays = _simulate_group(group, cfg.steps, pm_cfg, simulate, bar, simulate_batch)
@@ -212,19 +212,7 @@ def _generate_into(tmp: Path, cfg: DataConfig, pm_cfg: Any, plan: dict[str, list
                 for name, array in arrays.items():
                     rel = file_path(spec.name, group.dirname, name)
                     files[rel] = _write_array(tmp / rel, array)
-                groups_meta.append({
-                    "dir": group.dirname, "task": group.task, "n_robots": group.n_robots,
-                    "graph": group.graph, "n_episodes": len(group.episodes),
-                })
-            splits_meta.append({
-                "name": spec.name, "graph": spec.graph, "sizes": list(spec.sizes), "n_episodes": spec.episodes,
-                "groups": groups_meta,
-                "episodes": sorted(
-                    ({**dataclasses.asdict(m), "group": g.dirname, "row": row}
-                     for g in plan[spec.name] for row, m in enumerate(g.episodes)),
-                    key=lambda e: e["index"],
-                ),
-            })
+            splits_meta.append(split_record(spec, plan[spec.name]))
     manifest = {
         "format": FORMAT_NAME,
         "format_version": FORMAT_VERSION,
