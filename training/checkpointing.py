@@ -66,6 +66,11 @@ def load_checkpoint(path: str | os.PathLike, expected_kind: str | tuple[str, ...
     return data
 
 
+def one_line(exc: BaseException) -> str:
+    """An exception's message on one line (at most 160 characters), for one-line errors."""
+    return " ".join(str(exc).split())[:160] or type(exc).__name__
+
+
 class TrainingDiverged(RuntimeError):
     """A training or model-selection loss is NaN / inf: the epoch is not saved (one-line message)."""
 
@@ -100,8 +105,7 @@ def restore_training_state(model: torch.nn.Module, optimizer: torch.optim.Optimi
         optimizer.load_state_dict(resume["state"]["optimizer"])
         restore_rng_state(resume["rng"])
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:  # load_state_dict raises all of these
-        reason = " ".join(str(exc).split())[:160]
-        raise CheckpointError(f"{path} does not match this run's model ({reason}); use a new --out") from None
+        raise CheckpointError(f"{path} does not match this run's model ({one_line(exc)}); use a new --out") from None
 
 
 def prepare_run_dir(run: Path) -> None:
@@ -209,6 +213,7 @@ __all__ = [
     "CheckpointError",
     "TrainingDiverged",
     "check_finite_loss",
+    "one_line",
     "load_resume_state",
     "prepare_run_dir",
     "restore_training_state",

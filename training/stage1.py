@@ -43,6 +43,7 @@ from training.checkpointing import (
     load_checkpoint,
     load_resume_state,
     maybe_kill,
+    one_line,
     prepare_run_dir,
     restore_training_state,
     write_log,
@@ -105,7 +106,7 @@ def _stage0_agent_config(stage0: dict[str, Any], path: str | Path) -> AgentConfi
     try:
         return AgentConfig.from_dict(stage0["agent_config"])
     except (KeyError, TypeError, ValueError) as exc:
-        raise CheckpointError(f"{path}: bad agent_config in the stage-0 checkpoint ({_one_line(exc)})") from None
+        raise CheckpointError(f"{path}: bad agent_config in the stage-0 checkpoint ({one_line(exc)})") from None
 
 
 def _load_stage0_encoders(model: "Stage1Model", target_encoder: LocalEncoder, stage0: dict[str, Any],
@@ -122,11 +123,7 @@ def _load_stage0_encoders(model: "Stage1Model", target_encoder: LocalEncoder, st
         model.freeze_encoder(stage0["state"]["context_encoder"])
         target_encoder.load_state_dict(stage0["state"]["target_encoder"])
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
-        raise CheckpointError(f"{path}: the stage-0 encoders do not match its agent config ({_one_line(exc)})") from None
-
-
-def _one_line(exc: BaseException) -> str:
-    return " ".join(str(exc).split())[:160] or type(exc).__name__
+        raise CheckpointError(f"{path}: the stage-0 encoders do not match its agent config ({one_line(exc)})") from None
 
 
 def _episode_arrays(encoder: LocalEncoder, target_encoder: LocalEncoder, method: str):
