@@ -13,7 +13,16 @@ from dataclasses import asdict, dataclass, field, fields, replace
 
 from swarm_runtime.controllers import CONTROLLERS
 
-FAULT_PRESETS = ("clean", "loss", "delay", "combined")
+FAULT_PRESET_PARAMETERS: dict[str, dict[str, object]] = {
+    "clean": {},
+    "loss": {"loss_prob": 0.2},  # 20 % Bernoulli
+    "delay": {"delay_steps": 1, "jitter_prob": 0.5},  # 1 step + jitter
+    "combined": {"loss_prob": 0.2, "delay_steps": 1, "jitter_prob": 0.5, "async_updates": True, "skip_prob": 0.05},
+}
+"""Registry of ``--faults`` presets: name -> the ``FaultConfig`` fields it sets (others keep their
+defaults). Add a preset: one entry here, its description in docs/runtime.md ("Faults") and a
+row in ``tests/test_registries.py``'s ``DOC_PRESETS`` (docs/extending.md)."""
+FAULT_PRESETS = tuple(FAULT_PRESET_PARAMETERS)
 CLOCKS = ("lockstep", "realtime")
 MAX_EPISODES = 1000
 MAX_STEPS = 100_000  # 10^4 s of simulated time per episode
@@ -66,16 +75,9 @@ class FaultConfig:
 
     @classmethod
     def preset(cls, name: str) -> "FaultConfig":
-        """The named preset: clean, loss (20 % Bernoulli), delay (1 step + jitter), combined."""
-        if name == "clean":
-            return cls()
-        if name == "loss":
-            return cls(loss_prob=0.2)
-        if name == "delay":
-            return cls(delay_steps=1, jitter_prob=0.5)
-        if name == "combined":
-            return cls(loss_prob=0.2, delay_steps=1, jitter_prob=0.5, async_updates=True,
-                       skip_prob=0.05)
+        """The named preset of ``FAULT_PRESET_PARAMETERS`` (clean, loss, delay, combined, ...)."""
+        if name in FAULT_PRESET_PARAMETERS:
+            return cls(**FAULT_PRESET_PARAMETERS[name])
         raise ValueError(f"unknown fault preset {name!r}; choose one of {', '.join(FAULT_PRESETS)}")
 
     @classmethod

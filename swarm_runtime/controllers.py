@@ -8,7 +8,7 @@ that reads the robot's own prediction would move the command after the agent ste
 ``RobotNode._act`` / ``_think``).
 
 Add a controller: a class with ``command(state)``, one entry in ``CONTROLLERS``;
-``tests/test_controllers.py`` runs every entry.
+``tests/test_controllers.py`` runs every entry (docs/extending.md).
 """
 
 from __future__ import annotations
@@ -24,7 +24,10 @@ class Controller(Protocol):
     """What a robot process needs of its controller."""
 
     def command(self, state) -> np.ndarray:
-        """Acceleration command float32 [2] (normalised units per second) for ``state``."""
+        """Acceleration command float32 [2] (normalised units per second) for ``state``; finite,
+        norm at most ``physics_server.flocking.A_MAX``, zero for an inactive robot (obs[6] = 0).
+        One instance serves a robot for the whole run (every episode) and is first called once on
+        a synthetic warm-up state, so a stateful controller must reset on ``state.step == 0``."""
 
 
 class NominalFlocking:

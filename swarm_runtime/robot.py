@@ -5,8 +5,9 @@ before any Zenoh session existed; it opens its own client session, declares its 
 and then reacts to the server's state messages, one per 0.1 s model step (the 40 Hz position /
 velocity PID runs inside the physics server, which holds this robot's command for the step):
 
-- the nominal flocking law on the locally sensed neighbour offsets -> acceleration command,
-  published first (it does not read the agent, so the server's physics overlaps the agent step);
+- its controller (``--controller``; by default the nominal flocking law on the locally sensed
+  neighbour offsets) -> acceleration command, published first (a controller reads the state
+  only, so the server's physics overlaps the agent step);
 - unless the fault model skips this step: the mean of the newest memory held from each current
   live neighbour (fault filtered at this receiver; zero if none), one agent step (batch 1, h
   carried continuously from 0 at episode start), publish the memory and the prediction.
@@ -15,7 +16,8 @@ In lockstep the robot first waits (up to the step deadline) until it holds every
 model says is delivered by now, so runs are repeatable. It exits when the server says stop, when the
 server's liveliness token goes away, or when the server has been silent for ``SILENCE_S``. The
 main thread blocks on its event queue (no polling loop beyond a 0.5 s silence check); memories are
-filed by the Zenoh callback thread and wake the main thread only while it waits for one.
+filed by the Zenoh callback thread (``memory_intake.MemoryIntake``) and wake the main thread only
+while it waits for one.
 """
 
 from __future__ import annotations
@@ -25,7 +27,6 @@ import json
 import os
 import queue
 import signal
-import threading
 import time
 from pathlib import Path
 
@@ -36,8 +37,8 @@ from swarm_runtime.bus import Keys, closing, declare_data_publisher, key_index, 
 from swarm_runtime.config import RunConfig
 from swarm_runtime.controllers import CONTROLLERS
 from swarm_runtime.faults import FaultModel
-from swarm_runtime.inbox import MemoryInbox
 from swarm_runtime.lifeline import ignore_stop_signals, unblock_stop_signals, watch_launcher
+from swarm_runtime.memory_intake import MemoryIntake
 from swarm_runtime.record import write_json_atomic
 from swarm_runtime.stats import profiled
 
@@ -70,15 +71,9 @@ class RobotNode:
         self.alive: set[int] = set(range(cfg.robots))
         self.subscribers: dict[int, object] = {}
         self._listened: tuple[int, ...] | None = None  # the listen set last subscribed to
-        self.rejected: dict[str, int] = {}
-        # Memories are decoded and filed by the Zenoh callback thread itself (no hand-off to the main
-        # thread); ``lock`` guards the inbox, ``pending``, ``episode`` and ``rejected`` between them.
-        # The main thread is woken for memories only while it waits for one (``waiting``).
-        self.lock = threading.Lock()
-        self.waiting = False
-        self.pending: list[codec.Memory] = []  # memories of a future episode, replayed at its start
-        self.episode = -1
-        self.inbox: MemoryInbox | None = None
+        # Shared with the Zenoh callback thread, which files memories into it (own lock).
+        self.intake = MemoryIntake(me, cfg)
+        self.episode = -1  # the episode the main thread is in
         self.faults: FaultModel | None = None
         self.h = torch.zeros(1, 1, 64)  # [B=1, N=1, 64]
         # Preallocated agent inputs, refilled in place every step (no per-step tensor allocation).
@@ -87,8 +82,6 @@ class RobotNode:
         self.obs_np = self.obs_t.view(-1).numpy()  # [10] view of obs_t
         self.nbar_np = self.nbar_t.view(-1).numpy()  # [64] view of nbar_t
         self.sent = 0
-        self.link_totals: dict[int, dict] = {}
-        self.latencies_us: list[int] = []
         self.wait_timeouts = 0
         self.model_steps = 0
         self.states = 0  # state messages accepted: one per model step (+1 pre-episode round)
@@ -104,11 +97,7 @@ class RobotNode:
     def _on_mem(self, sender: int, sample) -> None:
         """Memory callback of the subscription to ``mem/<sender>`` (bound per sender, so the key
         need not be parsed: a subscription to one exact key only ever delivers that key)."""
-        payload = sample.payload.to_bytes()
-        with self.lock:
-            self._on_mem_msg(payload, sender)
-            wake = self.waiting
-        if wake:
+        if self.intake.file(sample.payload.to_bytes(), sender):
             self.events.put(("mem_ready", None, 0))
 
     def _on_control(self, sample) -> None:
@@ -119,9 +108,6 @@ class RobotNode:
 
     def _on_server_alive(self, sample) -> None:
         self.events.put(("server_alive", str(sample.kind), 0))
-
-    def _reject(self, reason: str) -> None:
-        self.rejected[reason] = self.rejected.get(reason, 0) + 1  # under lock or on the main thread
 
     # ----- main loop -----
     def run(self) -> None:
@@ -188,7 +174,7 @@ class RobotNode:
             try:
                 ctl = json.loads(payload)
             except ValueError:
-                self._reject("not_msgpack")
+                self.intake.reject("not_msgpack")
                 return
             if isinstance(ctl, dict) and ctl.get("run") == self.cfg.run_id and ctl.get("kind") == "stop":
                 raise _Stop
@@ -204,62 +190,11 @@ class RobotNode:
             else:
                 self.server_seen = True
 
-    def _on_mem_msg(self, payload: bytes, key_sender: int | None) -> None:
-        try:
-            msg = codec.decode_memory(payload, self.rh, self.cfg.robots)
-        except codec.MessageRejected as exc:
-            self._reject(exc.reason)
-            return
-        if key_sender != msg.sender:
-            self._reject("sender_mismatch")
-            return
-        if msg.sender == self.me:
-            return
-        if not (0 <= msg.episode < self.cfg.episodes and 0 <= msg.step < self.cfg.steps):
-            self._reject("out_of_range")
-            return
-        if msg.episode > self.episode:
-            # Early memories of the next episode are kept for its start; a flood of them is not.
-            if len(self.pending) >= 4 * self.cfg.robots:
-                self._reject("backlog")
-                return
-            self.pending.append(msg)
-        elif msg.episode == self.episode and self.inbox is not None:
-            self._offer(msg)
-
-    def _offer(self, msg: codec.Memory) -> None:
-        latency_us = max(0, (time.time_ns() - msg.sent_ns) // 1000)
-        self.inbox.offer(msg.sender, msg.step, msg.h, latency_us, self._current_step)
-
     def _start_episode(self, episode: int) -> None:
-        with self.lock:
-            self._start_episode_locked(episode)
-
-    def _start_episode_locked(self, episode: int) -> None:
-        self._close_episode()
         self.episode = episode
         self.faults = FaultModel(self.cfg.fault, self.cfg.seed, episode, self.cfg.steps, self.cfg.ticks_per_step)
-        self.inbox = MemoryInbox(self.me, self.faults)
         self.h = self.torch.zeros(1, 1, 64)  # [1, 1, 64]: GRU restarts from zero
-        self._current_step = 0
-        for j in self.subscribers:
-            self.inbox.subscribed_after[j] = -1  # subscribed before this episode started
-        pending, self.pending = self.pending, []
-        for msg in pending:
-            if msg.episode == episode:
-                self._offer(msg)
-            elif msg.episode > episode:
-                self.pending.append(msg)
-
-    def _close_episode(self) -> None:
-        if self.inbox is None:
-            return
-        for j, st in self.inbox.stats.items():
-            tot = self.link_totals.setdefault(j, {k: 0 for k in vars(st)})
-            for k, v in vars(st).items():
-                tot[k] += v
-        self.latencies_us.extend(self.inbox.latencies_us)
-        self.inbox = None
+        self.intake.start_episode(episode, self.faults, self.subscribers)  # subscribed before it started
 
     def _subscribe(self, listen, step: int) -> None:
         """Subscribe to new memory senders. One made on the pre-episode round (step -1) is in place
@@ -270,17 +205,12 @@ class RobotNode:
         if step >= 0 and listen == self._listened:  # the usual case: nothing new to subscribe to
             return
         self._listened = listen
-        dropped = []
-        with self.lock:
-            if step < 0:  # new episode, new graph: drop the senders nobody asked us to listen to
-                for j in [j for j in self.subscribers if j not in listen]:
-                    dropped.append(self.subscribers.pop(j))
-                    self.inbox.subscribed_after.pop(j, None)
-            new = [j for j in listen if j != self.me and j not in self.subscribers]
-            for j in new:
-                self.inbox.subscribed_after[j] = max(step, -1)
-        for sub in dropped:
-            sub.undeclare()
+        # New episode, new graph: drop the senders nobody asked us to listen to.
+        dropped = [j for j in self.subscribers if j not in listen] if step < 0 else []
+        new = [j for j in listen if j != self.me and j not in self.subscribers]
+        self.intake.listen(dropped, new, step)
+        for j in dropped:
+            self.subscribers.pop(j).undeclare()
         for j in new:
             self.subscribers[j] = self.session.declare_subscriber(self.keys.mem(j), functools.partial(self._on_mem, j))
 
@@ -298,17 +228,14 @@ class RobotNode:
         try:
             st = codec.decode_state(payload, self.rh, self.cfg.robots)
         except codec.MessageRejected as exc:
-            with self.lock:
-                self._reject(exc.reason)
+            self.intake.reject(exc.reason)
             return None
         if st.sender != self.me:
-            with self.lock:
-                self._reject("sender_mismatch")
+            self.intake.reject("sender_mismatch")
             return None
         # Episodes only move forward and steps stay inside the run: anything else is not our server.
         if not (max(self.episode, 0) <= st.episode < self.cfg.episodes and -1 <= st.step < self.cfg.steps):
-            with self.lock:
-                self._reject("out_of_range")
+            self.intake.reject("out_of_range")
             return None
         self.last_server, self.heard_server = time.monotonic(), True
         self.states += 1
@@ -331,7 +258,7 @@ class RobotNode:
         """The agent step of one state (after ``_act``), unless skipped."""
         if st.step < 0 or st.step >= self.cfg.steps:
             return
-        self._current_step = st.step
+        self.intake.current_step = st.step
         if self.faults.skips(self.me, st.step):
             self.skipped += 1
         else:
@@ -341,8 +268,7 @@ class RobotNode:
         torch = self.torch
         if self.cfg.clock == "lockstep":
             self._wait_for_expected(st.neighbors, step)
-        with self.lock:
-            nbar, used = self.inbox.neighbor_mean(st.neighbors, self.alive, step)  # [64]
+        nbar, used = self.intake.neighbor_mean(st.neighbors, self.alive, step)  # [64]
         np.copyto(self.obs_np, st.obs)  # into obs_t [1, 1, 10]
         np.copyto(self.nbar_np, nbar)  # into nbar_t [1, 1, 64]
         with torch.inference_mode():
@@ -366,7 +292,7 @@ class RobotNode:
         recorded."""
         deadline = time.monotonic() + self.cfg.step_deadline_s
         deferred = []
-        while self._still_missing(neighbors, step):
+        while self.intake.still_missing(neighbors, self.alive, step):
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 self.wait_timeouts += 1
@@ -386,26 +312,18 @@ class RobotNode:
                 deferred.append((kind, payload, extra))
             else:
                 self._handle(kind, payload, extra)
-        with self.lock:
-            self.waiting = False
+        self.intake.stop_waiting()
         for item in deferred:
             self.events.put(item)
 
-    def _still_missing(self, neighbors, step: int) -> bool:
-        """Whether an expected memory is missing; if so, later arrivals wake the main thread."""
-        with self.lock:
-            self.waiting = bool(self.inbox.missing(neighbors, self.alive, step))
-            return self.waiting
-
     def _write_stats(self) -> None:
-        with self.lock:
-            self._close_episode()
-        lat = np.asarray(self.latencies_us, dtype=np.int64)
+        rejected, link_totals, latencies_us = self.intake.run_totals()
+        lat = np.asarray(latencies_us, dtype=np.int64)
         stats = {
             "robot": self.me, "pid": os.getpid(), "sent": self.sent, "model_steps": self.model_steps,
             "states": self.states,
-            "skipped": self.skipped, "wait_timeouts": self.wait_timeouts, "rejected": self.rejected,
-            "links": {str(j): v for j, v in sorted(self.link_totals.items())},
+            "skipped": self.skipped, "wait_timeouts": self.wait_timeouts, "rejected": rejected,
+            "links": {str(j): v for j, v in sorted(link_totals.items())},
             "latency_us": lat.tolist()[-5000:],
         }
         write_json_atomic(self.out_dir / "robots" / f"{self.me}.json", stats)

@@ -15,6 +15,8 @@ import time
 from dataclasses import fields
 from pathlib import Path
 
+from physics_server.graphs import GRAPHS
+from physics_server.tasks import TASK_NAMES
 from swarm_runtime.config import CLOCKS, CONTROLLERS, FAULT_PRESETS, FaultConfig, RunConfig
 from swarm_runtime.launcher import Launcher, _port_open, stop_processes
 
@@ -39,8 +41,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gui", action="store_true")
     p.add_argument("--agent", type=Path, default=None, help="deploy checkpoint (default: random init from --seed)")
     p.add_argument("--port", type=int, default=0, help="router port (default: a free one)")
-    p.add_argument("--task", default="flocking")
-    p.add_argument("--graph", default="small_world")
+    p.add_argument("--task", choices=TASK_NAMES, default="flocking", help="collective task (physics_server.tasks)")
+    p.add_argument("--graph", choices=sorted(GRAPHS), default="small_world",
+                   help="communication graph (physics_server.graphs)")
     p.add_argument("--deadline", type=float, default=2.0, help="lockstep wait per model step, seconds")
     p.add_argument("--command-deadline", type=float, default=0.05,
                    help="realtime: commands are due this long after each model-step boundary, seconds")
@@ -156,10 +159,15 @@ def _check_out_dir(run_dir: Path) -> None:
 
 def _check_engine_config(cfg: RunConfig) -> None:
     """Reject settings the world engine would refuse (unknown task/graph, too few robots) up front."""
-    from physics_server.server import EngineConfig
+    from physics_server.engine_config import EngineConfig  # not .server: that imports pybullet
 
-    EngineConfig(n_robots=cfg.robots, task=cfg.task, graph=cfg.graph, seed=cfg.seed,
-                 control_hz=int(round(cfg.ticks_per_step / 0.1)), gui=cfg.gui)
+    try:
+        EngineConfig(n_robots=cfg.robots, task=cfg.task, graph=cfg.graph, seed=cfg.seed,
+                     control_hz=int(round(cfg.ticks_per_step / 0.1)), gui=cfg.gui)
+    except ValueError as exc:
+        if cfg.graph in GRAPHS:  # e.g. too few robots for the graph: say which graph (often the default)
+            raise ValueError(f"--graph {cfg.graph} with --robots {cfg.robots}: {exc}") from None
+        raise
 
 
 def _finish(run_dir: Path, code: int) -> int:

@@ -46,7 +46,10 @@ def _episodes(task, graph, seed, cfg=TINY):
 
 def test_task_registry_names_and_documented_table_agree():
     assert TASK_NAMES == tuple(TASKS)
-    assert set(DOC_TASK_GAIN_RANGES) == set(TASKS)
+    assert set(DOC_TASK_GAIN_RANGES) == set(TASKS), (
+        "a registered task needs its row in docs/world.md (Tasks table) and in DOC_TASK_GAIN_RANGES here; "
+        f"registry only: {sorted(set(TASKS) - set(DOC_TASK_GAIN_RANGES))}, "
+        f"table only: {sorted(set(DOC_TASK_GAIN_RANGES) - set(TASKS))}")
     assert set(DOC_QUANTITY_RANGES) == set(QUANTITY_NAMES)
 
 
@@ -71,6 +74,19 @@ def test_task_entry_protocol(name):
     weight = rng.uniform(size=(5, N_ROBOTS)) > 0.3
     score = task.score(vel, q, weight)
     assert score.shape == (5,) and np.all((score >= 0) & (score <= 1))
+
+
+@pytest.mark.parametrize("name", [name for name, task in TASKS.items() if not task.has_targets])
+def test_target_free_task_vectors_do_not_depend_on_position(name):
+    """The point-mass simulator evaluates a target-free task's vectors once per episode
+    (physics_server/pointmass.py, ``constant_q``), so they must not depend on position."""
+    task, rng = TASKS[name], np.random.default_rng(12)
+    targets = task.assign_targets(rng.uniform(size=(N_ROBOTS, 2)), rng)
+    first = task.task_vectors(rng.uniform(size=(3, N_ROBOTS, 2)), targets)
+    second = task.task_vectors(rng.uniform(size=(3, N_ROBOTS, 2)), targets)
+    np.testing.assert_array_equal(first, second, err_msg=(
+        f"task {name!r} has no targets but position-dependent task vectors: give it targets "
+        "(has_targets=True) or extend the simulator's constant_q shortcut"))
 
 
 @pytest.mark.parametrize("graph", list(GRAPHS))
@@ -155,9 +171,12 @@ def test_episode_adjacency_is_the_registered_graph(name):
     assert (~b.active).any()  # dropouts happen, so the restriction is exercised
     if kind.dynamic:  # recomputed every frame from the recorded positions
         expected = kind.from_positions(b.positions.astype(np.float64), b.active)
+        hint = ("the point-mass simulator recomputes dynamic graphs itself (physics_server/pointmass.py, "
+                "mutual kNN only): a new dynamic graph needs its branch there too")
     else:  # one fixed graph per episode, restricted to the active robots of each frame
         expected = b.adjacency.any(axis=1, keepdims=True) & pair_active
-    np.testing.assert_array_equal(b.adjacency, expected)
+        hint = "a fixed graph must hold for the whole episode, restricted to the active robots"
+    np.testing.assert_array_equal(b.adjacency, expected, err_msg=f"graph {name!r}: {hint}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -194,7 +213,10 @@ def _link_arrays(fm):
 
 
 def test_fault_preset_table_covers_the_registry():
-    assert set(DOC_PRESETS) == set(FAULT_PRESETS)
+    assert set(DOC_PRESETS) == set(FAULT_PRESETS), (
+        "a registered fault preset needs its row in docs/runtime.md (Faults) and in DOC_PRESETS here; "
+        f"registry only: {sorted(set(FAULT_PRESETS) - set(DOC_PRESETS))}, "
+        f"table only: {sorted(set(DOC_PRESETS) - set(FAULT_PRESETS))}")
 
 
 @pytest.mark.parametrize("name", FAULT_PRESETS)

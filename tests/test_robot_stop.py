@@ -46,7 +46,7 @@ def test_stop_during_a_lockstep_wait_is_handled_after_the_step(tmp_path):
     node = RobotNode(0, cfg, port=0, agent=Agent(seed=0), out_dir=tmp_path)
     node.pub_mem, node.pub_pred = _Publisher(), _Publisher()
     node._start_episode(0)
-    node.inbox.subscribed_after[1] = -1
+    node.intake.inbox.subscribed_after[1] = -1
     # The stop is queued first; robot 1's memory of step 0 (which step 1 waits for) comes later.
     node._on_control(_Sample(json.dumps({"kind": "stop", "run": cfg.run_id}).encode()))
     memory = codec.encode_memory(node.rh, 1, 0, 0, 0, np.ones(64, dtype=np.float32))
