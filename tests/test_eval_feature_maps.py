@@ -10,6 +10,8 @@ from training.eval.feature_maps import RandomFourierFitter, fit_random_fourier
 from training.eval.pipeline import EvalConfig, EvalConfigError, cache_key, score_run
 from test_eval_endpoints import Meta, Pred  # the episode metadata / prediction stand-ins
 
+SCALES = np.ones(10)  # the fixed quantity scales s_d enter the cache key
+
 
 def _blocks(seed: int, n_blocks: int = 6, rows: int = 300, dim: int = 5) -> list[np.ndarray]:
     rng = np.random.default_rng(seed)
@@ -82,13 +84,13 @@ def test_probe_feature_settings_are_checked_keyed_and_reported():
         EvalConfig(probe_features="mlp")
     with pytest.raises(EvalConfigError, match="fourier_features"):
         EvalConfig(probe_features="random_fourier", fourier_features=0)
-    key = cache_key("a" * 64, "b" * 64, EvalConfig())
+    key = cache_key("a" * 64, "b" * 64, EvalConfig(), SCALES)
     # linear: the Fourier fields do nothing and leave the key (and the deviations) alone
-    assert cache_key("a" * 64, "b" * 64, EvalConfig(fourier_seed=5, fourier_features=9)) == key
+    assert cache_key("a" * 64, "b" * 64, EvalConfig(fourier_seed=5, fourier_features=9), SCALES) == key
     assert EvalConfig(fourier_seed=5).protocol_deviations() == []
     fourier = EvalConfig(probe_features="random_fourier")
-    assert cache_key("a" * 64, "b" * 64, fourier) != key
-    assert cache_key("a" * 64, "b" * 64, EvalConfig(probe_features="random_fourier", fourier_seed=1)) != \
-        cache_key("a" * 64, "b" * 64, fourier)
+    assert cache_key("a" * 64, "b" * 64, fourier, SCALES) != key
+    assert cache_key("a" * 64, "b" * 64, EvalConfig(probe_features="random_fourier", fourier_seed=1), SCALES) != \
+        cache_key("a" * 64, "b" * 64, fourier, SCALES)
     assert fourier.protocol_deviations() == ["probe_features = random_fourier (paper: linear)"]
     assert EvalConfig.from_dict(fourier.to_dict()) == fourier

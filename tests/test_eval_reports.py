@@ -9,6 +9,8 @@ from training.eval.cohort import ScoredRun, pair_runs, summarise_runs
 from training.eval.pipeline import EvalConfig, EvalConfigError, RunScores, cache_key, load_scores, save_scores
 from training.eval.reports import markdown_report, write_reports
 
+SCALES = np.ones(10)  # the fixed quantity scales s_d enter the cache key
+
 FAMILIES = ("id_test", "ring", "mutual_knn", "size_ood")
 TASKS = ["flocking", "formation", "coverage"] * 2
 
@@ -89,10 +91,11 @@ def test_pairing_refuses_unpaired_duplicate_and_unknown_runs():
 
 def test_score_cache_round_trip_and_key(tmp_path):
     cfg = EvalConfig()
-    key = cache_key("a" * 64, "b" * 64, cfg)
-    assert key != cache_key("a" * 64, "c" * 64, cfg)  # another dataset
-    assert key != cache_key("a" * 64, "b" * 64, EvalConfig(window_stride=2))  # another protocol
-    assert key == cache_key("a" * 64, "b" * 64, EvalConfig(n_bootstrap=99))  # statistics only
+    key = cache_key("a" * 64, "b" * 64, cfg, SCALES)
+    assert key != cache_key("a" * 64, "c" * 64, cfg, SCALES)  # another dataset
+    assert key != cache_key("a" * 64, "b" * 64, EvalConfig(window_stride=2), SCALES)  # another protocol
+    assert key == cache_key("a" * 64, "b" * 64, EvalConfig(n_bootstrap=99), SCALES)  # statistics only
+    assert key != cache_key("a" * 64, "b" * 64, cfg, 2 * SCALES)  # other quantity scales, other scores
     scores = _scores(1.0, 3)
     path = tmp_path / "cache" / "run.npz"
     save_scores(path, key, scores)
@@ -147,8 +150,18 @@ def test_excluded_quantities_are_checked_and_do_not_change_the_cache_key():
         EvalConfig(exclude_quantities=("q1", "q1"))
     with pytest.raises(EvalConfigError, match="needs the quantity names"):
         summarise_runs(_runs(2), EvalConfig(n_bootstrap=50, exclude_quantities=("q1",)))
-    assert cache_key("a" * 64, "b" * 64, EvalConfig()) == cache_key("a" * 64, "b" * 64,
-                                                                    EvalConfig(exclude_quantities=("q1",)))
+    assert cache_key("a" * 64, "b" * 64, EvalConfig(), SCALES) == cache_key("a" * 64, "b" * 64,
+                                                                    EvalConfig(exclude_quantities=("q1",)), SCALES)
+
+
+def test_configs_that_would_leak_are_refused():
+    with pytest.raises(EvalConfigError, match="own training episodes"):
+        EvalConfig(label_split="id_test")  # id_test is a scored family by default
+    with pytest.raises(EvalConfigError, match="selects the checkpoint"):
+        EvalConfig(families=("id_test", "model_selection"))
+    with pytest.raises(EvalConfigError, match="selects the checkpoint"):
+        EvalConfig(label_split="model_selection")
+    EvalConfig(label_split="ring", families=("id_test",))  # another pool, other families: allowed
 
 
 def test_protocol_deviations_name_every_departure_from_the_paper_and_reach_the_table():

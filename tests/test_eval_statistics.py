@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from training.eval.statistics import bootstrap_mean_ci, mean_ci, paired_effect, sign_flip_p_value
+from training.eval.statistics import EXACT_MAX_SEEDS, bootstrap_mean_ci, mean_ci, paired_effect, sign_flip_p_value
 
 
 def test_all_positive_seeds_give_the_minimal_exact_p():
@@ -80,7 +80,7 @@ def test_sign_flip_seed_only_matters_for_the_monte_carlo_path():
     few = np.random.default_rng(1).normal(0.3, 1.0, 12)
     assert sign_flip_p_value(few, seed=0) == sign_flip_p_value(few, seed=5)
     # n > EXACT_MAX_SEEDS: seeded Monte-Carlo permutation test -> another seed, another estimate.
-    many = np.random.default_rng(0).normal(0.3, 1.0, 24)
+    many = np.random.default_rng(0).normal(0.3, 1.0, EXACT_MAX_SEEDS + 4)
     a = sign_flip_p_value(many, n_resamples=20_000, seed=3)
     b = sign_flip_p_value(many, n_resamples=20_000, seed=4)
     assert a != b and a == pytest.approx(b, abs=0.02)

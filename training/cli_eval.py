@@ -325,7 +325,7 @@ def run(argv: Sequence[str] | None) -> int:
         draws = make_draws(DatasetSource(dataset, None, cfg.window_stride), cfg)
     except ValueError as exc:
         raise UsageError(f"swarm-eval: error: {exc}") from None
-    keys = {rec.run_id: cache_key(rec.deploy_sha256, manifest_sha, cfg) for rec in records}
+    keys = {rec.run_id: cache_key(rec.deploy_sha256, manifest_sha, cfg, scales) for rec in records}
     _make_out(out)
     for rec in records:
         entry = out / "cache" / f"{rec.run_id}.npz"

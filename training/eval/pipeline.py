@@ -34,6 +34,7 @@ from training.eval.probes import RidgeStats, episode_stats, fit_ridge
 FEATURE_KINDS = ("z", "h")  # z: Z_hat(t+4) tokens (1105-D); h: recurrent memory h_t (64-D)
 FAMILIES = ("id_test", "ring", "mutual_knn", "size_ood")
 CACHE_FORMAT = 1
+SELECTION_SPLIT = "model_selection"  # stage 0 and stage 1 select their checkpoint on it, nothing else reads it
 
 
 class EvalConfigError(ValueError):
@@ -97,6 +98,14 @@ class EvalConfig:
             raise EvalConfigError("families must not be empty")
         if not all(isinstance(f, str) and f for f in self.families) or len(set(self.families)) != len(self.families):
             raise EvalConfigError(f"families must be distinct split names, got {list(self.families)}")
+        # Leakage: a probe scored on the episodes it was fitted on, or on the split that selected
+        # the checkpoint, measures nothing the paper's protocol measures.
+        if self.label_split in self.families:
+            raise EvalConfigError(f"label_split {self.label_split!r} is also a scored family: the probe "
+                                  "would be scored on its own training episodes")
+        if SELECTION_SPLIT in (self.label_split, *self.families):
+            raise EvalConfigError(f"the {SELECTION_SPLIT} split selects the checkpoint; it is never "
+                                  "labelled or scored")
         if not all(isinstance(q, str) for q in self.exclude_quantities):
             raise EvalConfigError(f"exclude_quantities must be quantity names, got {list(self.exclude_quantities)}")
         if len(set(self.exclude_quantities)) != len(self.exclude_quantities):
@@ -324,10 +333,12 @@ def score_run(source: PredictionSource, cfg: EvalConfig, scales: np.ndarray,
     return RunScores(tasks=tasks, acc=acc, agr=agr)
 
 
-def cache_key(checkpoint_sha256: str, manifest_sha256: str, cfg: EvalConfig) -> str:
-    """sha256 over the run checkpoint, the dataset manifest and the score-relevant eval config."""
+def cache_key(checkpoint_sha256: str, manifest_sha256: str, cfg: EvalConfig, scales) -> str:
+    """sha256 over the run checkpoint, the dataset manifest, the score-relevant eval config and the
+    fixed quantity scales s_d the endpoints divide by (scores of other scales are other numbers)."""
     blob = json.dumps({"format": CACHE_FORMAT, "checkpoint": checkpoint_sha256, "manifest": manifest_sha256,
-                       "eval": cfg.run_cache_key()}, sort_keys=True)
+                       "eval": cfg.run_cache_key(), "scales": [float(s) for s in np.ravel(scales)]},
+                      sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()
 
 

@@ -12,6 +12,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 import numpy as np  # noqa: E402
 
+from training.eval.statistics import EXACT_MAX_SEEDS  # noqa: E402
+
 FAMILY_LABELS = {
     "id_test": "ID",
     "ring": "Ring OOD",
@@ -38,11 +40,17 @@ def _p(x: float) -> str:
     return f"{x:.6f}" if x >= 1e-4 else f"{x:.2e}"
 
 
+def _ci_label(results: dict[str, Any]) -> str:
+    """Column label of the intervals, e.g. "95% CI", from the configured confidence."""
+    return f"{float(results['config']['confidence']):.0%} CI"
+
+
 def effects_table(results: dict[str, Any], kind: str) -> str:
     """One Table-III block: per family, accuracy and agreement delta [CI], favourable seeds, p."""
     effects = results["effects"][kind]
+    ci = _ci_label(results)
     lines = [
-        "| Split | Accuracy Δ [95% CI] | Agreement Δ [95% CI] | Fav. seeds (acc / agr) | p (acc / agr) |",
+        f"| Split | Accuracy Δ [{ci}] | Agreement Δ [{ci}] | Fav. seeds (acc / agr) | p (acc / agr) |",
         "|---|---|---|---|---|",
     ]
     for family in list(results["config"]["families"]) + ["equal_weighted"]:
@@ -56,7 +64,7 @@ def effects_table(results: dict[str, Any], kind: str) -> str:
 
 
 def curve_table(results: dict[str, Any], kind: str) -> str:
-    """Absolute equal-weighted accuracy error per budget and method (mean [95% CI] over seeds)."""
+    """Absolute equal-weighted accuracy error per budget and method (mean [CI] over seeds)."""
     curves = results["learning_curves"][kind]["acc"]
     budgets = results["config"]["budgets"]
     lines = ["| Method | " + " | ".join(f"E_acc at {b} labels" for b in budgets) + " |",
@@ -78,7 +86,8 @@ def quantity_table(results: dict[str, Any], kind: str) -> str:
     names = results.get("quantity_names") or [f"quantity {i}" for i in range(len(acc_rows))]
     spread = (results.get("label_variance_in_scale_units") or {}).get("equal_weighted")
     total = effects["acc"]["equal_weighted"]["auc"]["mean"] * len(acc_rows)
-    header = "| Quantity | Accuracy Δ [95% CI] | Fav. seeds | Share of accuracy Δ | Agreement Δ [95% CI] | Fav. seeds |"
+    ci = _ci_label(results)
+    header = f"| Quantity | Accuracy Δ [{ci}] | Fav. seeds | Share of accuracy Δ | Agreement Δ [{ci}] | Fav. seeds |"
     rule = "|---|---|---|---|---|---|"
     if spread is not None:
         header, rule = header + " Label var / scale² (share) |", rule + "---|"
@@ -103,7 +112,8 @@ def markdown_report(results: dict[str, Any]) -> str:
         f"Values are Future-Recon minus CS-JEPA error AUC (AUC = "
         f"{' + '.join(f'{w:g} E{b}' for w, b in zip(results['config']['auc_weights'], results['config']['budgets']))})"
         f" with {results['config']['confidence']:.0%} percentile-bootstrap CIs over {n_seeds} paired outer seeds "
-        f"({results['config']['n_bootstrap']} resamples); positive favours CS-JEPA. p is the exact two-sided "
+        f"({results['config']['n_bootstrap']} resamples); positive favours CS-JEPA. p is the "
+        f"{'exact' if n_seeds <= EXACT_MAX_SEEDS else 'Monte-Carlo'} two-sided "
         "sign-flip test on the seed mean.",
         "",
     ]

@@ -20,7 +20,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import scipy.stats
 
-EXACT_MAX_SEEDS = 20
+EXACT_MAX_SEEDS = 40
 _TIE_RTOL = 1e-12  # |mean| ties with the observed value count as "at least as extreme"
 
 
@@ -44,21 +44,15 @@ class PairedEffect:
 
 
 def sign_flip_p_value(deltas: np.ndarray, *, n_resamples: int = 100_000, seed: int = 0) -> float:
-    """Two-sided sign-flip p-value of the mean of paired ``deltas [n]`` (exact for n <= 20)."""
+    """Two-sided sign-flip p-value of the mean of paired ``deltas [n]``: exact (all 2^n sign
+    patterns) for n <= ``EXACT_MAX_SEEDS``, a seeded Monte-Carlo estimate beyond."""
     deltas = np.asarray(deltas, dtype=np.float64)
     n = deltas.shape[0]
     if n == 0:
         raise ValueError("sign-flip test needs at least one seed")
     observed = abs(deltas.mean())
     if n <= EXACT_MAX_SEEDS:
-        # All 2^n signed sums, built seed by seed (each step doubles the list: +d and -d), so
-        # memory is 2^n floats rather than a [2^n, n] sign matrix.
-        sums = np.zeros(1)
-        for d in deltas:
-            sums = np.concatenate([sums + d, sums - d])  # [2^(k+1)]
-        null_means = np.abs(sums) / n  # [2^n]
-        extreme = null_means >= observed * (1.0 - _TIE_RTOL) - 1e-300
-        return float(extreme.mean())
+        return _exact_sign_flip_p(deltas, observed)
     # Paired samples: permuting within pairs is exactly a sign flip of their difference.
     result = scipy.stats.permutation_test(
         (deltas, np.zeros_like(deltas)),
@@ -70,6 +64,32 @@ def sign_flip_p_value(deltas: np.ndarray, *, n_resamples: int = 100_000, seed: i
         rng=np.random.default_rng(seed),
     )
     return float(result.pvalue)
+
+
+def _signed_sums(deltas: np.ndarray) -> np.ndarray:
+    """All 2^k signed sums of ``deltas [k]``, built seed by seed (each step doubles the list)."""
+    sums = np.zeros(1)
+    for d in deltas:
+        sums = np.concatenate([sums + d, sums - d])  # [2^(j+1)]
+    return sums
+
+
+def _exact_sign_flip_p(deltas: np.ndarray, observed: float) -> float:
+    """Share of the 2^n sign patterns whose |mean| is at least ``observed`` (ties within a relative
+    1e-12 count), by meet in the middle: the sorted 2^(n/2) signed sums of the first half are
+    searched for each signed sum of the second half, so memory is 2 x 2^(n/2) floats (n = 40:
+    2 x 1M) instead of 2^n."""
+    n = deltas.shape[0]
+    if observed == 0.0:
+        return 1.0
+    half = n // 2
+    first, second = np.sort(_signed_sums(deltas[:half])), _signed_sums(deltas[half:])
+    bound = n * observed * (1.0 - _TIE_RTOL)  # |a + b| >= bound <=> |mean| >= observed (within the tie tolerance)
+    count = 0
+    for chunk in np.array_split(second, max(1, second.size // 65536)):  # bounded temporaries
+        count += int((first.size - np.searchsorted(first, bound - chunk, side="left")).sum())  # a + b >= bound
+        count += int(np.searchsorted(first, -bound - chunk, side="right").sum())  # a + b <= -bound
+    return count / 2.0 ** n
 
 
 def bootstrap_mean_ci(
