@@ -14,6 +14,7 @@ import json
 import math
 import os
 import random
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -109,13 +110,41 @@ def restore_training_state(model: torch.nn.Module, optimizer: torch.optim.Optimi
 
 
 def prepare_run_dir(run: Path) -> None:
-    """Create the run folder; an unusable ``--out`` (a file, unwritable) is a one-line CheckpointError."""
+    """Create the run folder; an unusable ``--out`` (a file, unwritable) is a one-line CheckpointError.
+
+    Temp files of atomic writes that a killed run left behind (``.NAME.XXXX.tmp``) are removed, so
+    a resumed run folder holds the same files as an uninterrupted one."""
     try:
         run.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise CheckpointError(f"cannot create run folder {run}: {exc.strerror or type(exc).__name__}") from None
     if not os.access(run, os.W_OK | os.X_OK):
         raise CheckpointError(f"run folder {run} is not writable")
+    for stale in run.glob(".*.tmp"):  # atomic_write's names; only a dead writer leaves one
+        if stale.is_file():
+            stale.unlink(missing_ok=True)
+
+
+def seed_global_rngs(seed: int) -> None:
+    """Seed torch's, numpy's legacy and python's global RNGs from the run seed.
+
+    Training draws only from explicit generators (the globals feed nothing but module constructors,
+    whose draws the seeded initialisation overwrites), so the weights do not depend on this. It
+    makes the RNG state a resume checkpoint captures a function of the seed, and would make any
+    future global draw repeatable instead of silently different on every run."""
+    torch.manual_seed(seed)
+    np.random.seed(seed & 0xFFFFFFFF)  # the legacy seeder takes 32 bits
+    random.seed(seed)
+
+
+def warn_on_thread_change(resume: dict[str, Any], path: str | os.PathLike) -> None:
+    """Warn (stderr) when a run resumes at another torch thread count than it last ran with: float32
+    reductions are split by thread, so the result is a normal run but not bitwise what an
+    uninterrupted run at either count gives. Silent when the count is the same or unrecorded."""
+    before, now = resume.get("threads"), torch.get_num_threads()
+    if before is not None and before != now:
+        print(f"swarm-train: warning: {path} ran at {before} torch thread(s), this resume at {now}: the "
+              f"run is valid but not bitwise an uninterrupted run (--threads {before} would be)", file=sys.stderr)
 
 
 def capture_rng_state() -> dict[str, Any]:
@@ -181,8 +210,6 @@ def maybe_kill(kill_at: tuple[int, int] | None, epoch: int, batch: int) -> None:
 
 def epoch_bar(total: int, description: str, enabled: bool):
     """tqdm progress bar over an epoch's batches on stderr (shows the running loss)."""
-    import sys
-
     from tqdm import tqdm
 
     return tqdm(total=total, desc=description, unit="batch", file=sys.stderr, disable=not enabled,
@@ -221,6 +248,8 @@ __all__ = [
     "atomic_write_text",
     "load_checkpoint",
     "capture_rng_state",
+    "seed_global_rngs",
+    "warn_on_thread_change",
     "restore_rng_state",
     "file_sha256",
     "check_resume_compatible",

@@ -31,8 +31,10 @@ from training.cli_common import OneLineParser, UsageError, run_cli
 PROG = "swarm-experiment"
 SETTINGS_FILE = "experiment.json"
 # The settings that decide what ROOT's artefacts are: data, stage 0 and every run depend on them.
-# Seeds only name run folders (each run is a function of these and its seed), and --jobs changes
-# nothing computed, so those may differ between invocations.
+# Seeds only name run folders (each run is a function of these and its seed), so they may differ
+# between invocations; so may --jobs, which sets each run's torch thread count (cpu_count // jobs,
+# recorded per epoch in log.jsonl): float32 reductions split by thread, so runs made at other
+# counts agree to rounding (Future-Recon's weights ~1e-7), not bitwise.
 LOCKED_SETTINGS = ("experiment", "preset", "data_seed", "stage0_seed")
 _FLAGS = {"experiment": "experiment", "preset": "--preset", "data_seed": "--data-seed", "stage0_seed": "--stage0-seed"}
 
@@ -185,7 +187,7 @@ def _train_in_parallel(training: list[tuple[str, bool, list[str], Path]], jobs: 
     gets each child's time as it finishes."""
     from training.parallel_steps import ChildStep, run_child_steps
 
-    threads = max(1, (os.cpu_count() or 1) // jobs)
+    threads = _threads_per_run(jobs)
     children = [ChildStep(name, "training.cli_train", (*argv, "--no-progress", "--threads", str(threads)),
                           out.parent / f"{out.name}.log")
                 for name, done, argv, out in training if not done]
@@ -204,6 +206,11 @@ def _train_in_parallel(training: list[tuple[str, bool, list[str], Path]], jobs: 
         raise UsageError(f"{PROG}: error: step '{first}' failed (see its log; fix it and rerun: finished "
                          f"steps are kept, unfinished runs resume)", code=codes.get(first, 2) or 2)
     return [{"step": f"{len(children)} stage-1 runs, {jobs} jobs", "seconds": round(time.perf_counter() - started, 2)}]
+
+
+def _threads_per_run(jobs: int) -> int:
+    """Torch threads of each training step when ``jobs`` run side by side: the cores, shared."""
+    return max(1, (os.cpu_count() or 1) // jobs)
 
 
 def label_efficiency(args: argparse.Namespace, say: Callable[[str], None]) -> int:
@@ -230,7 +237,8 @@ def label_efficiency(args: argparse.Namespace, say: Callable[[str], None]) -> in
                                 *(["--force"] if data.exists() else []), *quiet])),
         ("stage 0", (stage0_dir / "stage0.pt").is_file(),
          lambda: cli_train.main(["stage0", "--preset", args.preset, "--data", str(data), "--out",
-                                 str(stage0_dir), "--seed", str(args.stage0_seed), *quiet])),
+                                 str(stage0_dir), "--seed", str(args.stage0_seed), "--threads",
+                                 str(_threads_per_run(1)), *quiet])),
     ]
     training: list[tuple[str, bool, list[str], Path]] = []  # name, finished, swarm-train argv, run folder
     for seed in seeds:
@@ -241,7 +249,9 @@ def label_efficiency(args: argparse.Namespace, say: Callable[[str], None]) -> in
                               str(stage0_dir / "stage0.pt"), "--method", method, "--seed", str(seed),
                               "--out", str(out)], out))
     if args.jobs == 1:
-        steps += [(name, done, lambda argv=argv: cli_train.main([*argv, *quiet])) for name, done, argv, _ in training]
+        threads = ["--threads", str(_threads_per_run(1))]  # explicit, as for the parallel children
+        steps += [(name, done, lambda argv=argv: cli_train.main([*argv, *threads, *quiet]))
+                  for name, done, argv, _ in training]
     runs = [run_dir(root, m, s) for s in seeds for m in METHODS]
     total = len(steps) + (len(training) if args.jobs > 1 else 0) + 1
     for i, (name, done, action) in enumerate(steps, start=1):

@@ -36,6 +36,8 @@ from training.checkpointing import (
     atomic_save,
     atomic_write_text,
     capture_rng_state,
+    seed_global_rngs,
+    warn_on_thread_change,
     check_finite_loss,
     check_resume_compatible,
     epoch_bar,
@@ -176,6 +178,7 @@ def train_stage0(cfg: Stage0Config, dataset, out_dir: str | Path, *, progress: b
             return Stage0Result(run, final_path, 0, f"{run}: stage 0 already finished ({cfg.epochs} epochs); "
                                                      f"nothing to do -> {final_path}")
     check_split_windows(dataset, cfg)
+    seed_global_rngs(cfg.seed)
     model = Stage0Model(agent_cfg, cfg.seed)
     optimizer = torch.optim.Adam(model.online_parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     records: list[dict[str, Any]] = []
@@ -183,6 +186,7 @@ def train_stage0(cfg: Stage0Config, dataset, out_dir: str | Path, *, progress: b
     if resume is not None:
         restore_training_state(model, optimizer, resume, last_path)
         records, start_epoch = list(resume["log"]), int(resume["epoch"]) + 1
+        warn_on_thread_change(resume, last_path)
     prepare_run_dir(run)
     atomic_write_text(json.dumps({"config": config_to_dict(cfg), "dataset_manifest_sha256": sha,
                                   "agent_config": agent_cfg.to_dict()}, indent=2) + "\n", run / CONFIG_FILE)
@@ -230,11 +234,12 @@ def train_stage0(cfg: Stage0Config, dataset, out_dir: str | Path, *, progress: b
             "selection_mean_target": sel["mean_target"],
             **_collapse_record(model, select),
             "windows": train.n_windows,
+            "threads": torch.get_num_threads(),
             "seconds": round(time.perf_counter() - t0, 3),
         })
         atomic_save({"kind": "stage0-epoch", "config": identity, "dataset_manifest_sha256": sha, "epoch": epoch,
                      "state": {"model": model.state_dict(), "optimizer": optimizer.state_dict()},
-                     "log": records, "rng": capture_rng_state()}, last_path)
+                     "log": records, "rng": capture_rng_state(), "threads": torch.get_num_threads()}, last_path)
         write_log(run / LOG_FILE, records)
 
     atomic_save({

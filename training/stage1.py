@@ -35,6 +35,8 @@ from training.checkpointing import (
     atomic_save,
     atomic_write_text,
     capture_rng_state,
+    seed_global_rngs,
+    warn_on_thread_change,
     check_finite_loss,
     check_resume_compatible,
     epoch_bar,
@@ -218,6 +220,7 @@ def train_stage1(cfg: Stage1Config, dataset, stage0_path: str | Path, out_dir: s
     if tuple(cfg.horizons) != tuple(agent_cfg.horizons):
         raise ConfigError(f"horizons {list(cfg.horizons)} differ from the stage-0 agent's {list(agent_cfg.horizons)}")
     check_split_windows(dataset, cfg)
+    seed_global_rngs(cfg.seed)
     model = Stage1Model(agent_cfg, cfg.method, cfg.seed)
     target_encoder = LocalEncoder(agent_cfg)
     _load_stage0_encoders(model, target_encoder, stage0, stage0_path)
@@ -229,6 +232,7 @@ def train_stage1(cfg: Stage1Config, dataset, stage0_path: str | Path, out_dir: s
     if resume is not None:
         restore_training_state(model, optimizer, resume, last_path)
         records, start_epoch = list(resume["log"]), int(resume["epoch"]) + 1
+        warn_on_thread_change(resume, last_path)
 
     prepare_run_dir(run)
     atomic_write_text(json.dumps({"config": config_to_dict(cfg), "dataset_manifest_sha256": sha,
@@ -281,7 +285,8 @@ def train_stage1(cfg: Stage1Config, dataset, stage0_path: str | Path, out_dir: s
                          "state": {"model": model.state_dict()}}, best_path)
         atomic_save({"kind": "stage1-epoch", "config": identity, "dataset_manifest_sha256": sha,
                      "epoch": epoch, "state": {"model": model.state_dict(), "optimizer": optimizer.state_dict()},
-                     "selection": selection.to_dict(), "log": records, "rng": capture_rng_state()}, last_path)
+                     "selection": selection.to_dict(), "log": records, "rng": capture_rng_state(),
+                     "threads": torch.get_num_threads()}, last_path)
         write_log(run / "log.jsonl", records)
 
     _export_selected(best_path, deploy_path, agent_cfg, cfg, sha, identity["stage0_sha256"])
