@@ -83,3 +83,27 @@ def test_stage0_and_stage1_resume_after_sigkill_bitwise(data_dir):
 
     again = _swarm_train([*stage1_args, "--out", str(root / "killed")])
     assert again.returncode == 0 and "already finished" in again.stdout
+
+
+def test_resume_state_is_repeatable_and_a_thread_change_is_reported(data_dir):
+    """Two identical runs save the same RNG state in their resume file (the global RNGs are seeded
+    from the run seed); a resume at another thread count warns; a dead writer's temp file goes."""
+    root, data = data_dir, str(data_dir / "data")
+    args = ["stage0", "--preset", "smoke", "--data", data, "--seed", "5", *TINY, "--set", "epochs=2"]
+    first = _swarm_train([*args, "--out", str(root / "rng_a"), "--threads", "1"])
+    second = _swarm_train([*args, "--out", str(root / "rng_b"), "--threads", "1"])
+    assert first.returncode == second.returncode == 0, first.stderr + second.stderr
+    a = torch.load(root / "rng_a" / "stage0_last.pt", weights_only=False)
+    b = torch.load(root / "rng_b" / "stage0_last.pt", weights_only=False)
+    assert torch.equal(a["rng"]["torch"], b["rng"]["torch"]) and a["rng"]["python"] == b["rng"]["python"]
+    assert a["threads"] == 1 and all(record["threads"] == 1 for record in _log(root / "rng_a" / "stage0_log.jsonl"))
+
+    killed = root / "threads"
+    assert _swarm_train([*args, "--out", str(killed), "--threads", "1"], kill_at="1:1").returncode == -signal.SIGKILL
+    stale = killed / ".stage0.pt.dead.tmp"  # what a writer killed mid-save leaves
+    stale.write_bytes(b"partial")
+    resumed = _swarm_train([*args, "--out", str(killed), "--threads", "2"])
+    assert resumed.returncode == 0, resumed.stderr
+    assert "ran at 1 torch thread(s), this resume at 2" in resumed.stderr
+    assert not stale.exists()
+    assert [r["threads"] for r in _log(killed / "stage0_log.jsonl")] == [1, 2]
