@@ -20,6 +20,7 @@ from training.eval.cohort import ScoredRun, summarise_runs
 from training.eval.pipeline import EvalConfig, make_draws, preset, score_run
 from training.eval.probes import RidgeStats, fit_ridge
 from training.eval.statistics import bootstrap_mean_ci, paired_effect, sign_flip_p_value
+from test_eval_endpoints import Meta, Pred  # the episode metadata / prediction stand-ins
 
 TASKS = ("flocking", "formation", "coverage")
 SCALES = np.array([1, 1, 1, 0.25, 1, 1, 0.25, 0.1, 0.5, 1.0])
@@ -75,22 +76,6 @@ def ref_percentile_bootstrap(values, n=200_000, conf=0.95, seed=123):
 
 
 # ---------------------------------------------------------------- a deliberately uneven source
-
-
-@dataclass(frozen=True)
-class Meta:
-    index: int
-    task: str
-    n_robots: int
-
-
-@dataclass
-class Pred:
-    z_hat: np.ndarray
-    h: np.ndarray
-    active: np.ndarray
-    labels: np.ndarray
-    task: str
 
 
 class UnevenSource:
