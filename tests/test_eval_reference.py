@@ -171,8 +171,9 @@ def ref_run(source, cfg):
 
 
 def test_auc_weights_are_the_log_budget_span_normalised_trapezoid():
-    for cfg in (preset("paper"), preset("smoke")):
+    for cfg in (preset("paper"), preset("smoke"), EvalConfig(budgets=(6, 12, 36)), EvalConfig(budgets=(3, 5, 8, 30))):
         np.testing.assert_allclose(cfg.auc_weights, ref_log_trapezoid_weights(cfg.budgets), atol=1e-12)
+    assert EvalConfig().auc_weights == (0.25, 0.5, 0.25)  # exactly: the committed reports' weights
 
 
 def test_ridge_probe_matches_an_svd_reference_with_large_offsets():

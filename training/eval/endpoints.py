@@ -13,6 +13,7 @@ get no extra weight).  The per-quantity breakdown is the same formula without th
 
 from __future__ import annotations
 
+import math
 from typing import Sequence
 
 import numpy as np
@@ -75,6 +76,22 @@ def scaled_label_variance(labels: np.ndarray, scales: np.ndarray) -> np.ndarray:
     if labels.ndim != 2 or labels.shape[0] == 0:
         raise ValueError(f"need labels [W, Q] with W > 0, got shape {labels.shape}")
     return (labels / np.asarray(scales, dtype=np.float64)).var(axis=0)
+
+
+def log_budget_weights(budgets: Sequence[int]) -> tuple[float, ...]:
+    """AUC weights of the log-budget-span-normalised trapezoid: on x = log(budget), each gap
+    x_{k+1} - x_k gives half its width to both ends, divided by the span. Gaps are taken as
+    log(b_{k+1} / b_k) and the span as their sum, so budgets with equal ratios (6 / 12 / 24,
+    2 / 4 / 8) give exactly (0.25, 0.5, 0.25). One budget: weight 1."""
+    if len(budgets) == 1:
+        return (1.0,)
+    gaps = [math.log(hi / lo) for lo, hi in zip(budgets[:-1], budgets[1:])]
+    span = sum(gaps)
+    weights = [0.0] * len(budgets)
+    for k, gap in enumerate(gaps):
+        weights[k] += gap / 2 / span
+        weights[k + 1] += gap / 2 / span
+    return tuple(weights)
 
 
 def budget_auc(errors_by_budget: np.ndarray, weights: Sequence[float] = BUDGET_AUC_WEIGHTS) -> np.ndarray:

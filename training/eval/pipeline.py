@@ -27,7 +27,7 @@ from typing import Any, Callable, Protocol, Sequence
 import numpy as np
 
 from training.eval.budgets import LabelDraw, draw_label_subsets, union_of_draws
-from training.eval.endpoints import episode_endpoints
+from training.eval.endpoints import episode_endpoints, log_budget_weights
 from training.eval.feature_maps import PROBE_FEATURES, RandomFourierFitter, RandomFourierMap
 from training.eval.probes import RidgeStats, episode_stats, fit_ridge
 
@@ -57,7 +57,7 @@ class EvalConfig:
 
     ridge_alpha: float = 1e-3
     budgets: tuple[int, ...] = (6, 12, 24)
-    auc_weights: tuple[float, ...] = (0.25, 0.5, 0.25)
+    auc_weights: tuple[float, ...] | None = None  # None: the log-budget trapezoid of ``budgets``
     n_draws: int = 5
     draw_seed: int = 0
     label_split: str = "train"
@@ -77,14 +77,16 @@ class EvalConfig:
             raise EvalConfigError(f"ridge_alpha must be > 0, got {self.ridge_alpha}")
         for value in self.budgets:
             _check_integer("budgets", value)
+        if not self.budgets or list(self.budgets) != sorted(set(self.budgets)) or min(self.budgets) < 1:
+            raise EvalConfigError(f"budgets must be increasing positive integers, got {list(self.budgets)}")
+        if self.auc_weights is None:  # the paper's AUC for whatever budgets are set
+            object.__setattr__(self, "auc_weights", log_budget_weights(self.budgets))
         for value in self.auc_weights:
             _check_number("auc_weights", value)
             if value < 0:
                 raise EvalConfigError(f"auc_weights must be >= 0, got {list(self.auc_weights)}")
         if len(self.budgets) != len(self.auc_weights) or not np.isclose(sum(self.auc_weights), 1.0):
             raise EvalConfigError("need one AUC weight per budget, summing to 1")
-        if not self.budgets or list(self.budgets) != sorted(set(self.budgets)) or min(self.budgets) < 1:
-            raise EvalConfigError(f"budgets must be increasing positive integers, got {list(self.budgets)}")
         for key in ("n_draws", "window_stride", "n_bootstrap", "fourier_features"):
             _check_integer(key, getattr(self, key), minimum=1)
         for key in ("draw_seed", "stats_seed", "fourier_seed"):
