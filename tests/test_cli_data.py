@@ -41,6 +41,10 @@ def test_console_script_bad_flags_exit_2_with_one_line(args, fragment):
     (["--size-ood-sizes", "36,x"], "comma-separated integers"),
     (["--pointmass", "novalue"], "expected KEY=VALUE"),
     (["--train-episodes", "7", "--dry-run"], "cannot be stratified"),
+    # a task list that breaks several splits names every one of them, with a count that works
+    (["--preset", "smoke", "--tasks", "flocking,formation", "--dry-run"],
+     "model_selection: 6 episodes cannot be stratified over 2 tasks x 2 sizes = 4 strata (use a multiple of 4, "
+     "e.g. 8); id_test: 6"),
     (["--splits", "train,test", "--dry-run"], "unknown split(s) test"),
     (["--preset", "smoke"], "--out DIR is required"),
 ])

@@ -52,12 +52,19 @@ class SplitSpec:
                 raise ConfigError(f"split {self.name}: every size must be an integer >= 2, got {n!r}")
         if not isinstance(self.episodes, int) or isinstance(self.episodes, bool) or self.episodes < 1:
             raise ConfigError(f"split {self.name}: episodes must be a positive integer, got {self.episodes!r}")
+        problem = self.stratification_problem(n_tasks)
+        if problem:
+            raise ConfigError(f"split {problem}")
+
+    def stratification_problem(self, n_tasks: int) -> str | None:
+        """``"NAME: E episodes cannot be stratified ..."`` if ``episodes`` is not a multiple of
+        tasks x sizes, else None."""
         strata = n_tasks * len(self.sizes)
-        if self.episodes % strata:
-            raise ConfigError(
-                f"split {self.name}: {self.episodes} episodes cannot be stratified over "
-                f"{n_tasks} tasks x {len(self.sizes)} sizes = {strata} strata (use a multiple of {strata})"
-            )
+        if self.episodes % strata == 0:
+            return None
+        nearest = max(strata, round(self.episodes / strata) * strata)
+        return (f"{self.name}: {self.episodes} episodes cannot be stratified over {n_tasks} tasks x "
+                f"{len(self.sizes)} sizes = {strata} strata (use a multiple of {strata}, e.g. {nearest})")
 
 
 def _episodes_per_group(spec: SplitSpec, n_tasks: int) -> int:
@@ -103,6 +110,12 @@ class DataConfig:
         names = [s.name for s in self.splits]
         if len(set(names)) != len(names):
             raise ConfigError(f"split names must be distinct, got {names}")
+        # Every split that cannot be stratified in one message (a new task list breaks them all).
+        countable = [spec for spec in self.splits
+                     if isinstance(spec.episodes, int) and not isinstance(spec.episodes, bool) and spec.sizes]
+        unstratified = [problem for spec in countable if (problem := spec.stratification_problem(len(self.tasks)))]
+        if len(unstratified) > 1:
+            raise ConfigError("splits " + "; ".join(unstratified))
         for spec in self.splits:
             spec.validate(len(self.tasks))
         for key in ("steps", "process_noise"):
