@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import contextlib
 import os
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
 from physics_server.collective import QUANTITY_NAMES
 from swarm_runtime import codec
+from swarm_runtime.config import FaultConfig
 from swarm_runtime.record import RunRecord
 
 _Q = {name: i for i, name in enumerate(QUANTITY_NAMES)}
@@ -108,6 +110,7 @@ def summarize(rec: RunRecord) -> dict:
     recorded = int(rec.predicted[..., reporting].sum()) if reporting else 0
     summary = {
         "run_id": cfg.run_id, "robots": cfg.robots, "faults": cfg.faults, "clock": cfg.clock,
+        "fault_overrides": _fault_overrides(cfg), "task": cfg.task, "graph": cfg.graph, "controller": cfg.controller,
         "episodes_completed": len(srv.get("episodes_done", [])), "episodes": episodes,
         "messages": dict(totals, sent=sent, rejected=sum(rejected.values()), rejected_by_reason=rejected,
                          predictions_rejected=rec.pred_rejected),
@@ -130,9 +133,18 @@ def summarize(rec: RunRecord) -> dict:
     return summary
 
 
+def _fault_overrides(cfg) -> dict:
+    """The fault parameters that flags set away from the ``--faults`` preset's values."""
+    preset = asdict(FaultConfig.preset(cfg.faults))
+    return {k: v for k, v in asdict(cfg.fault).items() if preset[k] != v}
+
+
 def format_summary(s: dict) -> str:
     """Human-readable multi-line summary."""
-    lines = [f"run {s['run_id']}: {s['robots']} robots, faults={s['faults']}, clock={s['clock']}, "
+    overrides = s.get("fault_overrides") or {}
+    faults = s["faults"] + (" (" + ", ".join(f"{k}={v}" for k, v in overrides.items()) + ")" if overrides else "")
+    world = f"task={s['task']}, graph={s['graph']}, controller={s['controller']}, " if "task" in s else ""
+    lines = [f"run {s['run_id']}: {s['robots']} robots, {world}faults={faults}, clock={s['clock']}, "
              f"{s['episodes_completed']} episode(s) completed"]
     for ep in s["episodes"]:
         lines.append(f"  episode {ep['episode']}: utility {ep['utility']:+.3f}  task {ep['task_score']:.3f}  "
