@@ -74,3 +74,15 @@ def test_inbox_keeps_newest_released_and_counts():
     assert used == [] and not zero.any()
     box.offer(1, 2, h(2), 10, current_step=9)
     assert box.stats[1].late == 1 and box.stats[1].delivered == 3
+
+
+def test_summary_names_the_fault_parameters_flags_changed():
+    from dataclasses import replace
+
+    from swarm_runtime.config import FaultConfig, RunConfig
+    from swarm_runtime.stats import _fault_overrides
+
+    preset = FaultConfig.preset("combined")
+    assert _fault_overrides(RunConfig(robots=5, faults="combined", fault=preset)) == {}
+    changed = RunConfig(robots=5, faults="combined", fault=replace(preset, loss_prob=0.3, burst=True))
+    assert _fault_overrides(changed) == {"loss_prob": 0.3, "burst": True}

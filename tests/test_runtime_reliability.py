@@ -32,6 +32,7 @@ def test_killed_robot_and_robot_that_never_starts(swarm):
     assert s["episodes_completed"] == 1
     assert list(s["dead_robots"]) == ["2"] and s["never_started"] == [5]
     assert "never started: [5]" in out and "died" in out
+    assert "task=flocking, graph=small_world, controller=nominal, faults=clean, clock=lockstep" in out
     ep = load_record(run.out).episodes[0]
     assert ep["positions"].shape[0] == 31
     assert not ep["active"][-1, 2] and not ep["active"][-1, 5] and ep["active"][-1, [0, 1, 3, 4]].all()
