@@ -121,6 +121,11 @@ def summarize(rec: RunRecord) -> dict:
                               "p99": float(np.percentile(lat, 99)) if lat.size else None,
                               "samples": int(lat.size)},
         "lockstep_wait_timeouts": wait_timeouts,
+        # Same seed -> same record holds for lockstep runs in which no deadline passed and nobody
+        # died or failed to start (--absent robots are chosen, not timed): those depend on timing.
+        "repeatable": (cfg.clock == "lockstep" and wait_timeouts == 0 and not srv.get("missing_commands", 0)
+                       and not srv.get("deaths") and not set(srv.get("never_started", [])) - set(cfg.absent)
+                       and not srv.get("aborted")),
         "real_time_factor": srv.get("real_time_factor"),
         "wall_s": srv.get("wall_s"), "startup_s": srv.get("startup_s"),
         "late_command_share": srv.get("missing_commands", 0) / expected if expected else None,
@@ -175,8 +180,9 @@ def format_summary(s: dict) -> str:
     else:
         missing = (f", commands missing at the deadline {cmd['missing']} of {cmd['expected']}"
                    if cmd.get("missing") else "")
+        timing = "" if s.get("repeatable", True) else " (not repeatable: the record depends on timing, not only on the seed)"
         lines.append(f"  lockstep speed {'n/a' if rtf is None else f'{rtf:.2f}x'} real time, "
-                     f"wait timeouts {s['lockstep_wait_timeouts']}{missing}")
+                     f"wait timeouts {s['lockstep_wait_timeouts']}{missing}{timing}")
     if s["aborted"]:
         lines.append(f"  run aborted: {s['aborted']}")
     if s["dead_robots"]:

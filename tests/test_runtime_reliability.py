@@ -33,6 +33,7 @@ def test_killed_robot_and_robot_that_never_starts(swarm):
     assert list(s["dead_robots"]) == ["2"] and s["never_started"] == [5]
     assert "never started: [5]" in out and "died" in out
     assert "task=flocking, graph=small_world, controller=nominal, faults=clean, clock=lockstep" in out
+    assert s["repeatable"] is False and "not repeatable" in out  # when the robot died is timing
     ep = load_record(run.out).episodes[0]
     assert ep["positions"].shape[0] == 31
     assert not ep["active"][-1, 2] and not ep["active"][-1, 5] and ep["active"][-1, [0, 1, 3, 4]].all()
@@ -114,7 +115,7 @@ def test_lockstep_same_seed_identical_records_and_no_cross_talk(swarm):
     assert scheduled.sum() > 0 and (~scheduled).sum() > 0  # combined faults: some skipped steps
     for r in runs:
         s = r.summary()
-        assert s["lockstep_wait_timeouts"] == 0
+        assert s["lockstep_wait_timeouts"] == 0 and s["repeatable"] is True
         assert s["messages"]["rejected"] == 0  # nothing of the other run got through
         assert s["messages"]["dropped"] > 0
 
