@@ -15,8 +15,6 @@ import time
 from dataclasses import fields
 from pathlib import Path
 
-from physics_server.graphs import GRAPHS
-from physics_server.tasks import TASK_NAMES
 from swarm_runtime.config import CLOCKS, CONTROLLERS, FAULT_PRESETS, FaultConfig, RunConfig
 from swarm_runtime.launcher import Launcher, _port_open, stop_processes
 
@@ -29,6 +27,10 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     """The `swarm-run` command line."""
+    # The registries import scipy (~0.5 s): here, inside main's Ctrl-C handling, not at import.
+    from physics_server.graphs import GRAPHS
+    from physics_server.tasks import TASK_NAMES
+
     p = _Parser(prog="swarm-run", description="Run a CS-JEPA swarm on the Zenoh bus.")
     p.add_argument("--robots", type=int, default=16)
     p.add_argument("--faults", choices=FAULT_PRESETS, default="combined")
