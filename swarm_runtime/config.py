@@ -131,6 +131,11 @@ class RunConfig:
             raise ValueError(f"unknown clock {self.clock!r}; choose one of {', '.join(CLOCKS)}")
         if self.controller not in CONTROLLERS:
             raise ValueError(f"unknown controller {self.controller!r}; choose one of {', '.join(CONTROLLERS)}")
+        from physics_server.graphs import get_graph  # the world's registries (they import scipy)
+        from physics_server.tasks import get_task
+
+        get_task(self.task)  # unknown names -> ValueError listing the known ones
+        get_graph(self.graph)
         # Upper bounds keep the run record loadable (load_record holds [E, T, N, 2, 17, 65] floats).
         if not 1 <= self.episodes <= MAX_EPISODES:
             raise ValueError(f"--episodes {self.episodes} must lie in [1, {MAX_EPISODES}]")

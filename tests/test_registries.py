@@ -263,3 +263,13 @@ def test_fault_preset_behaviour_matches_the_docs(name):
         assert abs(skips.mean() - doc["skip"]) < 0.01, skips.mean()  # std ~0.001
     else:
         assert not phases.any() and not skips.any()
+
+
+def test_run_config_accepts_exactly_the_registered_tasks_and_graphs():
+    for task in TASKS:
+        for graph in GRAPHS:
+            RunConfig(robots=6, task=task, graph=graph)
+    with pytest.raises(ValueError, match="unknown task 'nope'"):
+        RunConfig(robots=6, task="nope")
+    with pytest.raises(ValueError, match="unknown graph 'nope'"):
+        RunConfig(robots=6, graph="nope")
