@@ -166,10 +166,8 @@ def _check_engine_config(cfg: RunConfig) -> None:
     try:
         EngineConfig(n_robots=cfg.robots, task=cfg.task, graph=cfg.graph, seed=cfg.seed,
                      control_hz=int(round(cfg.ticks_per_step / 0.1)), gui=cfg.gui)
-    except ValueError as exc:
-        if cfg.graph in GRAPHS:  # e.g. too few robots for the graph: say which graph (often the default)
-            raise ValueError(f"--graph {cfg.graph} with --robots {cfg.robots}: {exc}") from None
-        raise
+    except ValueError as exc:  # e.g. too few robots for the graph: name the world (often the defaults)
+        raise ValueError(f"--task {cfg.task} --graph {cfg.graph} --robots {cfg.robots}: {exc}") from None
 
 
 def _finish(run_dir: Path, code: int) -> int:

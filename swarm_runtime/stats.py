@@ -146,10 +146,10 @@ def _fault_overrides(cfg) -> dict:
 
 def format_summary(s: dict) -> str:
     """Human-readable multi-line summary."""
-    overrides = s.get("fault_overrides") or {}
+    overrides = s["fault_overrides"]
     faults = s["faults"] + (" (" + ", ".join(f"{k}={v}" for k, v in overrides.items()) + ")" if overrides else "")
-    world = f"task={s['task']}, graph={s['graph']}, controller={s['controller']}, " if "task" in s else ""
-    lines = [f"run {s['run_id']}: {s['robots']} robots, {world}faults={faults}, clock={s['clock']}, "
+    lines = [f"run {s['run_id']}: {s['robots']} robots, task={s['task']}, graph={s['graph']}, "
+             f"controller={s['controller']}, faults={faults}, clock={s['clock']}, "
              f"{s['episodes_completed']} episode(s) completed"]
     for ep in s["episodes"]:
         lines.append(f"  episode {ep['episode']}: utility {ep['utility']:+.3f}  task {ep['task_score']:.3f}  "
@@ -180,7 +180,7 @@ def format_summary(s: dict) -> str:
     else:
         missing = (f", commands missing at the deadline {cmd['missing']} of {cmd['expected']}"
                    if cmd.get("missing") else "")
-        timing = "" if s.get("repeatable", True) else " (not repeatable: the record depends on timing, not only on the seed)"
+        timing = "" if s["repeatable"] else " (not repeatable: the record depends on timing, not only on the seed)"
         lines.append(f"  lockstep speed {'n/a' if rtf is None else f'{rtf:.2f}x'} real time, "
                      f"wait timeouts {s['lockstep_wait_timeouts']}{missing}{timing}")
     if s["aborted"]:

@@ -231,14 +231,14 @@ def label_efficiency(args: argparse.Namespace, say: Callable[[str], None]) -> in
                            "stage0_seed": args.stage0_seed}, seeds)
     log = lambda row: _log_timing(root, row)  # noqa: E731
     quiet = ["--no-progress"] if args.no_progress else []
+    alone = ["--threads", str(_threads_per_run(1))]  # a step run in this process, one at a time
     steps: list[tuple[str, bool, Callable[[], int]]] = [
         ("dataset", (data / "manifest.json").is_file(),
          lambda: cli_data.main(["--preset", args.preset, "--out", str(data), "--seed", str(args.data_seed),
                                 *(["--force"] if data.exists() else []), *quiet])),
         ("stage 0", (stage0_dir / "stage0.pt").is_file(),
          lambda: cli_train.main(["stage0", "--preset", args.preset, "--data", str(data), "--out",
-                                 str(stage0_dir), "--seed", str(args.stage0_seed), "--threads",
-                                 str(_threads_per_run(1)), *quiet])),
+                                 str(stage0_dir), "--seed", str(args.stage0_seed), *alone, *quiet])),
     ]
     training: list[tuple[str, bool, list[str], Path]] = []  # name, finished, swarm-train argv, run folder
     for seed in seeds:
@@ -249,8 +249,7 @@ def label_efficiency(args: argparse.Namespace, say: Callable[[str], None]) -> in
                               str(stage0_dir / "stage0.pt"), "--method", method, "--seed", str(seed),
                               "--out", str(out)], out))
     if args.jobs == 1:
-        threads = ["--threads", str(_threads_per_run(1))]  # explicit, as for the parallel children
-        steps += [(name, done, lambda argv=argv: cli_train.main([*argv, *threads, *quiet]))
+        steps += [(name, done, lambda argv=argv: cli_train.main([*argv, *alone, *quiet]))
                   for name, done, argv, _ in training]
     runs = [run_dir(root, m, s) for s in seeds for m in METHODS]
     total = len(steps) + (len(training) if args.jobs > 1 else 0) + 1

@@ -37,8 +37,8 @@ class SplitSpec:
     sizes: tuple[int, ...]
     episodes: int
 
-    def validate(self, n_tasks: int) -> None:
-        """Raise ConfigError (one line) if this split cannot be stratified or is malformed."""
+    def validate_fields(self) -> None:
+        """Raise ConfigError (one line) if a field is malformed (stratification: see below)."""
         if self.name not in SPLIT_NAMES:
             raise ConfigError(f"unknown split name {self.name!r} (expected one of {', '.join(SPLIT_NAMES)})")
         if not self.graph or not isinstance(self.graph, str):
@@ -52,9 +52,6 @@ class SplitSpec:
                 raise ConfigError(f"split {self.name}: every size must be an integer >= 2, got {n!r}")
         if not isinstance(self.episodes, int) or isinstance(self.episodes, bool) or self.episodes < 1:
             raise ConfigError(f"split {self.name}: episodes must be a positive integer, got {self.episodes!r}")
-        problem = self.stratification_problem(n_tasks)
-        if problem:
-            raise ConfigError(f"split {problem}")
 
     def stratification_problem(self, n_tasks: int) -> str | None:
         """``"NAME: E episodes cannot be stratified ..."`` if ``episodes`` is not a multiple of
@@ -110,14 +107,12 @@ class DataConfig:
         names = [s.name for s in self.splits]
         if len(set(names)) != len(names):
             raise ConfigError(f"split names must be distinct, got {names}")
-        # Every split that cannot be stratified in one message (a new task list breaks them all).
-        countable = [spec for spec in self.splits
-                     if isinstance(spec.episodes, int) and not isinstance(spec.episodes, bool) and spec.sizes]
-        unstratified = [problem for spec in countable if (problem := spec.stratification_problem(len(self.tasks)))]
-        if len(unstratified) > 1:
-            raise ConfigError("splits " + "; ".join(unstratified))
         for spec in self.splits:
-            spec.validate(len(self.tasks))
+            spec.validate_fields()
+        # Every split that cannot be stratified in one message (a new task list breaks them all).
+        unstratified = [problem for spec in self.splits if (problem := spec.stratification_problem(len(self.tasks)))]
+        if unstratified:
+            raise ConfigError(("split " if len(unstratified) == 1 else "splits ") + "; ".join(unstratified))
         for key in ("steps", "process_noise"):
             if key in self.pointmass:
                 raise ConfigError(f"pointmass override {key!r} duplicates the DataConfig field; set {key} directly")

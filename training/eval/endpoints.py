@@ -18,7 +18,6 @@ from typing import Sequence
 
 import numpy as np
 
-BUDGET_AUC_WEIGHTS = (0.25, 0.5, 0.25)  # log-budget-span-normalised trapezoid over 6 / 12 / 24
 
 
 def window_endpoints(
@@ -92,6 +91,9 @@ def log_budget_weights(budgets: Sequence[int]) -> tuple[float, ...]:
         weights[k] += gap / 2 / span
         weights[k + 1] += gap / 2 / span
     return tuple(weights)
+
+
+BUDGET_AUC_WEIGHTS = log_budget_weights((6, 12, 24))  # (0.25, 0.5, 0.25), the paper's budgets
 
 
 def budget_auc(errors_by_budget: np.ndarray, weights: Sequence[float] = BUDGET_AUC_WEIGHTS) -> np.ndarray:
