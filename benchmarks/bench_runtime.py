@@ -91,12 +91,17 @@ def cpu_by_role(out: Path, per_pid: dict[int, float]) -> dict[str, float]:
     return roles
 
 
+SWARM_RUN = ("-m", "swarm_runtime.run_cli")
+"""How ``run_swarm`` starts `swarm-run` (python arguments before the flags)."""
+
+
 def run_swarm(out: Path, robots: int, clock: str, steps: int, faults: str = "combined", *,
-              cpu: bool = False) -> dict:
+              cpu: bool = False, entry: tuple[str, ...] = SWARM_RUN) -> dict:
     """One `swarm-run` in a subprocess (its own session); returns summary, server and launch figures,
-    and with ``cpu`` the steady-state CPU per model step by role (``cpu_per_step``, seconds)."""
+    and with ``cpu`` the steady-state CPU per model step by role (``cpu_per_step``, seconds).
+    ``entry``: the python arguments that start it (another script taking swarm-run's flags)."""
     env = dict(os.environ, SWARM_RUN_MEASURE_PSS="1")
-    cmd = [sys.executable, "-m", "swarm_runtime.run_cli", "--robots", str(robots), "--faults", faults,
+    cmd = [sys.executable, *entry, "--robots", str(robots), "--faults", faults,
            "--clock", clock, "--steps", str(steps), "--out", str(out), "--quiet", "--startup-timeout", "60"]
     t0 = time.monotonic()
     with tempfile.TemporaryFile("w+") as errors:
