@@ -67,6 +67,10 @@ def test_bad_values_exit_2_with_one_line_before_writing(tmp_path, capsys, args, 
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and fragment in err[0], err
     assert list(tmp_path.iterdir()) == []
+    # a dry run refuses the same values, with the same line, instead of printing a plan
+    assert main(["--preset", "smoke", "--dry-run", *args]) == 2
+    out_and_err = capsys.readouterr()
+    assert out_and_err.out == "" and out_and_err.err.strip().splitlines() == err
 
 
 def test_overrides_reach_the_dataset(tmp_path, capsys):

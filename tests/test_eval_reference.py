@@ -276,3 +276,18 @@ def test_bootstrap_resamples_paired_seed_deltas():
     lo, hi = ref_percentile_bootstrap(ref - cand)
     assert eff.ci_low == pytest.approx(lo, abs=0.01) and eff.ci_high == pytest.approx(hi, abs=0.01)
     assert eff.ci_high - eff.ci_low < 0.2  # an unpaired resampling would be ~10x wider here
+
+
+@pytest.mark.parametrize("preset_name", ["paper", "smoke"])
+def test_swarm_eval_budgets_override_re_derives_the_auc_weights(preset_name):
+    # `--set budgets=...` starts from a preset whose weights were derived for its own budgets.
+    from training.cli_eval import build_parser, resolve_config
+
+    cfg = resolve_config(build_parser().parse_args(
+        ["--data", "d", "--runs", "r", "--out", "o", "--preset", preset_name, "--set", "budgets=6,12,36"]))
+    np.testing.assert_allclose(cfg.auc_weights, ref_log_trapezoid_weights((6, 12, 36)), atol=1e-12)
+    assert any(d.startswith("auc_weights =") for d in cfg.protocol_deviations())
+    explicit = resolve_config(build_parser().parse_args(
+        ["--data", "d", "--runs", "r", "--out", "o", "--preset", preset_name,
+         "--set", "budgets=6,12,36", "--set", "auc_weights=0.2,0.3,0.5"]))
+    assert explicit.auc_weights == (0.2, 0.3, 0.5)

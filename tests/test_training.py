@@ -237,6 +237,7 @@ def test_smoke_training_reduces_the_self_supervised_loss(smoke_runs, method):
     assert log[-1]["train_loss"] < log[0]["train_loss"]
     component = "L_CS" if method == "cs-jepa" else "L_FR"
     assert f"train_{component}" in log[0] and "train_L_anchor" in log[0] and "selection_L_anchor" in log[0]
+    assert all(r["threads"] == torch.get_num_threads() for r in log)  # bitwise results depend on it
     # both terms are trained, not just their sum: each beats the initialisation on the selection split
     best = log[result.best_epoch]
     assert best[f"selection_{component}"] < 0.9 * before["target"], (best, before)

@@ -21,7 +21,7 @@ from typing import Any, Sequence
 
 from training.data.config import SPLIT_NAMES, ConfigError, DataConfig, PRESETS, preset
 from training.data.manifest import plan_splits
-from training.data.writer import DestinationError, write_dataset
+from training.data.writer import DestinationError, check_plan, write_dataset
 from training.termination import terminate_as_interrupt
 
 PROG = "swarm-data"
@@ -134,6 +134,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         cfg = config_from_args(args)
         if args.dry_run:
+            check_plan(cfg)  # a dry run refuses what a real run would
             _print_plan(cfg)
             return 0
         if not args.out:

@@ -68,6 +68,7 @@ def resolve_config(args: argparse.Namespace) -> EvalConfig:
     data = preset(args.preset).to_dict()
     if args.stride is not None:
         data["window_stride"] = args.stride
+    overridden = set()
     for item in args.overrides:
         key, sep, raw = item.partition("=")
         key = key.strip()
@@ -83,6 +84,10 @@ def resolve_config(args: argparse.Namespace) -> EvalConfig:
                 data[key] = type(default)(raw)
         except ValueError:
             raise EvalConfigError(f"--set {key}: cannot parse {raw!r}") from None
+        overridden.add(key)
+    if "budgets" in overridden and "auc_weights" not in overridden:
+        # The preset's weights were derived from its own budgets: derive them again for the new ones.
+        data["auc_weights"] = None
     return EvalConfig.from_dict(data)
 
 

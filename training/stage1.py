@@ -315,6 +315,7 @@ def _epoch_record(cfg: Stage1Config, epoch: int, sums: dict[str, float], n_windo
         "weight_decay": optimizer.param_groups[0]["weight_decay"],
         "lr": optimizer.param_groups[0]["lr"],
         "windows": n_windows,
+        "threads": torch.get_num_threads(),  # float32 reductions, hence bitwise results, depend on it
         "seconds": round(seconds, 3),
     }
 

@@ -151,15 +151,12 @@ def write_dataset(
     if not out.name:
         raise DestinationError(f"output path {out} has no folder name; pick a folder like {out / 'data'}")
     check_destination(out, force)  # fail fast, before spending time simulating
-    check_registries(cfg)
-    pm_cfg = resolve_pointmass_config(cfg)
     simulate_batch = None
     if simulate is None:
         # One call per (split, task, N) group with one Generator per episode: rows are bit-identical
         # to per-episode calls (tested in physics_server) and ~3x cheaper.
         from physics_server.pointmass import simulate, simulate_episodes as simulate_batch
-    plan = plan_splits(cfg)
-    _preflight(pm_cfg, plan, simulate)
+    pm_cfg, plan = check_plan(cfg, simulate)
 
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -173,6 +170,20 @@ def write_dataset(
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return manifest
+
+
+def check_plan(cfg: DataConfig, simulate: SimulateFn | None = None) -> tuple[Any, dict[str, list[PlannedGroup]]]:
+    """Everything ``write_dataset`` checks before it simulates, the destination aside (so
+    ``--dry-run`` refuses what a real run would): fields, task and graph names, point-mass
+    overrides and the simulator's own limits. Returns the point-mass config and the plan."""
+    cfg.validate()
+    check_registries(cfg)
+    pm_cfg = resolve_pointmass_config(cfg)
+    if simulate is None:
+        from physics_server.pointmass import simulate
+    plan = plan_splits(cfg)
+    _preflight(pm_cfg, plan, simulate)
+    return pm_cfg, plan
 
 
 def _preflight(pm_cfg: Any, plan: dict[str, list[PlannedGroup]], simulate: SimulateFn) -> None:
