@@ -53,8 +53,9 @@ def initialize_parameters_(module: nn.Module, generator: torch.Generator) -> Non
 class Agent(nn.Module):
     """Receiver-local CS-JEPA agent. Holds only deployed parameters (encoder, memory, predictor).
 
-    ``seed`` drives a private torch.Generator, so construction never touches the global RNG and
-    two agents built with the same config and seed are bitwise identical.
+    ``seed`` drives a private torch.Generator that overwrites every parameter, so the weights never
+    depend on the global RNG (the nn layers' own default initialisation still draws from it, and is
+    discarded) and two agents built with the same config and seed are bitwise identical.
     """
 
     def __init__(self, cfg: AgentConfig | None = None, *, seed: int = 0) -> None:

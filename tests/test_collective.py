@@ -53,6 +53,9 @@ def test_rotating_ring():
     assert q[Q["angular_momentum"]] == pytest.approx(1.0, abs=1e-5)
     assert q[Q["polarization"]] == pytest.approx(0.0, abs=1e-5)
     assert q[Q["dispersion"]] == pytest.approx(0.2, abs=1e-5)
+    # the milling order parameter is |.|: a clockwise mill is as ordered as a counter-clockwise one
+    q = collective_state(pos, -vel, np.ones(24, bool), _flock_q(24))
+    assert q[Q["angular_momentum"]] == pytest.approx(1.0, abs=1e-5)
 
 
 def test_two_far_clusters():

@@ -21,6 +21,17 @@ def test_decisions_are_pure_and_order_independent():
     assert [other_episode.delivered(0, 1, s) for s in range(200)] != [x for x, _ in fwd]
 
 
+def test_every_link_and_run_seed_has_its_own_schedule():
+    # The stream is drawn from (seed, episode, src, dst): drop any of them and links share losses.
+    cfg = FaultConfig.preset("loss")
+    fm = FaultModel(cfg, 7, 2, 200, 4)
+    schedule = lambda model, src, dst: [model.delivered(src, dst, s) for s in range(200)]  # noqa: E731
+    assert schedule(fm, 0, 1) != schedule(fm, 0, 2)  # another receiver
+    assert schedule(fm, 0, 1) != schedule(fm, 2, 1)  # another sender
+    assert schedule(fm, 0, 1) != schedule(fm, 1, 0)  # the reverse direction
+    assert schedule(fm, 0, 1) != schedule(FaultModel(cfg, 8, 2, 200, 4), 0, 1)  # another run seed
+
+
 def test_presets_rates():
     loss = FaultModel(FaultConfig.preset("loss"), 0, 0, 2000, 4)
     rate = 1 - np.mean([loss.delivered(1, 2, s) for s in range(2000)])
@@ -55,6 +66,9 @@ def test_gilbert_elliott_is_bursty():
     assert 0.15 < rate < 0.25  # stationary bad share 0.05 / 0.25 = 0.2
     p_loss_after_loss = lost[1:][lost[:-1]].mean()
     assert p_loss_after_loss > 0.6  # bursts, unlike Bernoulli(0.2)
+    # the good state loses too (the default ge_loss_good is 0.02): a chain that never leaves it
+    never_bad = FaultConfig(burst=True, ge_p_good_bad=0.0, ge_p_bad_good=1.0, ge_loss_good=0.1, ge_loss_bad=1.0)
+    assert 0.08 < gilbert_elliott_losses(never_bad, np.random.default_rng(0), 20000).mean() < 0.12
 
 
 def test_inbox_keeps_newest_released_and_counts():
@@ -74,6 +88,21 @@ def test_inbox_keeps_newest_released_and_counts():
     assert used == [] and not zero.any()
     box.offer(1, 2, h(2), 10, current_step=9)
     assert box.stats[1].late == 1 and box.stats[1].delivered == 3
+
+
+def test_neighbor_mean_leaves_out_dead_neighbours():
+    box = MemoryInbox(0, FaultModel(FaultConfig(), 0, 0, 20, 4))
+    box.offer(1, 3, np.full(64, 1.0, np.float32), 0, current_step=4)
+    box.offer(2, 3, np.full(64, 5.0, np.float32), 0, current_step=4)
+    mean, used = box.neighbor_mean([1, 2], {1}, current_step=4)  # robot 2 died
+    assert used == [1] and mean[0] == 1.0
+
+
+def test_a_lost_memory_is_counted_as_dropped_only():
+    box = MemoryInbox(0, FaultModel(FaultConfig(loss_prob=1.0), 0, 0, 20, 4))
+    box.offer(1, 3, np.ones(64, np.float32), 0, current_step=4)
+    stats = box.stats[1]
+    assert (stats.received, stats.delivered, stats.dropped) == (1, 0, 1) and not box.holds(1, 3)
 
 
 def test_summary_names_the_fault_parameters_flags_changed():

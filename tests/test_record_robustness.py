@@ -215,3 +215,21 @@ def test_stream_that_is_a_directory_is_skipped(record):
     rec = load_record(record)
     assert not rec.predicted.any() and rec.skipped_files == {"predictions.msgpack": "not a file"}
     assert len(rec.episodes) == EPISODES
+
+
+def test_summary_sums_every_robots_message_counters(record):
+    from swarm_runtime.stats import memory_wire_bytes
+
+    names = ("received", "delivered", "dropped", "late", "used", "ignored")
+    for i in range(ROBOTS):  # robot i: distinct counts per robot and per counter, two links
+        links = {str(j): {name: 10 * i + k + j for k, name in enumerate(names)} for j in (1, 2)}
+        (record / "robots" / f"{i}.json").write_text(json.dumps(
+            {"robot": i, "sent": 7 + i, "model_steps": 9 + i, "links": links}))
+    summary = summarize(load_record(record))
+    messages = summary["messages"]
+    assert messages["sent"] == sum(7 + i for i in range(ROBOTS))
+    assert summary["predictions"]["published"] == sum(9 + i for i in range(ROBOTS))
+    for k, name in enumerate(names):
+        assert messages[name] == sum(10 * i + k + j for i in range(ROBOTS) for j in (1, 2)), name
+    assert summary["payload_bytes_per_edge_per_step"] == pytest.approx(
+        memory_wire_bytes() * messages["sent"] / summary["predictions"]["published"])

@@ -34,13 +34,18 @@ def flocking_commands(view):
     return cmds
 
 
-@pytest.mark.parametrize("bad", [dict(physics_hz=250), dict(control_hz=50), dict(model_dt=0.11),
-                                 dict(model_dt=0.01), dict(graph="nope"), dict(task="nope"),
-                                 dict(graph="small_world"), dict(n_robots=1), dict(n_robots="8"),
-                                 dict(gui=1), dict(altitude_m="high"), dict(physics_hz=240.0)])
-def test_config_rejects_bad_rates_and_names(bad):
-    with pytest.raises(ValueError):
-        EngineConfig(**{"n_robots": 4, **bad})
+@pytest.mark.parametrize("bad, match", [
+    (dict(physics_hz=250), "not a whole multiple of control_hz"), (dict(control_hz=50), "not a whole multiple"),
+    (dict(model_dt=0.11), "whole number of control ticks"), (dict(model_dt=0.01), "whole number of control ticks"),
+    (dict(graph="nope"), "unknown graph"), (dict(task="nope"), "unknown task"),
+    (dict(graph="small_world", n_robots=4), "needs N >= 5"), (dict(n_robots=1), "n_robots must be >= 2"),
+    (dict(n_robots="8"), "n_robots must be int"), (dict(gui=1), "gui must be bool"),
+    (dict(altitude_m="high"), "altitude_m must be float"), (dict(physics_hz=240.0), "physics_hz must be int"),
+])
+def test_config_rejects_bad_rates_and_names(bad, match):
+    EngineConfig(n_robots=8)  # the base is valid, so each case fails for its own reason
+    with pytest.raises(ValueError, match=match):
+        EngineConfig(**{"n_robots": 8, **bad})
 
 
 def test_config_rates_and_unknown_keys():

@@ -243,6 +243,16 @@ def test_smoke_training_reduces_the_self_supervised_loss(smoke_runs, method):
     assert best[f"selection_{component}"] < 0.9 * before["target"], (best, before)
     assert best["selection_L_anchor"] < 0.9 * before["anchor"], (best, before)
     assert result.best_epoch == int(np.argmin([r["selection_loss"] for r in log]))
+    # the logged selection loss is the paper objective (lambda = 2) of best.pt on model_selection
+    best_ckpt = load_checkpoint(result.run_dir / "best.pt", "stage1")
+    selected = Stage1Model(AgentConfig(), method, cfg.seed)
+    selected.load_state_dict(best_ckpt["state"]["model"])
+    selected.eval()
+    with torch.no_grad():
+        recomputed = _selection_loss(selected, dataset, ckpt, cfg)
+    assert cfg.anchor_weight == ObjectiveConfig().anchor_weight == 2.0
+    assert recomputed["total"] == pytest.approx(best_ckpt["selection_loss"], rel=1e-5)
+    assert recomputed["total"] == pytest.approx(best["selection_loss"], rel=1e-5)
     deployed = load_run_agent(result.run_dir)
     assert deployed.deployed_parameter_count() == Agent(AgentConfig()).deployed_parameter_count()
 
