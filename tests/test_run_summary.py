@@ -1,0 +1,180 @@
+"""The run summary, record reader, replay plot, progress line and a robot's stats file, on
+hand-built run records: every figure from the right counter, in the right unit."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from physics_server.engine_record import RECORD_FIELDS
+from swarm_runtime import codec
+from swarm_runtime.config import FaultConfig, RunConfig
+
+
+ROBOTS, STEPS = 3, 4
+
+
+def _episode(active=None) -> dict:
+    rng = np.random.default_rng(0)
+    t, n = STEPS + 1, ROBOTS
+    arrays = {"positions": rng.uniform(0.1, 0.9, (t, n, 2)).astype(np.float32),
+              "velocities": np.zeros((t, n, 2), np.float32), "altitude_m": np.ones((t, n), np.float32),
+              "commands": np.zeros((t, n, 2), np.float32),
+              "active": np.ones((t, n), bool) if active is None else active,
+              "adjacency": np.ones((t, n, n), bool), "task_vectors": np.zeros((t, n, 2), np.float32),
+              "quantities": np.zeros((t, 10), np.float32), "utility": rng.uniform(0, 1, t).astype(np.float32),
+              "targets": np.zeros((n, 2), np.float32)}
+    assert set(arrays) == set(RECORD_FIELDS)
+    return arrays
+
+
+def _record(tmp_path, *, clock="lockstep", absent=(), server=None, robots=None, preds=(), active=None,
+            stream_tail=b""):
+    """preds: (key_sender, sender, episode, step, z_value, active_bit) entries of the stream."""
+    run_dir = tmp_path / "run"
+    cfg = RunConfig(robots=ROBOTS, faults="clean", fault=FaultConfig.preset("clean"), episodes=1, steps=STEPS,
+                    run_id="round3", clock=clock, absent=absent)
+    (run_dir / "episodes").mkdir(parents=True)
+    (run_dir / "config.json").write_text(json.dumps(cfg.to_dict()))
+    np.savez(run_dir / "episodes" / "episode_000.npz", **_episode(active))
+    rh = codec.run_hash(cfg.run_id)
+    with open(run_dir / "predictions.msgpack", "wb") as fh:
+        for key_sender, sender, episode, step, z, bit in preds:
+            obs = np.zeros(codec.OBS_DIM, np.float32)
+            obs[6] = bit
+            payload = codec.encode_prediction(rh, sender, episode, step, np.full(codec.Z_SHAPE, z, np.float32),
+                                              obs, [], [], np.zeros(codec.MEMORY_DIM, np.float32))
+            fh.write(msgpack.packb([key_sender, payload], use_bin_type=True))
+        fh.write(stream_tail)
+    (run_dir / "robots").mkdir()
+    for i in range(ROBOTS):
+        data = {"robot": i, "sent": STEPS, "model_steps": STEPS, "wait_timeouts": 0}
+        data.update((robots or {}).get(i, {}))
+        (run_dir / "robots" / f"{i}.json").write_text(json.dumps(data))
+    srv = {"episodes_done": [0], "missing_commands": 0, "expected_commands": ROBOTS * STEPS, "deaths": {},
+           "never_started": [], "aborted": "", "late_commands": 0,
+           "real_time_factor": 2.0, "real_time_factor_with_resets": 1.5}
+    srv.update(server or {})
+    (run_dir / "server.json").write_text(json.dumps(srv))
+    return run_dir
+
+
+def _summary(run_dir):
+    from swarm_runtime.record import load_record
+    from swarm_runtime.stats import summarize
+
+    return summarize(load_record(run_dir))
+
+
+def test_memory_latency_percentiles_are_in_ms(tmp_path):
+    # p99 computed as p90, or us -> s instead of us -> ms.
+    lat = {0: list(range(1000, 101000, 1000)), 1: [500, 2500], 2: []}
+    s = _summary(_record(tmp_path, robots={i: {"latency_us": v} for i, v in lat.items()}))
+    every = np.array(lat[0] + lat[1], dtype=np.float64) / 1000.0
+    assert s["memory_latency_ms"] == {"p50": pytest.approx(np.percentile(every, 50)),
+                                      "p99": pytest.approx(np.percentile(every, 99)), "samples": 102}
+    assert s["memory_latency_ms"]["p99"] > 98.0  # ms: the largest sample is 100 ms
+
+
+@pytest.mark.parametrize("server, robots, clock, absent, repeatable", [
+    ({}, {}, "lockstep", (), True),
+    ({"missing_commands": 1}, {}, "lockstep", (), False),
+    ({}, {1: {"wait_timeouts": 2}}, "lockstep", (), False),
+    ({"never_started": [2]}, {}, "lockstep", (2,), True),  # --absent is chosen, not timed
+    ({"never_started": [2]}, {}, "lockstep", (), False),
+    ({"deaths": {"1": {"episode": 0, "step": 2}}}, {}, "lockstep", (), False),
+    ({"aborted": "no live robots"}, {}, "lockstep", (), False),
+    ({}, {}, "realtime", (), False),
+])
+def test_repeatable_flag_follows_every_condition(tmp_path, server, robots, clock, absent, repeatable):
+    assert _summary(_record(tmp_path, server=server, robots=robots, clock=clock, absent=absent))["repeatable"] is repeatable
+
+
+def test_summary_timing_fields_come_from_the_right_counters(tmp_path):
+    s = _summary(_record(tmp_path, clock="realtime",
+                         server={"expected_commands": 40, "missing_commands": 4, "late_commands": 1}))
+    assert s["late_command_share"] == pytest.approx(0.1)  # missing / expected, not late / expected
+    assert s["real_time_factor"] == 2.0  # the stepping loops' factor, not the one with resets
+    assert s["commands"] == {"expected": 40, "missing": 4, "late": 1}
+
+
+def test_prediction_dispersion_leaves_out_inactive_robots(tmp_path):
+    # robot 2 is inactive (obs[6] = 0) and predicts something else; the active ones agree.
+    preds = [(i, i, 0, t, 5.0 if i == 2 else 1.0, 0.0 if i == 2 else 1.0) for i in range(ROBOTS) for t in range(STEPS)]
+    s = _summary(_record(tmp_path, preds=preds))
+    assert s["episodes"][0]["prediction_dispersion"] == 0.0
+
+
+def test_predictions_outside_the_run_are_rejected_not_a_crash(tmp_path):
+    # step == T (or episode == E) must be counted as rejected, not index the arrays.
+    from swarm_runtime.record import load_record
+
+    preds = [(0, 0, 0, 0, 1.0, 1.0), (1, 1, 0, STEPS, 1.0, 1.0), (2, 2, 1, 0, 1.0, 1.0), (1, 0, 0, 1, 1.0, 1.0)]
+    rec = load_record(_record(tmp_path, preds=preds))
+    assert rec.pred_rejected == 3  # two out of range, one under another robot's key
+    assert rec.predicted[0].sum() == 1 and rec.predicted[0, 0, 0]
+
+
+def test_a_garbage_tail_keeps_the_complete_predictions(tmp_path):
+    # a tail that is not msgpack at all (0xc1 is never used) ended load_record with an error.
+    from swarm_runtime.record import iter_stream, load_record
+
+    run_dir = _record(tmp_path, preds=[(0, 0, 0, 0, 1.0, 1.0), (1, 1, 0, 1, 1.0, 1.0)], stream_tail=b"\xc1\xc1garbage")
+    assert len(list(iter_stream(run_dir / "predictions.msgpack"))) == 2
+    assert load_record(run_dir).predicted[0].sum() == 2
+
+def test_trajectory_plot_draws_each_robots_path(tmp_path, monkeypatch):
+    # a dead robot's path ends where it died and is dashed; x is x and y is y.
+    import matplotlib.pyplot as plt
+
+    from swarm_runtime.replay import plot_record
+
+    active = np.ones((STEPS + 1, ROBOTS), bool)
+    active[2:, 1] = False  # robot 1 dies after frame 1
+    run_dir = _record(tmp_path, active=active)
+    figures = []
+    monkeypatch.setattr(plt, "close", lambda fig: figures.append(fig))
+    plot_record(run_dir, tmp_path / "plot.png")
+    pos = _episode(active)["positions"]
+    lines = figures[0].axes[0].get_lines()
+    assert len(lines) == 3 * ROBOTS
+    for i in range(ROBOTS):
+        path, start, end = lines[3 * i: 3 * i + 3]
+        last = 2 if i == 1 else STEPS + 1
+        np.testing.assert_allclose(path.get_xdata(), pos[:last, i, 0])
+        np.testing.assert_allclose(path.get_ydata(), pos[:last, i, 1])
+        assert path.get_linestyle() == ("--" if i == 1 else "-")
+        np.testing.assert_allclose([end.get_xdata()[0], end.get_ydata()[0]], pos[last - 1, i])
+        np.testing.assert_allclose([start.get_xdata()[0], start.get_ydata()[0]], pos[0, i])
+
+def test_progress_line_text():
+    # the 1-based episode and sim-time / wall-time speed are checked.
+    from swarm_runtime.launcher import progress_line
+
+    cfg = RunConfig(robots=5, episodes=2, steps=20)
+    msg = {"kind": "step", "episode": 0, "step": 10, "utility": 0.5, "alive": 4, "wall_s": 0.5}
+    assert progress_line(msg, cfg) == "episode 1/2  step 10/20  utility +0.500  alive 4/5  speed 2.00x"
+    assert progress_line({"kind": "wait", "alive": 3}, cfg) == "waiting for robots: 3/5 alive"
+
+
+def test_robot_stats_file_holds_link_counters_and_latencies(tmp_path):
+    # the per-link counters and latency samples a robot writes at exit.
+    from agents.agent import Agent
+    from swarm_runtime.robot import RobotNode
+
+    cfg = RunConfig(robots=3, faults="clean", fault=FaultConfig.preset("clean"), steps=5, run_id="stats")
+    node = RobotNode(0, cfg, port=0, agent=Agent(seed=0), out_dir=tmp_path)
+    node._start_episode(0)
+    node.intake.listen([], [1, 2], -1)
+    h = np.ones(codec.MEMORY_DIM, np.float32)
+    node.intake.file(codec.encode_memory(node.rh, 1, 0, 0, time.time_ns() - 3_000_000, h), 1)  # 3 ms ago
+    node.intake.file(codec.encode_memory(node.rh, 2, 0, 1, time.time_ns(), h), 2)
+    node._write_stats()
+    stats = json.loads((tmp_path / "robots" / "0.json").read_text())
+    assert stats["links"]["1"]["received"] == 1 and stats["links"]["1"]["delivered"] == 1
+    assert stats["links"]["2"]["received"] == 1
+    assert len(stats["latency_us"]) == 2 and 3000 <= stats["latency_us"][0] < 1_000_000
