@@ -13,3 +13,30 @@ def single_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(previous)
+
+
+SMOKE_TINY = dict(max_train_episodes=4, max_selection_episodes=2, batch_size=32)
+"""A few episodes per split and small batches: seconds-long smoke training runs."""
+
+
+@pytest.fixture(scope="session")
+def smoke_data_dir(tmp_path_factory):
+    """The smoke dataset, written once per test session; tests only read it."""
+    from training.data import smoke
+    from training.data.writer import write_dataset
+
+    out = tmp_path_factory.mktemp("smoke_data") / "ds"
+    write_dataset(smoke(), out, progress=False)
+    return out
+
+
+@pytest.fixture(scope="session")
+def smoke_stage0(smoke_data_dir, tmp_path_factory):
+    """(config, dataset, result) of one 1-epoch smoke stage-0 run on ``smoke_data_dir``, once per session."""
+    from training.config import preset
+    from training.data import open_dataset
+    from training.stage0 import train_stage0
+
+    cfg = preset("smoke", "stage0").replace(epochs=1, **SMOKE_TINY)
+    dataset = open_dataset(smoke_data_dir)
+    return cfg, dataset, train_stage0(cfg, dataset, tmp_path_factory.mktemp("smoke_s0") / "s0", progress=False)

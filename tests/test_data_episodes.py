@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,19 +12,12 @@ import pytest
 from training.data import open_dataset, smoke
 from training.data.writer import DestinationError, resolve_pointmass_config, write_dataset
 
-@pytest.fixture(scope="module")
-def data_dir(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("smoke_data") / "ds"
-    write_dataset(smoke(), out, progress=False)
-    return out
-
-
-def test_every_episode_of_a_multi_episode_group_is_its_own_seeded_draw(data_dir):
+def test_every_episode_of_a_multi_episode_group_is_its_own_seeded_draw(smoke_data_dir):
     """Catches a group simulated from one shared Generator, or the wrong row of a group file: every
     row of every two-episode train group equals its own seeded simulation."""
     from physics_server.pointmass import simulate
 
-    split = open_dataset(data_dir).split("train")  # smoke: 2 episodes per (task, N) group
+    split = open_dataset(smoke_data_dir).split("train")  # smoke: 2 episodes per (task, N) group
     pm = resolve_pointmass_config(smoke())
     by_group: dict[tuple[str, int], list[int]] = {}
     for m in split.episodes:

@@ -4,20 +4,11 @@ on, and the reported scales when quantities are excluded."""
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from training.data import open_dataset, smoke
-from training.data.writer import write_dataset
-
-@pytest.fixture(scope="module")
-def data_dir(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("smoke_data") / "ds"
-    write_dataset(smoke(), out, progress=False)
-    return out
-
+from training.data import open_dataset
 
 def test_cache_key_changes_with_the_checkpoint_and_the_draw_seed():
     """A retrained checkpoint, other label draws (seed, count) or another label split never reuse
@@ -55,12 +46,12 @@ def test_random_fourier_standardisation_reads_only_the_label_pool():
 
 
 @pytest.fixture(scope="module")
-def excluded_eval(data_dir, tmp_path_factory):
+def excluded_eval(smoke_data_dir, tmp_path_factory):
     from agents import Agent
     from training import cli_eval
 
     root = tmp_path_factory.mktemp("r2eval")
-    manifest = open_dataset(data_dir).manifest_sha256
+    manifest = open_dataset(smoke_data_dir).manifest_sha256
     runs = []
     for method in ("cs-jepa", "future-recon"):
         run = root / "runs" / f"{method}-seed0"
@@ -71,7 +62,7 @@ def excluded_eval(data_dir, tmp_path_factory):
                                                      "stage0_sha256": "a" * 64}))
         runs.append(str(run))
     out = root / "eval"
-    assert cli_eval.main(["--data", str(data_dir), "--runs", *runs, "--out", str(out), "--preset", "smoke",
+    assert cli_eval.main(["--data", str(smoke_data_dir), "--runs", *runs, "--out", str(out), "--preset", "smoke",
                           "--no-progress", "--set", "families=id_test",
                           "--set", "exclude_quantities=cluster_count"]) == 0
     return json.loads((out / "results.json").read_text())

@@ -5,23 +5,10 @@ from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-
-from training.data import open_dataset, smoke
-from training.data.writer import write_dataset
-
-SMOKE_TINY = dict(max_train_episodes=4, max_selection_episodes=2, batch_size=32)
-
-
-@pytest.fixture(scope="module")
-def data_dir(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("smoke_data") / "ds"
-    write_dataset(smoke(), out, progress=False)
-    return out
 
 
 def test_ema_momentum_is_cosine_annealed_from_0_99_to_0_999():
@@ -39,25 +26,14 @@ def test_ema_momentum_is_cosine_annealed_from_0_99_to_0_999():
         assert all(a <= b for a, b in zip(values, values[1:]))
 
 
-@pytest.fixture(scope="module")
-def stage0_run(data_dir, tmp_path_factory):
-    from training.config import preset
-    from training.stage0 import train_stage0
-
-    cfg = preset("smoke", "stage0").replace(epochs=1, **SMOKE_TINY)
-    dataset = open_dataset(data_dir)
-    result = train_stage0(cfg, dataset, tmp_path_factory.mktemp("r2s0") / "s0", progress=False)
-    return cfg, dataset, result
-
-
-def test_stage0_checkpoint_holds_the_ema_target_and_the_online_encoder(stage0_run):
+def test_stage0_checkpoint_holds_the_ema_target_and_the_online_encoder(smoke_stage0):
     """stage0.pt holds the EMA target (which moved, and is not the online encoder) and the online
     encoder, exactly as trained."""
     from agents import AgentConfig
     from training.checkpointing import load_checkpoint
     from training.stage0 import Stage0Model
 
-    cfg, _, result = stage0_run
+    cfg, _, result = smoke_stage0
     saved = load_checkpoint(result.checkpoint, "stage0")["state"]
     model_state = load_checkpoint(result.run_dir / "stage0_last.pt", "stage0-epoch")["state"]["model"]
     initial = Stage0Model(AgentConfig(horizons=tuple(cfg.horizons)), cfg.seed).target_encoder.state_dict()
@@ -72,13 +48,13 @@ def test_stage0_checkpoint_holds_the_ema_target_and_the_online_encoder(stage0_ru
     assert moved_from_online, "the target encoder is the online encoder"
 
 
-def test_stage0_loss_includes_the_weighted_covariance_term(stage0_run):
+def test_stage0_loss_includes_the_weighted_covariance_term(smoke_stage0):
     """The optimised total includes the weighted VICReg variance and covariance terms."""
     from agents import AgentConfig
     from training.stage0 import Stage0Model, batch_losses, covariance_penalty
     from training.windows import build_window_set, split_episodes
 
-    cfg, dataset, _ = stage0_run
+    cfg, dataset, _ = smoke_stage0
     windows = build_window_set(split_episodes(dataset.split("train"), 2), lambda ep, obs: {"obs": obs},
                                cfg.context, cfg.horizons)
     n, group = next(iter(windows.groups.items()))
@@ -94,7 +70,7 @@ def test_stage0_loss_includes_the_weighted_covariance_term(stage0_run):
     assert float(covariance_penalty(emb)) == pytest.approx(2 * 0.5 ** 2 / 2)
 
 
-def test_logged_collapse_metrics_are_those_of_the_saved_encoders(stage0_run):
+def test_logged_collapse_metrics_are_those_of_the_saved_encoders(smoke_stage0):
     """online_* must be measured on the online (context) encoder, target_* on the EMA target,
     both recomputed from the saved weights."""
     from agents import AgentConfig
@@ -102,7 +78,7 @@ def test_logged_collapse_metrics_are_those_of_the_saved_encoders(stage0_run):
     from training.stage0 import Stage0Model
     from training.windows import build_window_set, split_episodes
 
-    cfg, dataset, result = stage0_run
+    cfg, dataset, result = smoke_stage0
     record = [json.loads(line) for line in (result.run_dir / "stage0_log.jsonl").read_text().splitlines()][-1]
     from training.checkpointing import load_checkpoint
     saved = load_checkpoint(result.checkpoint, "stage0")["state"]

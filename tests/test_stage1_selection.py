@@ -14,22 +14,10 @@ import training.stage1 as stage1_module
 from agents import Agent
 from training.checkpointing import load_checkpoint, seed_global_rngs
 from training.config import preset
-from training.data import open_dataset, smoke
-from training.data.writer import write_dataset
-from training.stage0 import train_stage0
 from training.stage1 import train_stage1
 from training.windows import WindowSet
 
-TINY = dict(max_train_episodes=4, max_selection_episodes=2, batch_size=32)
-
-
-@pytest.fixture(scope="module")
-def smoke_stage0(tmp_path_factory):
-    root = tmp_path_factory.mktemp("selection")
-    write_dataset(smoke(), root / "data", progress=False)
-    dataset = open_dataset(root / "data")
-    stage0 = train_stage0(preset("smoke", "stage0").replace(epochs=1, **TINY), dataset, root / "s0", progress=False)
-    return dataset, stage0.checkpoint
+from conftest import SMOKE_TINY as TINY
 
 
 def _cfg(**changes):
@@ -54,7 +42,8 @@ def _assert_deployed_epoch(run, epoch):
 
 
 def test_best_and_deploy_hold_the_lowest_selection_epoch_not_the_last(smoke_stage0, tmp_path, monkeypatch):
-    dataset, stage0 = smoke_stage0
+    _, dataset, stage0_result = smoke_stage0
+    stage0 = stage0_result.checkpoint
     _force_selection_totals(monkeypatch, [2.0, 1.0, 3.0])
     result = train_stage1(_cfg(epochs=3), dataset, stage0, tmp_path / "run", progress=False)
     assert result.best_epoch == 1
@@ -66,7 +55,8 @@ class _Killed(Exception):
 
 
 def test_a_resumed_run_keeps_the_best_epoch_of_before_the_crash(smoke_stage0, tmp_path, monkeypatch):
-    dataset, stage0 = smoke_stage0
+    _, dataset, stage0_result = smoke_stage0
+    stage0 = stage0_result.checkpoint
     _force_selection_totals(monkeypatch, [1.0, 2.0])
 
     def crash_in_epoch_1(kill_at, epoch, batch):
@@ -83,7 +73,8 @@ def test_a_resumed_run_keeps_the_best_epoch_of_before_the_crash(smoke_stage0, tm
 
 
 def test_training_batches_are_drawn_from_the_run_seed_and_the_epoch(smoke_stage0, tmp_path, monkeypatch):
-    dataset, stage0 = smoke_stage0
+    _, dataset, stage0_result = smoke_stage0
+    stage0 = stage0_result.checkpoint
     calls, real = [], WindowSet.batches
 
     def spy(self, batch_size, seed, epoch):

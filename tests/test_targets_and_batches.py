@@ -5,21 +5,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from training.data import open_dataset, smoke
-from training.data.writer import write_dataset
-
-@pytest.fixture(scope="module")
-def data_dir(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("smoke_data") / "ds"
-    write_dataset(smoke(), out, progress=False)
-    return out
-
+from training.data import open_dataset
 
 def test_epoch_batch_order_mixes_the_sizes():
     """The batch order itself is shuffled (not all N=10 batches, then all N=18)."""
@@ -46,14 +37,14 @@ def test_anchor_weights_use_the_papers_sigma_0_22():
     assert float(z[16, -1]) == pytest.approx(math.exp(-2 * 0.75 ** 2 / (2 * 0.22 ** 2)), rel=1e-4)
 
 
-def test_future_recon_target_is_the_raw_field_of_active_robots_only(data_dir):
+def test_future_recon_target_is_the_raw_field_of_active_robots_only(smoke_data_dir):
     """The Future-Recon target is the raw field (x, y, vx, vy, qx, qy + mass) of the active robots only:
     an inactive robot must not enter as zeros at the origin, and no channel may be swapped."""
     from agents import Agent
     from physics_server.observation import build_observation
     from training.stage1 import _episode_arrays
 
-    episode = open_dataset(data_dir).split("train").load(0)
+    episode = open_dataset(smoke_data_dir).split("train").load(0)
     active = np.array(episode.active, dtype=bool)
     active[:, 0] = False  # robot 0 drops out for the whole episode
     active[10:20, 1] = False

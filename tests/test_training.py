@@ -11,11 +11,9 @@ import pytest
 import torch
 
 from agents import Agent, AgentConfig, unroll_window
-from training.data import open_dataset, smoke
-from training.data.writer import write_dataset
 from training.objectives import ObjectiveConfig
 from training.predict import load_run_agent, predict_episode
-from training.stage0 import Stage0Model, train_stage0
+from training.stage0 import Stage0Model
 from training.stage0 import batch_losses as stage0_batch_losses
 from training.stage1 import (
     Stage1Model,
@@ -187,16 +185,14 @@ def test_split_loss_is_window_weighted():
 
 
 # ----------------------------------------------------------------------------- smoke training
-TINY = dict(max_train_episodes=4, max_selection_episodes=2, batch_size=32)
+from conftest import SMOKE_TINY as TINY  # noqa: E402  (the shared smoke-run sizes)
 
 
 @pytest.fixture(scope="module")
-def smoke_runs(tmp_path_factory):
+def smoke_runs(smoke_stage0, tmp_path_factory):
     """Smoke dataset, a short stage-0 run and one stage-1 run per method (shared by the tests)."""
     root = tmp_path_factory.mktemp("train")
-    write_dataset(smoke(), root / "data", progress=False)
-    dataset = open_dataset(root / "data")
-    stage0 = train_stage0(preset("smoke", "stage0").replace(epochs=1, **TINY), dataset, root / "s0", progress=False)
+    _, dataset, stage0 = smoke_stage0
     runs = {}
     for method in ("cs-jepa", "future-recon"):
         cfg = preset("smoke", "stage1").replace(method=method, seed=1, epochs=3, **TINY)
