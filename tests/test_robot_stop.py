@@ -14,6 +14,7 @@ from agents.agent import Agent
 from swarm_runtime import codec
 from swarm_runtime.config import RunConfig
 from swarm_runtime.robot import RobotNode
+from test_server_node_inprocess import _Sample  # a Zenoh sample stand-in
 
 
 class _Publisher:
@@ -22,15 +23,6 @@ class _Publisher:
 
     def put(self, payload: bytes) -> None:
         self.payloads.append(payload)
-
-
-class _Sample:
-    def __init__(self, payload: bytes):
-        self.payload = self
-        self._raw = payload
-
-    def to_bytes(self) -> bytes:
-        return self._raw
 
 
 def _state(me: int, step: int, neighbors: tuple[int, ...]) -> codec.State:
@@ -48,9 +40,9 @@ def test_stop_during_a_lockstep_wait_is_handled_after_the_step(tmp_path):
     node._start_episode(0)
     node.intake.inbox.subscribed_after[1] = -1
     # The stop is queued first; robot 1's memory of step 0 (which step 1 waits for) comes later.
-    node._on_control(_Sample(json.dumps({"kind": "stop", "run": cfg.run_id}).encode()))
+    node._on_control(_Sample("control", json.dumps({"kind": "stop", "run": cfg.run_id}).encode()))
     memory = codec.encode_memory(node.rh, 1, 0, 0, 0, np.ones(64, dtype=np.float32))
-    timer = threading.Timer(0.3, node._on_mem, args=(1, _Sample(memory)))
+    timer = threading.Timer(0.3, node._on_mem, args=(1, _Sample("mem", memory)))
     timer.start()
     try:
         node._think(_state(0, 1, (1,)))  # must not leave on the stop before its step is done

@@ -10,25 +10,16 @@ import msgpack
 import numpy as np
 import pytest
 
-from physics_server.engine_record import RECORD_FIELDS
 from swarm_runtime import codec
 from swarm_runtime.config import FaultConfig, RunConfig
-
-
-ROBOTS, STEPS = 3, 4
+from test_record_robustness import ROBOTS, STEPS, _episode_arrays
 
 
 def _episode(active=None) -> dict:
-    rng = np.random.default_rng(0)
-    t, n = STEPS + 1, ROBOTS
-    arrays = {"positions": rng.uniform(0.1, 0.9, (t, n, 2)).astype(np.float32),
-              "velocities": np.zeros((t, n, 2), np.float32), "altitude_m": np.ones((t, n), np.float32),
-              "commands": np.zeros((t, n, 2), np.float32),
-              "active": np.ones((t, n), bool) if active is None else active,
-              "adjacency": np.ones((t, n, n), bool), "task_vectors": np.zeros((t, n, 2), np.float32),
-              "quantities": np.zeros((t, 10), np.float32), "utility": rng.uniform(0, 1, t).astype(np.float32),
-              "targets": np.zeros((n, 2), np.float32)}
-    assert set(arrays) == set(RECORD_FIELDS)
+    """The shared hand-built episode arrays, with ``active`` [T, N] if given."""
+    arrays = _episode_arrays(0)
+    if active is not None:
+        arrays["active"] = active
     return arrays
 
 
