@@ -3,7 +3,10 @@
 Prints, in one run:
 1. dense float32 matmul throughput (torch 2048x2048 @ 2048x2048, median of repeats);
 2. achieved FLOP/s of a full stage-1 training step (gather, unroll, predictor, heads, loss,
-   backward, clip, Adam) on paper-sized batches (B = 256 windows, N = 10 and 18), synthetic inputs;
+   backward, clip, Adam) on paper-sized batches (B = 256 windows, N = 10 and 18), synthetic inputs,
+   run as training runs it: --threads data-parallel shards (training.data_parallel); with more
+   than one thread the plain step (one batch on --threads intra-op threads) is timed alongside,
+   interleaved, and the speed-up printed;
 3. their ratio (target >= 0.60);
 4. the projected wall time of one 50-epoch paper run: per epoch, ceil(60*181/256) = 43 training
    batches per swarm size (120 train episodes x 181 windows, half N = 10, half N = 18) plus the
@@ -32,7 +35,8 @@ import torch
 
 from agents import AgentConfig
 from training.objectives import ObjectiveConfig
-from training.stage1 import Stage1Model, batch_losses
+from training.data_parallel import ShardedBatches
+from training.stage1 import Stage1Model, batch_gradients, batch_losses
 from training.windows import SizeGroup, WindowSet, row_normalised_adjacency, window_end_frames
 
 BATCH = 256
@@ -101,33 +105,40 @@ def step_flops(model: Stage1Model, windows: WindowSet, n_robots: int, *, fused: 
     return float(counter.get_total_flops())
 
 
-def time_steps(model: Stage1Model, windows: WindowSet, n_robots: int, repeats: int) -> dict[str, float]:
-    """Median seconds of a full training step, of a forward-only (evaluation) batch, and the median
-    matmul GFLOP/s measured right before each step (the machine is shared: interleaving makes the
-    ratio compare step and peak under the same load)."""
+def time_steps(model: Stage1Model, windows: WindowSet, n_robots: int, repeats: int,
+               workers: tuple[int, ...]) -> dict[int, dict[str, float]]:
+    """For each worker count: median seconds of a full training step and of a forward-only
+    (evaluation) batch, and the median matmul GFLOP/s measured right before each step (the machine
+    is shared: interleaving makes the ratio compare step and peak under the same load). Worker
+    counts are timed alternately on the same batches; 1 worker is the plain step on torch's
+    intra-op threads."""
     objective = ObjectiveConfig()
     optimizer = torch.optim.Adam(model.trainable_parameters(), lr=5e-4, weight_decay=1e-7)
     rng = np.random.default_rng(0)
-    step_times, eval_times, peaks = [], [], []
-    for i in range(repeats + 1):
-        peak = matmul_gflops(1)
-        ids = rng.choice(windows.groups[n_robots].n_windows, size=BATCH, replace=False)
-        t0 = time.perf_counter()
-        losses = batch_losses(model, windows, n_robots, ids, objective)
-        optimizer.zero_grad(set_to_none=True)
-        losses["total"].backward()
-        torch.nn.utils.clip_grad_norm_(model.trainable_parameters(), 1.0)
-        optimizer.step()
-        t1 = time.perf_counter()
-        with torch.no_grad():
-            batch_losses(model, windows, n_robots, ids, objective)
-        t2 = time.perf_counter()
-        if i > 0:  # first iteration is warm-up
-            step_times.append(t1 - t0)
-            eval_times.append(t2 - t1)
-            peaks.append(peak)
-    return {"step": statistics.median(step_times), "eval": statistics.median(eval_times),
-            "peak": statistics.median(peaks)}
+    runners = {w: ShardedBatches(w) for w in workers}
+    times = {w: {"step": [], "eval": [], "peak": []} for w in workers}
+    try:
+        for i in range(repeats + 1):
+            ids = rng.choice(windows.groups[n_robots].n_windows, size=BATCH, replace=False)
+            order = workers if i % 2 == 0 else workers[::-1]
+            for w in order:
+                peak = matmul_gflops(1)
+                t0 = time.perf_counter()
+                batch_gradients(model, windows, n_robots, ids, objective, runners[w])
+                torch.nn.utils.clip_grad_norm_(model.trainable_parameters(), 1.0)
+                optimizer.step()
+                t1 = time.perf_counter()
+                with torch.no_grad():
+                    batch_losses(model, windows, n_robots, ids, objective)
+                t2 = time.perf_counter()
+                if i > 0:  # first iteration is warm-up
+                    times[w]["step"].append(t1 - t0)
+                    times[w]["eval"].append(t2 - t1)
+                    times[w]["peak"].append(peak)
+    finally:
+        for runner in runners.values():
+            runner.close()
+    return {w: {key: statistics.median(values) for key, values in t.items()} for w, t in times.items()}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -153,18 +164,22 @@ def main(argv: list[str] | None = None) -> int:
     model = Stage1Model(cfg, args.method, seed=0)
     for p in model.agent.encoder.parameters():
         p.requires_grad_(False)
+    # Training runs a batch as --threads data-parallel shards (training.data_parallel); the plain
+    # step on --threads intra-op threads is timed alongside as the baseline.
+    workers = (args.threads, 1) if args.threads > 1 else (1,)
     epoch_s = 0.0
-    total_flops, total_time, peaks = 0.0, 0.0, []
+    total_flops, total_time, baseline_time, peaks = 0.0, 0.0, 0.0, []
     for n in SIZES:
         windows = synthetic_windows(n, 4, target_dim, seed=n)
-        timing = time_steps(model, windows, n, args.repeats)
-        step_s, eval_s, local_peak = timing["step"], timing["eval"], timing["peak"]
+        timing = time_steps(model, windows, n, args.repeats, workers)
+        step_s, eval_s, local_peak = timing[workers[0]]["step"], timing[workers[0]]["eval"], timing[workers[0]]["peak"]
         peaks.append(local_peak)
         # The smaller of the model FLOPs and the FLOPs the fused path executes (it averages h
         # before projecting it, 64 instead of 192 columns), so the ratio never flatters the step.
         model_flops, executed_flops = step_flops(model, windows, n), step_flops(model, windows, n, fused=True)
         flops = min(model_flops, executed_flops)
         total_flops, total_time = total_flops + flops, total_time + step_s
+        baseline_time += timing[1]["step"]
         train_batches = math.ceil(TRAIN_EPISODES_PER_SIZE * WINDOWS_PER_EPISODE / BATCH)
         eval_batches = math.ceil(SELECTION_EPISODES_PER_SIZE * WINDOWS_PER_EPISODE / BATCH)
         epoch_s += train_batches * step_s + eval_batches * eval_s
@@ -172,16 +187,24 @@ def main(argv: list[str] | None = None) -> int:
               f"{flops / 1e9:6.2f} GFLOP/step (model {model_flops / 1e9:.2f}, executed {executed_flops / 1e9:.2f}) "
               f"-> {flops / step_s / 1e9:6.1f} GFLOP/s "
               f"(matmul {local_peak:.1f} GFLOP/s alongside -> ratio {flops / step_s / 1e9 / local_peak:.2f})")
+        if args.threads > 1:
+            plain = timing[1]
+            print(f"       baseline, one batch on {args.threads} intra-op threads: step {plain['step'] * 1e3:7.1f} ms "
+                  f"(fwd-only {plain['eval'] * 1e3:6.1f} ms) -> ratio {flops / plain['step'] / 1e9 / plain['peak']:.2f}; "
+                  f"{args.threads} shards are {plain['step'] / step_s:.2f}x faster")
         if args.profile and n == max(SIZES):
             from torch.profiler import ProfilerActivity, profile
 
             with profile(activities=[ProfilerActivity.CPU]) as prof:
-                time_steps(model, windows, n, 1)
+                time_steps(model, windows, n, 1, workers[:1])
             print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=15))
     achieved = total_flops / total_time / 1e9
     peak_alongside = statistics.median(peaks)
     print(f"stage-1 {args.method} step, both sizes: {achieved:.1f} GFLOP/s achieved; "
           f"ratio to matmul measured alongside {achieved / peak_alongside:.2f} (target >= 0.60)")
+    if args.threads > 1:
+        print(f"{args.threads} data-parallel shards vs one batch on {args.threads} intra-op threads, both sizes: "
+              f"{baseline_time / total_time:.2f}x faster")
     print(f"projected paper run: {epoch_s:.1f} s/epoch x {EPOCHS} epochs = {epoch_s * EPOCHS / 60:.1f} min "
           f"(target <= 15 min; excludes the one-off precompute, seconds)")
     return 0

@@ -7,8 +7,9 @@ Usage::
                        --method cs-jepa|future-recon --seed S --out RUN [--set KEY=VALUE ...]
     swarm-train describe
 
-``--threads T`` sets torch's intra-op thread count (``swarm-experiment --jobs`` runs several
-stage-1 trainings side by side with one share of the cores each). Every config field can be overridden with ``--set`` (e.g. ``--set epochs=3 --set lr=1e-3``).
+``--threads T`` sets torch's intra-op thread count; stage 1 runs each training batch as T
+data-parallel shards, one worker thread each (``training.data_parallel``). ``swarm-experiment
+--jobs`` runs several stage-1 trainings side by side with one share of the cores each. Every config field can be overridden with ``--set`` (e.g. ``--set epochs=3 --set lr=1e-3``).
 User errors (bad flag, unknown key, missing/incompatible checkpoint or dataset, a dataset whose
 files or manifest were edited) print one line and exit 2; a diverged run (non-finite loss) stops
 with one line and exit 1. Running a finished run again is a no-op that says so; an interrupted run resumes
@@ -41,8 +42,8 @@ def build_parser() -> argparse.ArgumentParser:
         )
         p.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
         p.add_argument("--threads", type=int, default=0, metavar="T",
-                       help="torch intra-op threads, 1..4 per CPU core (at most 256; default: torch's choice); "
-                            "bitwise resume needs the same T")
+                       help="torch threads, 1..4 per CPU core (at most 256; default: torch's choice); stage 1 "
+                            "runs each batch as T data-parallel shards; bitwise resume needs the same T")
 
     p0 = sub.add_parser("stage0", help="mean-target JEPA pretraining of the local encoder")
     common(p0)

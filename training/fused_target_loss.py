@@ -21,6 +21,7 @@ from torch.nn import functional as F
 
 from agents.predictor import CollectivePredictor
 from training.heads import RawDecoder
+from training.objectives import LossNormalisers, target_normaliser
 
 # Rows (robot x token) per chunk: the chunk's [H, rows, 128] float32 activations (~4 MB) stay in
 # the last-level cache; 4096 measured ~5 % faster than 2048 or 8192 at two threads (fewer Python
@@ -196,16 +197,18 @@ class _DecoderBuffers:
 
 
 def fused_target_loss(predictor: CollectivePredictor, h: torch.Tensor, target: torch.Tensor,
-                      active_t: torch.Tensor, raw_decoder: RawDecoder | None = None) -> torch.Tensor:
+                      active_t: torch.Tensor, raw_decoder: RawDecoder | None = None,
+                      normalisers: LossNormalisers | None = None) -> torch.Tensor:
     """L_CS (no decoder; target Z [B,H,17,65]) or L_FR (decoder; target R [B,H,17,7]) of the
     predictions ``predictor(h)``, h[B,N,64], receivers ``active_t[B,N]``; same value and gradients
     as ``training.objectives`` on the unfused predictor, with M_Z = max(1, H sum|V_t|) and
-    D = 17 x token width. Gradients flow to h, the predictor and the decoder."""
+    D = 17 x token width (M_Z from ``normalisers`` when h is one shard of a batch). Gradients flow to
+    h, the predictor and the decoder."""
     n_horizons = predictor.n_horizons
     if target.shape[0] != h.shape[0] or target.shape[1] != n_horizons:
         raise ValueError(f"target {tuple(target.shape)} does not match h {tuple(h.shape)} and {n_horizons} horizons")
     width = target.shape[-1] * target.shape[-2]
-    m_z = max(1.0, float(n_horizons) * float(active_t.sum()))
+    m_z = target_normaliser(active_t, n_horizons, normalisers)
     row_weight = active_t.to(h.dtype) / (m_z * width)  # [B, N]
     predictor_params = (predictor.in_memory.weight, predictor.in_memory.bias, predictor.role_embedding,
                         predictor.horizon_embedding, predictor.in_previous.weight, predictor.trunk[1].weight,

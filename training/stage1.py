@@ -53,7 +53,8 @@ from training.checkpointing import (
 from training.config import ConfigError, Stage1Config, config_to_dict
 from training.heads import AnchorHead, RawDecoder
 from training.fused_target_loss import fused_target_loss
-from training.objectives import ObjectiveConfig, anchor_loss, stage1_loss
+from training.data_parallel import ShardedBatches
+from training.objectives import LossNormalisers, ObjectiveConfig, anchor_loss, loss_normalisers, stage1_loss
 from training.selection import SelectionState, evaluate_split_loss
 from training.stage0 import check_split_windows
 from training.tokenizer import raw_field, tokenize
@@ -146,15 +147,26 @@ def _episode_arrays(encoder: LocalEncoder, target_encoder: LocalEncoder, method:
     return compute
 
 
+def batch_normalisers(windows: WindowSet, n_robots: int, ids: np.ndarray) -> LossNormalisers:
+    """M_Z and M_e of the batch ``ids`` (what each of its shards must be normalised by)."""
+    group = windows.groups[n_robots]
+    episode, end = group.window_episode[ids], group.window_end[ids]  # [B], [B]
+    active_t = group.context("active", episode, end, 1)[:, -1]  # [B, N]
+    active_future = group.future("active", episode, end, windows.horizons).transpose(1, 2)  # [B, N, H]
+    return loss_normalisers(active_t, active_future)
+
+
 def batch_losses(model: Stage1Model, windows: WindowSet, n_robots: int, ids: np.ndarray,
-                 objective: ObjectiveConfig, *, fused: bool = True) -> dict[str, torch.Tensor]:
+                 objective: ObjectiveConfig, *, fused: bool = True,
+                 normalisers: LossNormalisers | None = None) -> dict[str, torch.Tensor]:
     """Self-supervised losses of one size-homogeneous batch of windows.
 
     ``fused`` uses the hand-fused window unroll (``agents.window_unroll``) and computes the target
     term with ``training.fused_target_loss`` (same values and gradients, a fraction of the memory
     traffic); ``fused=False`` is the plain autograd reference (per-frame unroll, then the target
     term through ``agent.predict_collective``), which the tests and the FLOP count use. The
-    agreement ablation needs Z_hat and takes the reference target path.
+    agreement ablation needs Z_hat and takes the reference target path. ``normalisers`` (from
+    ``batch_normalisers`` of a whole batch) make these the losses of one shard of that batch.
     """
     group = windows.groups[n_robots]
     episode, end = group.window_episode[ids], group.window_end[ids]  # [B], [B]
@@ -170,16 +182,26 @@ def batch_losses(model: Stage1Model, windows: WindowSet, n_robots: int, ids: np.
     h = unroll(model.agent, e_ctx, active_ctx, adj_ctx)  # [B, N, 64]
     e_hat = model.anchor_head(h)  # [B, N, H, 64]
     if fused and objective.agreement_weight == 0.0:
-        target_term = fused_target_loss(model.agent.predictor, h, target, active_t, model.raw_decoder)
-        anchor_term = anchor_loss(e_hat, e_future, active_t, active_future)
+        target_term = fused_target_loss(model.agent.predictor, h, target, active_t, model.raw_decoder, normalisers)
+        anchor_term = anchor_loss(e_hat, e_future, active_t, active_future, normalisers)
         return {"total": target_term + objective.anchor_weight * anchor_term, "target": target_term,
                 "anchor": anchor_term, "agreement": torch.zeros((), dtype=target_term.dtype)}
     z_hat = model.agent.predict_collective(h)  # [B, N, H, 17, 65]
     r_hat = model.raw_decoder(z_hat) if model.raw_decoder is not None else None  # [B, N, H, 17, 7]
     return stage1_loss(
         model.method, z_hat=z_hat, target=target, e_hat=e_hat, e_future=e_future,
-        active_t=active_t, active_future=active_future, cfg=objective, r_hat=r_hat,
+        active_t=active_t, active_future=active_future, cfg=objective, r_hat=r_hat, normalisers=normalisers,
     )
+
+
+def batch_gradients(model: Stage1Model, windows: WindowSet, n_robots: int, ids: np.ndarray,
+                    objective: ObjectiveConfig, shards: ShardedBatches) -> dict[str, float]:
+    """One training batch: set the trainable parameters' ``.grad`` to the gradient of its total loss,
+    computed by ``shards`` side by side (data-parallel); returns its loss components."""
+    normalisers = batch_normalisers(windows, n_robots, ids)
+    return shards.gradients(
+        lambda part: batch_losses(model, windows, n_robots, part, objective, normalisers=normalisers),
+        ids, model.trainable_parameters())
 
 
 def _identity(cfg: Stage1Config, stage0_sha: str) -> dict[str, Any]:
@@ -188,8 +210,9 @@ def _identity(cfg: Stage1Config, stage0_sha: str) -> dict[str, Any]:
 
 
 def train_stage1(cfg: Stage1Config, dataset, stage0_path: str | Path, out_dir: str | Path,
-                 *, progress: bool = True) -> Stage1Result:
-    """Train (or resume, or confirm finished) one stage-1 run into ``out_dir``."""
+                 *, progress: bool = True, workers: int | None = None) -> Stage1Result:
+    """Train (or resume, or confirm finished) one stage-1 run into ``out_dir``. Every batch runs as
+    ``workers`` data-parallel shards (``training.data_parallel``; default: torch's thread count)."""
     run = Path(out_dir)
     stage0 = load_stage0(stage0_path)
     identity = _identity(cfg, file_sha256(stage0_path))
@@ -250,44 +273,44 @@ def train_stage1(cfg: Stage1Config, dataset, stage0_path: str | Path, out_dir: s
     precompute_s = time.perf_counter() - started
     kill_at = kill_point()
 
-    for epoch in range(start_epoch, cfg.epochs):
-        t0 = time.perf_counter()
-        for group in optimizer.param_groups:
-            group["weight_decay"] = cfg.weight_decay_at(epoch)
-        model.train()
-        sums: dict[str, float] = {}
-        batches = train.batches(cfg.batch_size, cfg.seed, epoch)
-        with epoch_bar(len(batches), f"stage1 {cfg.method} s{cfg.seed} epoch {epoch + 1}/{cfg.epochs}",
-                       progress) as bar:
-            for index, (n_robots, ids) in enumerate(batches):
-                maybe_kill(kill_at, epoch, index)
-                losses = batch_losses(model, train, n_robots, ids, objective)
-                check_finite_loss(float(losses["total"].detach()), epoch, f"train batch {index}")
-                optimizer.zero_grad(set_to_none=True)
-                losses["total"].backward()
-                nn.utils.clip_grad_norm_(model.trainable_parameters(), cfg.grad_clip)
-                optimizer.step()
-                for name, value in losses.items():
-                    sums[name] = sums.get(name, 0.0) + float(value.detach()) * len(ids)
-                bar.update(1)
-                bar.set_postfix(loss=f"{float(losses['total'].detach()):.4f}")
-        model.eval()
-        sel_losses = evaluate_split_loss(
-            lambda n, ids: batch_losses(model, select, n, ids, objective), select.ordered_batches(cfg.batch_size)
-        )
-        check_finite_loss(sel_losses["total"], epoch, "model-selection loss")
-        record = _epoch_record(cfg, epoch, sums, train.n_windows, sel_losses, optimizer, time.perf_counter() - t0)
-        records.append(record)
-        if selection.update(epoch, record["selection_loss"]):
-            atomic_save({"kind": "stage1", "config": config_to_dict(cfg), "dataset_manifest_sha256": sha,
-                         "stage0_sha256": identity["stage0_sha256"], "agent_config": agent_cfg.to_dict(),
-                         "epoch": epoch, "selection_loss": record["selection_loss"],
-                         "state": {"model": model.state_dict()}}, best_path)
-        atomic_save({"kind": "stage1-epoch", "config": identity, "dataset_manifest_sha256": sha,
-                     "epoch": epoch, "state": {"model": model.state_dict(), "optimizer": optimizer.state_dict()},
-                     "selection": selection.to_dict(), "log": records, "rng": capture_rng_state(),
-                     "threads": torch.get_num_threads()}, last_path)
-        write_log(run / "log.jsonl", records)
+    # Training batches run as data-parallel shards, one per torch thread (training.data_parallel).
+    with ShardedBatches(workers or torch.get_num_threads()) as shards:
+        for epoch in range(start_epoch, cfg.epochs):
+            t0 = time.perf_counter()
+            for group in optimizer.param_groups:
+                group["weight_decay"] = cfg.weight_decay_at(epoch)
+            model.train()
+            sums: dict[str, float] = {}
+            batches = train.batches(cfg.batch_size, cfg.seed, epoch)
+            with epoch_bar(len(batches), f"stage1 {cfg.method} s{cfg.seed} epoch {epoch + 1}/{cfg.epochs}",
+                           progress) as bar:
+                for index, (n_robots, ids) in enumerate(batches):
+                    maybe_kill(kill_at, epoch, index)
+                    losses = batch_gradients(model, train, n_robots, ids, objective, shards)
+                    check_finite_loss(losses["total"], epoch, f"train batch {index}")
+                    nn.utils.clip_grad_norm_(model.trainable_parameters(), cfg.grad_clip)
+                    optimizer.step()
+                    for name, value in losses.items():
+                        sums[name] = sums.get(name, 0.0) + value * len(ids)
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{losses['total']:.4f}")
+            model.eval()
+            sel_losses = evaluate_split_loss(
+                lambda n, ids: batch_losses(model, select, n, ids, objective), select.ordered_batches(cfg.batch_size)
+            )
+            check_finite_loss(sel_losses["total"], epoch, "model-selection loss")
+            record = _epoch_record(cfg, epoch, sums, train.n_windows, sel_losses, optimizer, time.perf_counter() - t0)
+            records.append(record)
+            if selection.update(epoch, record["selection_loss"]):
+                atomic_save({"kind": "stage1", "config": config_to_dict(cfg), "dataset_manifest_sha256": sha,
+                             "stage0_sha256": identity["stage0_sha256"], "agent_config": agent_cfg.to_dict(),
+                             "epoch": epoch, "selection_loss": record["selection_loss"],
+                             "state": {"model": model.state_dict()}}, best_path)
+            atomic_save({"kind": "stage1-epoch", "config": identity, "dataset_manifest_sha256": sha,
+                         "epoch": epoch, "state": {"model": model.state_dict(), "optimizer": optimizer.state_dict()},
+                         "selection": selection.to_dict(), "log": records, "rng": capture_rng_state(),
+                         "threads": torch.get_num_threads()}, last_path)
+            write_log(run / "log.jsonl", records)
 
     _export_selected(best_path, deploy_path, agent_cfg, cfg, sha, identity["stage0_sha256"])
     epochs_run = cfg.epochs - start_epoch
@@ -344,4 +367,5 @@ def _export_selected(best_path: Path, deploy_path: Path, agent_cfg: AgentConfig,
                                      "training_config": config_to_dict(cfg)})  # the resolved config, as in every checkpoint
 
 
-__all__ = ["Stage1Model", "Stage1Result", "train_stage1", "batch_losses", "load_stage0"]
+__all__ = ["Stage1Model", "Stage1Result", "train_stage1", "batch_losses", "batch_gradients", "batch_normalisers",
+           "load_stage0"]
