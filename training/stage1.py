@@ -277,23 +277,7 @@ def train_stage1(cfg: Stage1Config, dataset, stage0_path: str | Path, out_dir: s
     with ShardedBatches(workers or torch.get_num_threads()) as shards:
         for epoch in range(start_epoch, cfg.epochs):
             t0 = time.perf_counter()
-            for group in optimizer.param_groups:
-                group["weight_decay"] = cfg.weight_decay_at(epoch)
-            model.train()
-            sums: dict[str, float] = {}
-            batches = train.batches(cfg.batch_size, cfg.seed, epoch)
-            with epoch_bar(len(batches), f"stage1 {cfg.method} s{cfg.seed} epoch {epoch + 1}/{cfg.epochs}",
-                           progress) as bar:
-                for index, (n_robots, ids) in enumerate(batches):
-                    maybe_kill(kill_at, epoch, index)
-                    losses = batch_gradients(model, train, n_robots, ids, objective, shards)
-                    check_finite_loss(losses["total"], epoch, f"train batch {index}")
-                    nn.utils.clip_grad_norm_(model.trainable_parameters(), cfg.grad_clip)
-                    optimizer.step()
-                    for name, value in losses.items():
-                        sums[name] = sums.get(name, 0.0) + value * len(ids)
-                    bar.update(1)
-                    bar.set_postfix(loss=f"{losses['total']:.4f}")
+            sums = _train_epoch(model, train, cfg, epoch, objective, optimizer, shards, kill_at, progress)
             model.eval()
             sel_losses = evaluate_split_loss(
                 lambda n, ids: batch_losses(model, select, n, ids, objective), select.ordered_batches(cfg.batch_size)
@@ -319,6 +303,30 @@ def train_stage1(cfg: Stage1Config, dataset, stage0_path: str | Path, out_dir: s
                f"{selection.best_epoch} (model-selection loss {selection.best_loss:.5f}), precompute "
                f"{precompute_s:.1f}s, total {time.perf_counter() - started:.1f}s -> {deploy_path}")
     return Stage1Result(run, selection.best_epoch, selection.best_loss, epochs_run, summary)
+
+
+def _train_epoch(model: Stage1Model, train: WindowSet, cfg: Stage1Config, epoch: int, objective: ObjectiveConfig,
+                 optimizer: torch.optim.Optimizer, shards: ShardedBatches, kill_at: tuple[int, int] | None,
+                 progress: bool) -> dict[str, float]:
+    """One pass over every train window (weight decay set for ``epoch``); returns the window-weighted
+    sums of every loss component."""
+    for group in optimizer.param_groups:
+        group["weight_decay"] = cfg.weight_decay_at(epoch)
+    model.train()
+    sums: dict[str, float] = {}
+    batches = train.batches(cfg.batch_size, cfg.seed, epoch)
+    with epoch_bar(len(batches), f"stage1 {cfg.method} s{cfg.seed} epoch {epoch + 1}/{cfg.epochs}", progress) as bar:
+        for index, (n_robots, ids) in enumerate(batches):
+            maybe_kill(kill_at, epoch, index)
+            losses = batch_gradients(model, train, n_robots, ids, objective, shards)
+            check_finite_loss(losses["total"], epoch, f"train batch {index}")
+            nn.utils.clip_grad_norm_(model.trainable_parameters(), cfg.grad_clip)
+            optimizer.step()
+            for name, value in losses.items():
+                sums[name] = sums.get(name, 0.0) + value * len(ids)
+            bar.update(1)
+            bar.set_postfix(loss=f"{losses['total']:.4f}")
+    return sums
 
 
 def _epoch_record(cfg: Stage1Config, epoch: int, sums: dict[str, float], n_windows: int,
