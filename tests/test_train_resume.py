@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 
 import pytest
 import torch
@@ -107,3 +108,47 @@ def test_resume_state_is_repeatable_and_a_thread_change_is_reported(data_dir):
     assert "ran at 1 torch thread(s), this resume at 2" in resumed.stderr
     assert not stale.exists()
     assert [r["threads"] for r in _log(killed / "stage0_log.jsonl")] == [1, 2]
+
+
+def test_a_sharded_run_resumes_bitwise_and_stops_promptly_on_sigterm(data_dir):
+    """At --threads 2 every batch runs as two shards on worker threads (whatever the environment's
+    thread count, so this covers the path CI takes by default and local OMP_NUM_THREADS=1 runs do
+    not): kill -9 and rerun gives the uninterrupted run's weights bitwise; SIGTERM while the main
+    thread waits on the shards exits 130 within seconds and leaves a resumable run."""
+    root, data = data_dir, str(data_dir / "data")
+    stage0_args = ["stage0", "--preset", "smoke", "--data", data, "--seed", "3", *TINY, "--set", "epochs=1"]
+    assert _swarm_train([*stage0_args, "--out", str(root / "sharded_s0")]).returncode == 0
+    base = ["stage1", "--preset", "smoke", "--data", data, "--stage0", str(root / "sharded_s0" / "stage0.pt"),
+            "--method", "cs-jepa", "--seed", "4", *TINY, "--threads", "2"]
+    stage1_args = [*base, "--set", "epochs=2"]
+    straight = _swarm_train([*stage1_args, "--out", str(root / "sharded_straight")])
+    assert straight.returncode == 0, straight.stderr
+    assert _swarm_train([*stage1_args, "--out", str(root / "sharded_killed")], kill_at="1:1").returncode == -signal.SIGKILL
+    assert _swarm_train([*stage1_args, "--out", str(root / "sharded_killed")]).returncode == 0
+    assert _log(root / "sharded_straight" / "log.jsonl") == _log(root / "sharded_killed" / "log.jsonl")
+    assert all(record["threads"] == 2 for record in _log(root / "sharded_straight" / "log.jsonl"))
+    a = torch.load(root / "sharded_straight" / "deploy.pt", weights_only=True)["state_dict"]
+    b = torch.load(root / "sharded_killed" / "deploy.pt", weights_only=True)["state_dict"]
+    assert _states_equal(a, b)
+
+    out = root / "sharded_sigterm"
+    long_args = [*base, "--set", "epochs=200", "--out", str(out), "--no-progress"]
+    env = {k: v for k, v in os.environ.items() if k != KILL_ENV}
+    child = subprocess.Popen([sys.executable, "-m", "training.cli_train", *long_args], env=env,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not ((out / "log.jsonl").exists() and (out / "log.jsonl").read_text().count("\n") >= 1):
+            assert child.poll() is None and time.monotonic() < deadline, "no epoch finished"
+            time.sleep(0.05)
+        child.send_signal(signal.SIGTERM)  # mid-epoch: the main thread is waiting on the shards
+        sent = time.monotonic()
+        _, stderr = child.communicate(timeout=20)
+        assert child.returncode == 130, stderr
+        assert time.monotonic() - sent < 10
+        assert "interrupted (rerun the same command to resume)" in stderr
+    finally:
+        if child.poll() is None:
+            os.killpg(child.pid, signal.SIGKILL)
+            child.wait()
+    assert (out / "last.pt").exists() and len(_log(out / "log.jsonl")) >= 1
