@@ -101,6 +101,11 @@ def test_workers_run_side_by_side_on_one_intra_op_thread_each_and_the_callers_co
             losses = shards.gradients(shard_loss, np.arange(10), [weight])
             assert torch.get_num_threads() == 2
         assert torch.get_num_threads() == 2
+        later: list[int] = []  # a thread started after close inherits the caller's count, not the workers' 1
+        thread = threading.Thread(target=lambda: later.append(torch.get_num_threads()))
+        thread.start()
+        thread.join()
+        assert later == [2]
     finally:
         torch.set_num_threads(previous)
     assert losses == {"total": 30.0}
