@@ -172,7 +172,8 @@ def main(argv: list[str] | None = None) -> int:
     for n in SIZES:
         windows = synthetic_windows(n, 4, target_dim, seed=n)
         timing = time_steps(model, windows, n, args.repeats, workers)
-        step_s, eval_s, local_peak = timing[workers[0]]["step"], timing[workers[0]]["eval"], timing[workers[0]]["peak"]
+        trained = timing[workers[0]]  # the way training runs the step
+        step_s, eval_s, local_peak = trained["step"], trained["eval"], trained["peak"]
         peaks.append(local_peak)
         # The smaller of the model FLOPs and the FLOPs the fused path executes (it averages h
         # before projecting it, 64 instead of 192 columns), so the ratio never flatters the step.

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+import training.checkpointing as checkpointing
 import training.stage1 as stage1_module
 from agents import Agent
 from training.checkpointing import load_checkpoint, seed_global_rngs
@@ -63,10 +64,10 @@ def test_a_resumed_run_keeps_the_best_epoch_of_before_the_crash(smoke_stage0, tm
         if (epoch, batch) == (1, 0):
             raise _Killed
 
-    monkeypatch.setattr(stage1_module, "maybe_kill", crash_in_epoch_1)
+    monkeypatch.setattr(checkpointing, "maybe_kill", crash_in_epoch_1)  # train_pass calls it
     with pytest.raises(_Killed):
         train_stage1(_cfg(epochs=2), dataset, stage0, tmp_path / "run", progress=False)
-    monkeypatch.setattr(stage1_module, "maybe_kill", lambda *args: None)
+    monkeypatch.setattr(checkpointing, "maybe_kill", lambda *args: None)
     result = train_stage1(_cfg(epochs=2), dataset, stage0, tmp_path / "run", progress=False)
     assert result.epochs_run == 1 and result.best_epoch == 0
     _assert_deployed_epoch(tmp_path / "run", 0)

@@ -16,7 +16,7 @@ import os
 import random
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
@@ -216,6 +216,23 @@ def epoch_bar(total: int, description: str, enabled: bool):
                 dynamic_ncols=True, leave=False)
 
 
+def train_pass(batches: Sequence[tuple[int, np.ndarray]], train_step: Callable[[int, int, np.ndarray], dict[str, float]],
+               *, epoch: int, kill_at: tuple[int, int] | None, description: str, progress: bool) -> dict[str, float]:
+    """One epoch's pass over ``batches`` ((n_robots, window ids) each) with a progress bar and the
+    SIGKILL test hook; ``train_step(index, n_robots, ids)`` runs one optimiser step and returns its
+    loss components. Returns their window-weighted sums."""
+    sums: dict[str, float] = {}
+    with epoch_bar(len(batches), description, progress) as bar:
+        for index, (n_robots, ids) in enumerate(batches):
+            maybe_kill(kill_at, epoch, index)
+            losses = train_step(index, n_robots, ids)
+            for name, value in losses.items():
+                sums[name] = sums.get(name, 0.0) + value * len(ids)
+            bar.update(1)
+            bar.set_postfix(loss=f"{losses['total']:.4f}")
+    return sums
+
+
 def write_log(path: str | os.PathLike, records: list[dict[str, Any]]) -> None:
     """Rewrite a JSONL log from the records of completed epochs (drops a killed epoch's line).
 
@@ -236,6 +253,7 @@ def _json_safe(value: Any) -> Any:
 __all__ = [
     "KILL_ENV",
     "epoch_bar",
+    "train_pass",
     "write_log",
     "CheckpointError",
     "TrainingDiverged",

@@ -8,9 +8,10 @@ engine release the GIL), so the cores work on independent GEMMs side by side. Me
 (``results/benchmarks/bench_train_sharded.txt``): 2 shards against one batch on 2 intra-op threads
 ran single steps 0.99-1.17x as fast (``benchmarks/bench_train.py``, both ways in the same run) and
 real 3-epoch training runs 1.08-1.27x (``benchmarks/bench_train_shards_real.py``). Two shards side
-by side each still take ~1.2x as long as one alone (shared cache and memory), so this is no 2x. (Micro-batches of 64 or 128 windows
-inside a shard, against the ~110 MB of gate buffers that the unroll of a 256-window batch of 18
-robots keeps for its backward, measured no faster at one thread or two and were dropped.)
+by side each still take ~1.2x as long as one alone (shared cache and memory), so this is no 2x.
+(Micro-batches of 64 or 128 windows inside a shard, against the ~110 MB of gate buffers that the
+unroll of a 256-window batch of 18 robots keeps for its backward, measured no faster at one thread
+or two and were dropped.)
 
 Exactness: every shard's loss uses the normalisers of the whole batch
 (``training.objectives.LossNormalisers``), so the shard losses sum to the batch loss and their

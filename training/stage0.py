@@ -40,12 +40,11 @@ from training.checkpointing import (
     warn_on_thread_change,
     check_finite_loss,
     check_resume_compatible,
-    epoch_bar,
     kill_point,
     load_resume_state,
-    maybe_kill,
     prepare_run_dir,
     restore_training_state,
+    train_pass,
     write_log,
 )
 from training.collapse import collapse_metrics, ema_update, variance_hinge
@@ -203,23 +202,20 @@ def train_stage0(cfg: Stage0Config, dataset, out_dir: str | Path, *, progress: b
     for epoch in range(start_epoch, cfg.epochs):
         t0 = time.perf_counter()
         model.train()
-        sums: dict[str, float] = {}
-        batches = train.batches(cfg.batch_size, cfg.seed, epoch)
-        with epoch_bar(len(batches), f"stage0 epoch {epoch + 1}/{cfg.epochs}", progress) as bar:
-            for index, (n_robots, ids) in enumerate(batches):
-                maybe_kill(kill_at, epoch, index)
-                losses = batch_losses(model, train, n_robots, ids, cfg)
-                check_finite_loss(float(losses["total"].detach()), epoch, f"train batch {index}")
-                optimizer.zero_grad(set_to_none=True)
-                losses["total"].backward()
-                nn.utils.clip_grad_norm_(model.online_parameters(), cfg.grad_clip)
-                optimizer.step()
-                ema_update(model.target_encoder, model.agent.encoder,
-                           ema_decay_at(cfg, epoch * steps_per_epoch + index + 1, total_steps))
-                for name, value in losses.items():
-                    sums[name] = sums.get(name, 0.0) + float(value.detach()) * len(ids)
-                bar.update(1)
-                bar.set_postfix(loss=f"{float(losses['total'].detach()):.4f}")
+
+        def train_step(index: int, n_robots: int, ids: np.ndarray) -> dict[str, float]:
+            losses = batch_losses(model, train, n_robots, ids, cfg)
+            check_finite_loss(float(losses["total"].detach()), epoch, f"train batch {index}")
+            optimizer.zero_grad(set_to_none=True)
+            losses["total"].backward()
+            nn.utils.clip_grad_norm_(model.online_parameters(), cfg.grad_clip)
+            optimizer.step()
+            ema_update(model.target_encoder, model.agent.encoder,
+                       ema_decay_at(cfg, epoch * steps_per_epoch + index + 1, total_steps))
+            return {name: float(value.detach()) for name, value in losses.items()}
+
+        sums = train_pass(train.batches(cfg.batch_size, cfg.seed, epoch), train_step, epoch=epoch, kill_at=kill_at,
+                          description=f"stage0 epoch {epoch + 1}/{cfg.epochs}", progress=progress)
         model.eval()
         sel = evaluate_split_loss(lambda n, ids: batch_losses(model, select, n, ids, cfg),
                                   select.ordered_batches(cfg.batch_size))

@@ -39,15 +39,14 @@ from training.checkpointing import (
     warn_on_thread_change,
     check_finite_loss,
     check_resume_compatible,
-    epoch_bar,
     file_sha256,
     kill_point,
     load_checkpoint,
     load_resume_state,
-    maybe_kill,
     one_line,
     prepare_run_dir,
     restore_training_state,
+    train_pass,
     write_log,
 )
 from training.config import ConfigError, Stage1Config, config_to_dict
@@ -313,20 +312,16 @@ def _train_epoch(model: Stage1Model, train: WindowSet, cfg: Stage1Config, epoch:
     for group in optimizer.param_groups:
         group["weight_decay"] = cfg.weight_decay_at(epoch)
     model.train()
-    sums: dict[str, float] = {}
-    batches = train.batches(cfg.batch_size, cfg.seed, epoch)
-    with epoch_bar(len(batches), f"stage1 {cfg.method} s{cfg.seed} epoch {epoch + 1}/{cfg.epochs}", progress) as bar:
-        for index, (n_robots, ids) in enumerate(batches):
-            maybe_kill(kill_at, epoch, index)
-            losses = batch_gradients(model, train, n_robots, ids, objective, shards)
-            check_finite_loss(losses["total"], epoch, f"train batch {index}")
-            nn.utils.clip_grad_norm_(model.trainable_parameters(), cfg.grad_clip)
-            optimizer.step()
-            for name, value in losses.items():
-                sums[name] = sums.get(name, 0.0) + value * len(ids)
-            bar.update(1)
-            bar.set_postfix(loss=f"{losses['total']:.4f}")
-    return sums
+
+    def train_step(index: int, n_robots: int, ids: np.ndarray) -> dict[str, float]:
+        losses = batch_gradients(model, train, n_robots, ids, objective, shards)
+        check_finite_loss(losses["total"], epoch, f"train batch {index}")
+        nn.utils.clip_grad_norm_(model.trainable_parameters(), cfg.grad_clip)
+        optimizer.step()
+        return losses
+
+    return train_pass(train.batches(cfg.batch_size, cfg.seed, epoch), train_step, epoch=epoch, kill_at=kill_at,
+                      description=f"stage1 {cfg.method} s{cfg.seed} epoch {epoch + 1}/{cfg.epochs}", progress=progress)
 
 
 def _epoch_record(cfg: Stage1Config, epoch: int, sums: dict[str, float], n_windows: int,
