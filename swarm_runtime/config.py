@@ -9,7 +9,7 @@ reject unknown keys.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, fields, replace
 
 from swarm_runtime.controllers import CONTROLLERS
 
@@ -102,7 +102,7 @@ class RunConfig:
 
     robots: int = 16
     faults: str = "combined"
-    fault: FaultConfig = field(default_factory=lambda: FaultConfig.preset("combined"))
+    fault: FaultConfig | None = None  # None: the ``faults`` preset's parameters
     controller: str = "nominal"
     clock: str = "lockstep"
     episodes: int = 1
@@ -121,12 +121,14 @@ class RunConfig:
     absent: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
+        if self.faults not in FAULT_PRESETS:
+            raise ValueError(f"unknown fault preset {self.faults!r}; choose one of {', '.join(FAULT_PRESETS)}")
+        if self.fault is None:  # the preset named, not some other default, when no parameters are given
+            object.__setattr__(self, "fault", FaultConfig.preset(self.faults))
         if not isinstance(self.fault, FaultConfig):
             raise ValueError(f"fault must be a fault-parameter mapping, got {type(self.fault).__name__}")
         if not 2 <= self.robots <= 512:
             raise ValueError(f"--robots {self.robots} must lie in [2, 512]")
-        if self.faults not in FAULT_PRESETS:
-            raise ValueError(f"unknown fault preset {self.faults!r}; choose one of {', '.join(FAULT_PRESETS)}")
         if self.clock not in CLOCKS:
             raise ValueError(f"unknown clock {self.clock!r}; choose one of {', '.join(CLOCKS)}")
         if self.controller not in CONTROLLERS:

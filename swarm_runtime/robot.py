@@ -22,6 +22,7 @@ while it waits for one.
 
 from __future__ import annotations
 
+import collections
 import functools
 import json
 import os
@@ -68,6 +69,10 @@ class RobotNode:
         self.rh = codec.run_hash(cfg.run_id)
         # SimpleQueue (C) rather than Queue (Python locks and a Condition): ~4 hand-offs per model step.
         self.events: queue.SimpleQueue = queue.SimpleQueue()
+        # Events a lockstep wait set aside (see _wait_for_expected): older than anything still in
+        # ``events``, so the main loop takes them first and a stop never overtakes a step.
+        self.backlog: collections.deque = collections.deque()
+        self.took_last_state = False  # the state of the run's last step has been acted on
         self.alive: set[int] = set(range(cfg.robots))
         self.subscribers: dict[int, object] = {}
         self._listened: tuple[int, ...] | None = None  # the listen set last subscribed to
@@ -150,10 +155,13 @@ class RobotNode:
     def _loop(self) -> None:
         startup_deadline = time.monotonic() + self.cfg.startup_timeout_s + 10.0
         while True:
-            try:
-                kind, payload, extra = self.events.get(timeout=0.5)
-            except queue.Empty:
-                kind = None
+            if self.backlog:
+                kind, payload, extra = self.backlog.popleft()
+            else:
+                try:
+                    kind, payload, extra = self.events.get(timeout=0.5)
+                except queue.Empty:
+                    kind = None
             now = time.monotonic()
             if self.heard_server and now - self.last_server > SILENCE_S:
                 raise _Stop
@@ -180,7 +188,11 @@ class RobotNode:
                 raise _Stop
         elif kind == "robot_alive" and extra is not None:
             if payload.endswith("DELETE"):
-                self.alive.discard(extra)
+                # After the run's last state a neighbour leaves because the server said stop (which
+                # follows this robot's own last command), having sent every memory it owed: it still
+                # counts for the last step, or whether it left first would be timing, not seed.
+                if not self.took_last_state:
+                    self.alive.discard(extra)
             else:
                 self.alive.add(extra)
         elif kind == "server_alive":
@@ -244,6 +256,8 @@ class RobotNode:
     def _act(self, st: codec.State) -> None:
         """Subscriptions and the command of one state (step -1: acknowledge the subscriptions)."""
         self._subscribe(st.listen, st.step)
+        if st.episode == self.cfg.episodes - 1 and st.step == self.cfg.steps - 1:
+            self.took_last_state = True
         if st.step < 0:
             self.pub_cmd.put(codec.encode_command(self.rh, self.me, st.episode, st.step,
                                                   np.zeros(2, dtype=np.float32), False))
@@ -287,11 +301,10 @@ class RobotNode:
 
         A state of the next step that arrives meanwhile is acted on at once (its command does not
         depend on the agent, so the server need not wait for this robot's memory chain); its agent
-        step is queued behind this one. The server's stop (or its goodbye) is queued behind them
-        too: it comes right after the last commands, and the steps already begun must still be
-        recorded."""
+        step goes to the backlog, behind this one. The server's stop (or its goodbye) goes to the
+        backlog too: it comes right after the last commands, and the steps already begun must still
+        be recorded. The main loop empties the backlog, in order, before it takes new events."""
         deadline = time.monotonic() + self.cfg.step_deadline_s
-        deferred = []
         while self.intake.still_missing(neighbors, self.alive, step):
             remaining = deadline - time.monotonic()
             if remaining <= 0:
@@ -305,16 +318,14 @@ class RobotNode:
                 st = self._decode_state(payload)
                 if st is not None and st.episode == self.episode and st.step >= 0:
                     self._act(st)
-                    deferred.append(("think", st, 0))
+                    self.backlog.append(("think", st, 0))
                 elif st is not None:  # a new episode: everything of it waits for this step
-                    deferred.append((kind, payload, extra))
-            elif kind in ("think", "control", "server_alive"):
-                deferred.append((kind, payload, extra))
+                    self.backlog.append((kind, payload, extra))
+            elif kind in ("control", "server_alive"):
+                self.backlog.append((kind, payload, extra))
             else:
                 self._handle(kind, payload, extra)
         self.intake.stop_waiting()
-        for item in deferred:
-            self.events.put(item)
 
     def _write_stats(self) -> None:
         rejected, link_totals, latencies_us = self.intake.run_totals()

@@ -115,3 +115,14 @@ def test_summary_names_the_fault_parameters_flags_changed():
     assert _fault_overrides(RunConfig(robots=5, faults="combined", fault=preset)) == {}
     changed = RunConfig(robots=5, faults="combined", fault=replace(preset, loss_prob=0.3, burst=True))
     assert _fault_overrides(changed) == {"loss_prob": 0.3, "burst": True}
+
+
+def test_a_run_config_without_fault_parameters_takes_its_named_presets():
+    # Naming a preset and no parameters must mean that preset, never another one's parameters.
+    from swarm_runtime.config import FAULT_PRESETS, FaultConfig, RunConfig
+
+    for name in FAULT_PRESETS:
+        cfg = RunConfig(robots=4, faults=name)
+        assert cfg.fault == FaultConfig.preset(name)
+        assert RunConfig.from_dict(cfg.to_dict()) == cfg
+    assert RunConfig(robots=4).fault == FaultConfig.preset("combined")  # the paper's default

@@ -1,7 +1,8 @@
-"""A robot told to stop while its lockstep agent step waits for a memory still finishes (and
-publishes) that step: the server says stop right after the last commands, before the robots'
-last agent steps, and a run record must not lose them. In-process, no Zenoh: the node's
-publishers are stand-ins and the late memory is filed from another thread, as Zenoh would."""
+"""The end of a lockstep run is repeatable: the server says stop right after the last commands,
+before the robots' last agent steps, so a robot told to stop (or seeing a neighbour leave on that
+stop) while its agent step waits for a memory still finishes and publishes that step the same way
+whatever the timing. In-process, no Zenoh: the node's publishers are stand-ins and late memories
+are filed from another thread, as Zenoh would."""
 
 from __future__ import annotations
 
@@ -9,11 +10,13 @@ import json
 import threading
 
 import numpy as np
+import pytest
 
 from agents.agent import Agent
 from swarm_runtime import codec
+from swarm_runtime.bus import Keys
 from swarm_runtime.config import RunConfig
-from swarm_runtime.robot import RobotNode
+from swarm_runtime.robot import RobotNode, _Stop
 from test_server_node_inprocess import _Sample  # a Zenoh sample stand-in
 
 
@@ -51,7 +54,72 @@ def test_stop_during_a_lockstep_wait_is_handled_after_the_step(tmp_path):
     assert node.wait_timeouts == 0 and node.model_steps == 1
     pred = codec.decode_prediction(node.pub_pred.payloads[-1], node.rh, cfg.robots)
     assert pred.step == 1 and list(pred.used) == [1]  # the late memory entered the mean
-    kinds = []
-    while not node.events.empty():
-        kinds.append(node.events.get()[0])
-    assert "control" in kinds  # the stop is still there, for the main loop to act on
+    assert [kind for kind, _, _ in node.backlog] == ["control"]  # kept for the main loop to act on
+
+
+def _node(tmp_path, robots: int, steps: int, run_id: str) -> RobotNode:
+    """Robot 0 in episode 0, subscribed to every other robot, with stand-in publishers."""
+    cfg = RunConfig(robots=robots, faults="clean", steps=steps, run_id=run_id, step_deadline_s=5.0)
+    node = RobotNode(0, cfg, port=0, agent=Agent(seed=0), out_dir=tmp_path)
+    node.pub_mem, node.pub_pred, node.pub_cmd = _Publisher(), _Publisher(), _Publisher()
+    node._start_episode(0)
+    others = tuple(range(1, robots))
+    node._listened = others  # as if the pre-episode round had subscribed to them
+    for j in others:
+        node.intake.inbox.subscribed_after[j] = -1
+    return node
+
+
+def _memory(node: RobotNode, sender: int, step: int) -> _Sample:
+    return _Sample("mem", codec.encode_memory(node.rh, sender, 0, step, 0, np.full(64, sender, dtype=np.float32)))
+
+
+@pytest.mark.parametrize("last_step", [True, False])
+def test_a_neighbour_leaving_after_the_runs_last_state_still_counts_in_the_last_step(tmp_path, last_step):
+    # Robot 1 leaves (liveliness DELETE) while robot 0's step 1 waits for robot 2's memory. On the
+    # run's last step it left because the server said stop after robot 0's own last command, having
+    # sent all it owed: whether that DELETE came first is timing, so it must not change the step.
+    # Before the last step a neighbour that leaves has died: it is dropped from the mean.
+    node = _node(tmp_path, robots=3, steps=2 if last_step else 3, run_id="leave-test")
+    node._on_mem(1, _memory(node, 1, 0))
+    node._on_robot_alive(_Sample(Keys(node.cfg.run_id).robot_alive(1), kind="SampleKind.DELETE"))
+    timer = threading.Timer(0.3, node._on_mem, args=(2, _memory(node, 2, 0)))
+    timer.start()
+    try:
+        st = _state(0, 1, (1, 2))
+        node._act(st)
+        node._think(st)
+    finally:
+        timer.join()
+    pred = codec.decode_prediction(node.pub_pred.payloads[-1], node.rh, node.cfg.robots)
+    assert node.wait_timeouts == 0 and pred.step == 1
+    assert list(pred.used) == ([1, 2] if last_step else [2])
+
+
+def test_steps_set_aside_by_a_wait_run_before_a_stop_that_came_after_them(tmp_path):
+    # Step 1 waits for robot 1's memory of step 0; meanwhile the state of step 2 comes (its agent
+    # step is set aside) and, just as the wait ends, the server's stop. Step 2 must still be done.
+    node = _node(tmp_path, robots=2, steps=3, run_id="order-test")
+    node._on_mem(1, _memory(node, 1, 1))  # what step 2 will use: no wait there
+    stop = _Sample("control", json.dumps({"kind": "stop", "run": node.cfg.run_id}).encode())
+    stop_waiting = node.intake.stop_waiting
+
+    def stop_arrives_as_the_wait_ends():
+        node._on_control(stop)
+        stop_waiting()
+
+    node.intake.stop_waiting = stop_arrives_as_the_wait_ends
+    empty = np.zeros((0, 2), dtype=np.float32)
+    step2 = _state(0, 2, (1,))
+    node.events.put(("state", codec.encode_state(node.rh, 0, 0, 2, step2.obs, (1,), np.zeros((1, 2)),
+                                                 np.zeros((1, 2)), empty, (1,), True), 0))
+    timer = threading.Timer(0.3, node._on_mem, args=(1, _memory(node, 1, 0)))
+    timer.start()
+    try:
+        node._think(_state(0, 1, (1,)))
+        with pytest.raises(_Stop):
+            node._loop()
+    finally:
+        timer.join()
+    steps = [codec.decode_prediction(p, node.rh, 2).step for p in node.pub_pred.payloads]
+    assert steps == [1, 2] and node.wait_timeouts == 0

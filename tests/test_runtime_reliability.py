@@ -102,6 +102,11 @@ def test_lockstep_same_seed_identical_records_and_no_cross_talk(swarm):
         assert rc == 0, err[-2000:]
     cfgs = [json.loads((r.out / "config.json").read_text()) for r in runs]
     assert cfgs[0]["run_id"] != cfgs[1]["run_id"] and cfgs[0]["port"] != cfgs[1]["port"]
+    for r in runs:  # first: a run that timed out waiting is not expected to repeat
+        s = r.summary()
+        assert s["lockstep_wait_timeouts"] == 0 and s["repeatable"] is True
+        assert s["messages"]["rejected"] == 0  # nothing of the other run got through
+        assert s["messages"]["dropped"] > 0
     a, b = (load_record(r.out) for r in runs)
     for key, value in a.episodes[0].items():
         np.testing.assert_array_equal(value, b.episodes[0][key], err_msg=key)
@@ -113,11 +118,6 @@ def test_lockstep_same_seed_identical_records_and_no_cross_talk(swarm):
     scheduled = np.array([[not faults.skips(i, t) for i in range(cfg.robots)] for t in range(cfg.steps)])
     np.testing.assert_array_equal(a.predicted[0], scheduled)
     assert scheduled.sum() > 0 and (~scheduled).sum() > 0  # combined faults: some skipped steps
-    for r in runs:
-        s = r.summary()
-        assert s["lockstep_wait_timeouts"] == 0 and s["repeatable"] is True
-        assert s["messages"]["rejected"] == 0  # nothing of the other run got through
-        assert s["messages"]["dropped"] > 0
 
 
 def test_record_holds_every_published_prediction_at_16_robots(swarm):
