@@ -36,27 +36,6 @@ def _state(me: int, step: int, neighbors: tuple[int, ...]) -> codec.State:
                        np.zeros((len(neighbors), 2), dtype=np.float32), empty, neighbors, True)
 
 
-def test_stop_during_a_lockstep_wait_is_handled_after_the_step(tmp_path):
-    cfg = RunConfig(robots=2, faults="clean", steps=2, run_id="stop-test", step_deadline_s=5.0)
-    node = RobotNode(0, cfg, port=0, agent=Agent(seed=0), out_dir=tmp_path)
-    node.pub_mem, node.pub_pred = _Publisher(), _Publisher()
-    node._start_episode(0)
-    node.intake.inbox.subscribed_after[1] = -1
-    # The stop is queued first; robot 1's memory of step 0 (which step 1 waits for) comes later.
-    node._on_control(_Sample("control", json.dumps({"kind": "stop", "run": cfg.run_id}).encode()))
-    memory = codec.encode_memory(node.rh, 1, 0, 0, 0, np.ones(64, dtype=np.float32))
-    timer = threading.Timer(0.3, node._on_mem, args=(1, _Sample("mem", memory)))
-    timer.start()
-    try:
-        node._think(_state(0, 1, (1,)))  # must not leave on the stop before its step is done
-    finally:
-        timer.join()
-    assert node.wait_timeouts == 0 and node.model_steps == 1
-    pred = codec.decode_prediction(node.pub_pred.payloads[-1], node.rh, cfg.robots)
-    assert pred.step == 1 and list(pred.used) == [1]  # the late memory entered the mean
-    assert [kind for kind, _, _ in node.backlog] == ["control"]  # kept for the main loop to act on
-
-
 def _node(tmp_path, robots: int, steps: int, run_id: str) -> RobotNode:
     """Robot 0 in episode 0, subscribed to every other robot, with stand-in publishers."""
     cfg = RunConfig(robots=robots, faults="clean", steps=steps, run_id=run_id, step_deadline_s=5.0)
@@ -72,6 +51,26 @@ def _node(tmp_path, robots: int, steps: int, run_id: str) -> RobotNode:
 
 def _memory(node: RobotNode, sender: int, step: int) -> _Sample:
     return _Sample("mem", codec.encode_memory(node.rh, sender, 0, step, 0, np.full(64, sender, dtype=np.float32)))
+
+
+def _stop(node: RobotNode) -> _Sample:
+    return _Sample("control", json.dumps({"kind": "stop", "run": node.cfg.run_id}).encode())
+
+
+def test_stop_during_a_lockstep_wait_is_handled_after_the_step(tmp_path):
+    node = _node(tmp_path, robots=2, steps=2, run_id="stop-test")
+    # The stop is queued first; robot 1's memory of step 0 (which step 1 waits for) comes later.
+    node._on_control(_stop(node))
+    timer = threading.Timer(0.3, node._on_mem, args=(1, _memory(node, 1, 0)))
+    timer.start()
+    try:
+        node._think(_state(0, 1, (1,)))  # must not leave on the stop before its step is done
+    finally:
+        timer.join()
+    assert node.wait_timeouts == 0 and node.model_steps == 1
+    pred = codec.decode_prediction(node.pub_pred.payloads[-1], node.rh, node.cfg.robots)
+    assert pred.step == 1 and list(pred.used) == [1]  # the late memory entered the mean
+    assert [kind for kind, _, _ in node.backlog] == ["control"]  # kept for the main loop to act on
 
 
 @pytest.mark.parametrize("last_step", [True, False])
@@ -101,18 +100,16 @@ def test_steps_set_aside_by_a_wait_run_before_a_stop_that_came_after_them(tmp_pa
     # step is set aside) and, just as the wait ends, the server's stop. Step 2 must still be done.
     node = _node(tmp_path, robots=2, steps=3, run_id="order-test")
     node._on_mem(1, _memory(node, 1, 1))  # what step 2 will use: no wait there
-    stop = _Sample("control", json.dumps({"kind": "stop", "run": node.cfg.run_id}).encode())
     stop_waiting = node.intake.stop_waiting
 
     def stop_arrives_as_the_wait_ends():
-        node._on_control(stop)
+        node._on_control(_stop(node))
         stop_waiting()
 
     node.intake.stop_waiting = stop_arrives_as_the_wait_ends
-    empty = np.zeros((0, 2), dtype=np.float32)
-    step2 = _state(0, 2, (1,))
-    node.events.put(("state", codec.encode_state(node.rh, 0, 0, 2, step2.obs, (1,), np.zeros((1, 2)),
-                                                 np.zeros((1, 2)), empty, (1,), True), 0))
+    st = _state(0, 2, (1,))
+    node.events.put(("state", codec.encode_state(node.rh, st.sender, st.episode, st.step, st.obs, st.neighbors,
+                                                 st.rel_pos, st.rel_vel, st.avoid_rel_pos, st.listen, st.final), 0))
     timer = threading.Timer(0.3, node._on_mem, args=(1, _memory(node, 1, 0)))
     timer.start()
     try:
