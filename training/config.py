@@ -15,6 +15,9 @@ from typing import Any, ClassVar, Union, get_args, get_origin, get_type_hints
 
 METHODS = ("cs-jepa", "future-recon")
 PRESETS = ("paper", "smoke")
+# How stage-1 training steps run float32 matmuls (training.precision): exactly, or on bfloat16
+# inputs with float32 accumulation. The paper's numbers are float32.
+MATMUL_PRECISIONS = ("float32", "bfloat16")
 
 
 # Seeds feed numpy SeedSequence (>= 0 only) and torch.Generator.manual_seed(seed + stream offset
@@ -167,9 +170,13 @@ class Stage1Config(_Base):
     horizons: tuple[int, ...] = (2, 4)
     max_train_episodes: int = 0  # 0 = all episodes of the split
     max_selection_episodes: int = 0
+    matmul_precision: str = "float32"  # "bfloat16": faster training steps on CPUs with AMX (docs/training.md)
 
     def validate(self) -> None:
         super().validate()
+        if self.matmul_precision not in MATMUL_PRECISIONS:
+            raise ConfigError(f"matmul_precision must be one of {', '.join(MATMUL_PRECISIONS)}, "
+                              f"got {self.matmul_precision!r}")
         if self.method not in METHODS:
             raise ConfigError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
         if self.weight_decay_start < 0 or self.weight_decay_end < 0:
@@ -268,6 +275,7 @@ def _parse_text(stage: str, name: str, hint: Any, raw: str) -> Any:
 
 
 __all__ = [
+    "MATMUL_PRECISIONS",
     "MAX_SEED",
     "METHODS",
     "PRESETS",

@@ -53,6 +53,7 @@ from training.config import ConfigError, Stage1Config, config_to_dict
 from training.heads import AnchorHead, RawDecoder
 from training.fused_target_loss import fused_target_loss
 from training.data_parallel import ShardedBatches
+from training.precision import check_matmul_precision, matmul_precision
 from training.objectives import LossNormalisers, ObjectiveConfig, anchor_loss, loss_normalisers, stage1_loss
 from training.selection import SelectionState, evaluate_split_loss
 from training.stage0 import check_split_windows
@@ -208,11 +209,25 @@ def _identity(cfg: Stage1Config, stage0_sha: str) -> dict[str, Any]:
     return {**config_to_dict(cfg), "stage0_sha256": stage0_sha}
 
 
+# Config fields added after runs were already written, with the value those runs had implicitly.
+_LATER_FIELDS = {"matmul_precision": "float32"}
+
+
+def _with_later_defaults(resume: dict[str, Any]) -> dict[str, Any]:
+    """``resume`` whose saved identity lacks a later field reads as that field's old value, so a
+    run from before the field existed resumes (or is confirmed finished) as before."""
+    saved = resume.get("config")
+    if not isinstance(saved, dict):
+        return resume
+    return {**resume, "config": {**_LATER_FIELDS, **saved}}
+
+
 def train_stage1(cfg: Stage1Config, dataset, stage0_path: str | Path, out_dir: str | Path,
                  *, progress: bool = True, workers: int | None = None) -> Stage1Result:
     """Train (or resume, or confirm finished) one stage-1 run into ``out_dir``. Every batch runs as
     ``workers`` data-parallel shards (``training.data_parallel``; default: torch's thread count)."""
     run = Path(out_dir)
+    check_matmul_precision(cfg.matmul_precision)  # before anything is read or written
     stage0 = load_stage0(stage0_path)
     identity = _identity(cfg, file_sha256(stage0_path))
     sha = dataset.manifest_sha256
@@ -227,7 +242,7 @@ def train_stage1(cfg: Stage1Config, dataset, stage0_path: str | Path, out_dir: s
     resume = load_resume_state(last_path, "stage1-epoch") if last_path.exists() else None
     selection = SelectionState()
     if resume is not None:
-        check_resume_compatible(resume, identity, sha, last_path)
+        check_resume_compatible(_with_later_defaults(resume), identity, sha, last_path)
         try:
             selection = sel = SelectionState.from_dict(resume["selection"])
         except (KeyError, TypeError, ValueError):
@@ -276,7 +291,8 @@ def train_stage1(cfg: Stage1Config, dataset, stage0_path: str | Path, out_dir: s
     with ShardedBatches(workers or torch.get_num_threads()) as shards:
         for epoch in range(start_epoch, cfg.epochs):
             t0 = time.perf_counter()
-            sums = _train_epoch(model, train, cfg, epoch, objective, optimizer, shards, kill_at, progress)
+            with matmul_precision(cfg.matmul_precision):  # training steps only; selection stays float32
+                sums = _train_epoch(model, train, cfg, epoch, objective, optimizer, shards, kill_at, progress)
             model.eval()
             sel_losses = evaluate_split_loss(
                 lambda n, ids: batch_losses(model, select, n, ids, objective), select.ordered_batches(cfg.batch_size)
