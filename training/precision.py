@@ -18,9 +18,9 @@ from typing import Iterator
 
 import torch
 
-from training.config import MATMUL_PRECISIONS, ConfigError
+from training.config import ConfigError
 
-# torch's names for the two settings of torch.backends.mkldnn.matmul.fp32_precision.
+# torch's names, for torch.backends.mkldnn.matmul.fp32_precision, of training.config.MATMUL_PRECISIONS.
 _TORCH_SETTING = {"float32": "ieee", "bfloat16": "bf16"}
 
 
@@ -30,9 +30,8 @@ def bfloat16_matmuls_supported() -> bool:
 
 
 def check_matmul_precision(name: str) -> None:
-    """Refuse (one line) a precision this build or CPU cannot run as intended."""
-    if name not in MATMUL_PRECISIONS:
-        raise ConfigError(f"matmul_precision must be one of {', '.join(MATMUL_PRECISIONS)}, got {name!r}")
+    """Refuse (one line) a precision this build or CPU cannot run as intended. ``name`` is one of
+    ``MATMUL_PRECISIONS`` (``Stage1Config`` validates it)."""
     if name == "bfloat16" and not bfloat16_matmuls_supported():
         raise ConfigError("matmul_precision=bfloat16 needs a CPU with bfloat16 matmuls (AVX512-BF16 or AMX) "
                           "and a torch with oneDNN; this machine has none: use float32")
