@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import secrets
 import signal
 import sys
@@ -98,6 +99,7 @@ def _main(argv: list[str] | None) -> int:
         if args.agent is not None:
             _check_agent(args.agent)
         _check_engine_config(cfg)
+        _check_display(cfg.gui)
         run_dir = args.out if args.out is not None else Path("runs") / cfg.run_id
         _check_out_dir(run_dir)
     except (ValueError, CheckpointError) as exc:
@@ -168,6 +170,14 @@ def _check_engine_config(cfg: RunConfig) -> None:
                      control_hz=int(round(cfg.ticks_per_step / 0.1)), gui=cfg.gui)
     except ValueError as exc:  # e.g. too few robots for the graph: name the world (often the defaults)
         raise ValueError(f"--task {cfg.task} --graph {cfg.graph} --robots {cfg.robots}: {exc}") from None
+
+
+def _check_display(gui: bool, platform: str = sys.platform, environ=os.environ) -> None:
+    """``--gui`` on Linux needs an X display (PyBullet's window is X11/GLX; XWayland sets DISPLAY too):
+    without one the window fails in the server only after the router and every robot have started."""
+    if gui and platform.startswith("linux") and not environ.get("DISPLAY"):
+        raise ValueError("--gui needs a display and DISPLAY is not set; run without --gui (DIRECT physics) "
+                         "or under xvfb-run")
 
 
 def _finish(run_dir: Path, code: int) -> int:

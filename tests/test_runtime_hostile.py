@@ -103,6 +103,21 @@ def test_bad_flags_are_one_line_errors(capsys, tmp_path, flags, message):
     assert not out.exists()
 
 
+def test_gui_without_a_display_is_refused_before_anything_starts(capsys, tmp_path, monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    out = tmp_path / "run"
+    code = swarm_run_main(["--robots", "5", "--gui", "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    if sys.platform.startswith("linux"):
+        assert code == 2 and len(err) == 1 and "--gui needs a display" in err[0], err
+        assert not out.exists()
+    from swarm_runtime.run_cli import _check_display
+
+    _check_display(True, "linux", {"DISPLAY": ":0"})  # a display: accepted
+    _check_display(True, "darwin", {})  # macOS opens its window without X
+    _check_display(False, "linux", {})
+
+
 def test_out_folder_is_never_reused_or_clobbered(capsys, tmp_path):
     a_file = tmp_path / "file"
     a_file.write_text("keep me")

@@ -2,7 +2,7 @@
 
 None of these is deployed (they never enter ``agents.Agent``). Each reads a horizon one-hot so one
 small MLP serves both horizons. Sizes at paper widths (horizons (2, 4)):
-- AnchorHead        [h 64, onehot 2] -> 128 -> 128 -> 64        33,344 parameters
+- AnchorHead        [h 64, onehot 2] -> 128 -> 64               16,832 parameters
 - RawDecoder        per token [z 65, onehot 2] -> 128 -> 7       9,607 parameters (paper: 9,607)
 - MeanTargetHead    [h 64, onehot 2] -> 128 -> 64               16,832 parameters (stage 0 only)
 """
