@@ -15,7 +15,7 @@ import pytest
 
 from swarm_runtime import codec, lifeline
 from swarm_runtime.bus import Keys, closing, open_client
-from swarm_runtime.run_cli import main as swarm_run_main
+from swarm_runtime.run_cli import _check_display, main as swarm_run_main
 from test_runtime_support import pid_alive, swarm  # noqa: F401  (fixture)
 
 
@@ -111,8 +111,6 @@ def test_gui_without_a_display_is_refused_before_anything_starts(capsys, tmp_pat
     if sys.platform.startswith("linux"):
         assert code == 2 and len(err) == 1 and "--gui needs a display" in err[0], err
         assert not out.exists()
-    from swarm_runtime.run_cli import _check_display
-
     _check_display(True, "linux", {"DISPLAY": ":0"})  # a display: accepted
     _check_display(True, "darwin", {})  # macOS opens its window without X
     _check_display(False, "linux", {})
