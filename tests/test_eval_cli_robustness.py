@@ -121,7 +121,7 @@ def test_experiment_rerun_with_other_settings_is_refused_and_timings_survive_a_k
     assert [r["step"] for r in rows] == ["dataset", "stage 0", "stage 1 cs-jepa seed 0"]
     settings = json.loads((root / "experiment.json").read_text())
     assert settings == {"experiment": "label-efficiency", "preset": "smoke", "data_seed": 0, "stage0_seed": 0,
-                        "seeds": [0]}
+                        "stage0_overrides": {}, "stage1_overrides": {}, "seeds": [0]}
 
     calls.clear()
     _stub_steps(monkeypatch, calls)

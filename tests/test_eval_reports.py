@@ -177,3 +177,43 @@ def test_protocol_deviations_name_every_departure_from_the_paper_and_reach_the_t
     paper = markdown_report({"config": EvalConfig().to_dict(), "protocol_deviations": [],
                              "dataset_manifest_sha256": "0" * 64, **summary})
     assert "protocol" not in paper
+
+
+def test_runs_trained_off_the_paper_preset_are_named_in_the_protocol_line():
+    """The committed runs' own config.json: the replication is the paper's stage-1 protocol, the
+    100-epoch and bfloat16 runs are not, and a report over runs that differ names each run."""
+    from pathlib import Path
+
+    from training.config import stage1_deviations
+    from training.eval.runs import RunRecord, training_deviations
+
+    root = Path(__file__).resolve().parents[1] / "results"
+
+    def deviations(run: str) -> list[str]:
+        return stage1_deviations(json.loads((root / run / "config.json").read_text())["config"])
+
+    # The replication's records predate matmul_precision: a missing field had its default.
+    assert deviations("replication/runs/cs-jepa-seed0") == deviations("replication/runs/future-recon-seed3") == []
+    assert deviations("longer_training/future-recon-100ep") == ["epochs = 100 (paper: 50)"]
+    assert deviations("matmul_precision/future-recon-bf16") == ["matmul_precision = bfloat16 (paper: float32)"]
+
+    def record(run_id: str, devs: tuple[str, ...]) -> RunRecord:
+        return RunRecord(run_id, Path(run_id), "cs-jepa", 0, "0" * 64, None, None, training_deviations=devs)
+
+    paper, longer = record("a", ()), record("b", ("epochs = 100 (paper: 50)",))
+    assert training_deviations([paper, record("c", ())]) == []
+    assert training_deviations([longer, record("d", longer.training_deviations)]) == [
+        "stage-1 training epochs = 100 (paper: 50)"]
+    assert training_deviations([paper, longer]) == ["stage-1 training of b: epochs = 100 (paper: 50)"]
+
+
+def test_config_values_written_as_set_text_parse_back_exactly():
+    """``set_text`` is what --set parses: every field of both stages' presets survives the trip."""
+    from training.config import preset, set_text
+
+    for name in ("paper", "smoke"):
+        for stage in ("stage0", "stage1"):
+            cfg = preset(name, stage)
+            changed = cfg.replace(lr=cfg.lr * (1 + 1e-15) + 1.2345678901234567e-9)  # needs all 17 digits
+            text = [f"{key}={set_text(value)}" for key, value in changed.to_dict().items()]
+            assert cfg.with_overrides(text) == changed

@@ -65,3 +65,92 @@ def test_a_run_folder_without_config_json_is_not_finished(tmp_path):
     assert not _run_finished(run)
     (run / "config.json").write_text("{}")
     assert _run_finished(run)
+
+
+def _stub_recording_argv(monkeypatch, calls: list[str], argvs: dict[str, list[str]]) -> None:
+    """``_stub_steps``, plus each training step's argv under its name."""
+    from test_eval_cli_robustness import _stub_steps
+    from training import cli_train
+
+    _stub_steps(monkeypatch, calls)
+    stub = cli_train.main
+
+    def train_main(argv):
+        argvs[f"{argv[0]} {argv[argv.index('--method') + 1] if '--method' in argv else ''}".strip()] = list(argv)
+        return stub(argv)
+
+    monkeypatch.setattr(cli_train, "main", train_main)
+
+
+def _sets(argv: list[str]) -> list[str]:
+    return [argv[i + 1] for i, arg in enumerate(argv) if arg == "--set"]
+
+
+def test_stage_overrides_reach_every_training_step_and_are_locked(tmp_path, monkeypatch, capsys):
+    """--stage0-set / --stage1-set become each step's --set, are recorded in experiment.json, and a
+    rerun without them (or with others) is refused before any step; the same flags resume."""
+    from test_eval_cli_robustness import _one_line_refusal
+    from training import cli_experiment
+
+    root = tmp_path / "exp"
+    base = ["label-efficiency", "--seeds", "2", "--preset", "smoke", "--out", str(root), "--no-progress"]
+    flags = ["--stage1-set", "epochs=5", "--stage1-set", "lr=1e-3", "--stage1-set", "horizons=2,4",
+             "--stage0-set", "epochs=1"]
+    calls: list[str] = []
+    argvs: dict[str, list[str]] = {}
+    _stub_recording_argv(monkeypatch, calls, argvs)
+    assert cli_experiment.main([*base, *flags]) == 0
+    assert _sets(argvs["stage0"]) == ["epochs=1"]
+    # horizons=2,4 is the preset's own value: a no-op, so it is neither passed on nor recorded.
+    assert _sets(argvs["stage1 cs-jepa"]) == _sets(argvs["stage1 future-recon"]) == ["epochs=5", "lr=0.001"]
+    settings = json.loads((root / "experiment.json").read_text())
+    assert settings["stage1_overrides"] == {"epochs": 5, "lr": 0.001}
+    assert settings["stage0_overrides"] == {"epochs": 1}
+
+    capsys.readouterr()
+    calls.clear()
+    for other in ([], ["--stage0-set", "epochs=1"], [*flags, "--stage1-set", "epochs=6"]):
+        err = _one_line_refusal(capsys, cli_experiment.main([*base, *other]))
+        assert "--stage1-set epochs=5 --stage1-set lr=0.001" in err and calls == [], err
+    # The same overrides spelt otherwise are the same experiment: everything is skipped.
+    assert cli_experiment.main([*base, "--stage1-set", "lr=0.001", "--stage1-set", "epochs=5",
+                                "--stage0-set", "epochs=1"]) == 0
+    assert calls == ["evaluation"]
+
+
+def test_bad_stage_overrides_are_one_line_errors_before_anything_is_written(tmp_path, monkeypatch, capsys):
+    from test_eval_cli_robustness import _one_line_refusal
+    from training import cli_experiment
+
+    root = tmp_path / "exp"
+    calls: list[str] = []
+    _stub_recording_argv(monkeypatch, calls, {})
+    base = ["label-efficiency", "--seeds", "1", "--preset", "smoke", "--out", str(root), "--no-progress"]
+    for flag, item, expected in (("--stage1-set", "epoch=100", "unknown stage1 config key: epoch"),
+                                 ("--stage1-set", "epochs=many", "cannot parse 'many'"),
+                                 ("--stage1-set", "lr=nan", "lr"),
+                                 ("--stage1-set", "seed=3", "--seeds / --seed-offset"),
+                                 ("--stage1-set", "method=cs-jepa", "it runs both methods"),
+                                 ("--stage0-set", "seed=3", "--stage0-seed"),
+                                 ("--stage1-set", "epochs", "key=value")):
+        err = _one_line_refusal(capsys, cli_experiment.main([*base, flag, item]))
+        assert flag in err and expected in err, err
+    assert calls == [] and not root.exists()
+
+
+def test_overrides_are_refused_on_artefacts_made_before_they_were_recorded(tmp_path, monkeypatch, capsys):
+    """A ROOT without experiment.json was made without overrides: new ones must not reuse its
+    finished stage 0 or runs; a stage whose artefacts do not exist yet may take them."""
+    from test_eval_cli_robustness import _one_line_refusal
+    from training import cli_experiment
+
+    root = tmp_path / "legacy"
+    (root / "stage0").mkdir(parents=True)
+    (root / "stage0" / "stage0.pt").write_bytes(b"stage0")
+    calls: list[str] = []
+    _stub_recording_argv(monkeypatch, calls, {})
+    base = ["label-efficiency", "--seeds", "1", "--preset", "smoke", "--out", str(root), "--no-progress"]
+    err = _one_line_refusal(capsys, cli_experiment.main([*base, "--stage0-set", "epochs=1"]))
+    assert "--stage0-set" in err and calls == [] and not (root / "experiment.json").exists()
+    assert cli_experiment.main([*base, "--stage1-set", "epochs=5"]) == 0  # no run existed yet
+    assert json.loads((root / "experiment.json").read_text())["stage1_overrides"] == {"epochs": 5}

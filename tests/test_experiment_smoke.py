@@ -119,6 +119,7 @@ def test_eval_uses_its_cache_and_refuses_bad_runs(experiment, tmp_path, capsys):
     assert "left out: cluster_count" in (cut / "table.md").read_text()
     assert "exclude_quantities = cluster_count (paper: none)" in nine["protocol_deviations"]
     assert "window_stride = 4 (paper: 1)" in nine["protocol_deviations"]  # the smoke preset is no paper run
+    assert "stage-1 training epochs = 3 (paper: 50)" in nine["protocol_deviations"]  # nor its training
     spread = nine["label_variance_in_scale_units"]
     assert set(spread) == {"id_test", "ring", "mutual_knn", "size_ood", "equal_weighted"}
     assert len(spread["equal_weighted"]) == 9 and all(v >= 0 for v in spread["equal_weighted"])

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from swarm_runtime import codec, lifeline
-from swarm_runtime.bus import Keys, closing, open_client
+from swarm_runtime.bus import closing, open_client
 from swarm_runtime.run_cli import _check_display, main as swarm_run_main
 from test_runtime_support import pid_alive, swarm  # noqa: F401  (fixture)
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from swarm_runtime import codec
-from swarm_runtime.bus import Keys, closing, open_client
+from swarm_runtime.bus import closing, open_client
 from swarm_runtime.faults import FaultModel
 from swarm_runtime.record import load_record
 from test_runtime_support import pid_alive, swarm  # noqa: F401  (fixture)

@@ -2,6 +2,7 @@
 
     swarm-experiment label-efficiency --seeds K --preset paper|smoke --out ROOT
                      [--seed-offset S] [--stage0-seed S0] [--data-seed D] [--jobs J] [--no-progress]
+                     [--stage0-set KEY=VALUE ...] [--stage1-set KEY=VALUE ...]
 
 Runs data -> stage 0 -> stage 1 (CS-JEPA and Future-Recon per seed) -> evaluation by calling the
 other CLIs' ``main(argv)``.  Layout: ``ROOT/data``, ``ROOT/stage0``, ``ROOT/runs/<method>-seed<S>``,
@@ -9,9 +10,11 @@ other CLIs' ``main(argv)``.  Layout: ``ROOT/data``, ``ROOT/stage0``, ``ROOT/runs
 ``ROOT/timings.jsonl`` (one line per finished step, appended as it finishes).  A rerun skips every
 finished artefact (dataset with a manifest, ``stage0.pt``, run folders with ``deploy.pt`` +
 ``config.json``, an evaluation whose runs are unchanged); unfinished training steps are re-invoked
-and resume from their own ``last.pt``.  A rerun with another ``--preset``, ``--data-seed`` or
-``--stage0-seed`` than ``experiment.json`` records is refused (one line, exit 2): the finished
-artefacts would be reused under the wrong settings.  Other seeds and ``--jobs`` may change.
+and resume from their own ``last.pt``.  ``--stage0-set`` / ``--stage1-set`` override fields of the
+stage-0 config / of every stage-1 run's config (``swarm-train --set``), e.g. ``--stage1-set
+epochs=100``.  A rerun with another ``--preset``, ``--data-seed``, ``--stage0-seed`` or other
+overrides than ``experiment.json`` records is refused (one line, exit 2): the finished artefacts
+would be reused under the wrong settings.  Other seeds and ``--jobs`` may change.
 """
 
 from __future__ import annotations
@@ -37,6 +40,12 @@ SETTINGS_FILE = "experiment.json"
 # counts agree to rounding (Future-Recon's weights ~1e-7), not bitwise.
 LOCKED_SETTINGS = ("experiment", "preset", "data_seed", "stage0_seed")
 _FLAGS = {"experiment": "experiment", "preset": "--preset", "data_seed": "--data-seed", "stage0_seed": "--stage0-seed"}
+# Config overrides of the training steps, locked too: the changed fields as JSON values
+# (``{"epochs": 100}``). Records written before overrides existed lack them, which means none.
+OVERRIDE_SETTINGS = {"stage0_overrides": ("stage0", "--stage0-set"), "stage1_overrides": ("stage1", "--stage1-set")}
+# Fields the experiment sets itself for every step of a stage, with the flag that does.
+_PINNED_FIELDS = {"stage0": {"seed": "--stage0-seed"},
+                  "stage1": {"seed": "--seeds / --seed-offset", "method": "the experiment (it runs both methods)"}}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -54,6 +63,10 @@ def build_parser() -> argparse.ArgumentParser:
     le.add_argument("--jobs", type=int, default=1,
                     help="stage-1 trainings run side by side as child processes, each with "
                          "cpu_count // jobs torch threads (default 1: one at a time, in this process)")
+    for stage, flag in (("stage0", "--stage0-set"), ("stage1", "--stage1-set")):
+        le.add_argument(flag, dest=f"{stage}_set", action="append", default=[], metavar="KEY=VALUE",
+                        help=f"override a {stage} config field of the experiment's {stage} training "
+                             f"(repeatable; swarm-train's --set, e.g. {flag} epochs=100)")
     return p
 
 
@@ -66,9 +79,39 @@ def _run_finished(path: Path) -> bool:
     return (path / "deploy.pt").is_file() and (path / "config.json").is_file()
 
 
+def override_assignments(overrides: dict) -> list[str]:
+    """``{"epochs": 100}`` -> ``["epochs=100"]``: recorded overrides as ``--set`` arguments."""
+    from training.config import set_text
+
+    return [f"{key}={set_text(value)}" for key, value in sorted(overrides.items())]
+
+
+def resolve_overrides(preset_name: str, stage: str, assignments: Sequence[str]) -> dict:
+    """The fields that ``KEY=VALUE`` ``assignments`` change in ``stage``'s preset, as JSON values
+    (validated like ``swarm-train --set``; a no-op such as the default value drops out)."""
+    from training.config import ConfigError, config_to_dict, preset as train_preset
+
+    flag = OVERRIDE_SETTINGS[f"{stage}_overrides"][1]
+    for item in assignments:
+        key = item.partition("=")[0].strip()
+        if key in _PINNED_FIELDS[stage]:
+            raise UsageError(f"{PROG}: error: {flag} {key}=...: {key} is set by {_PINNED_FIELDS[stage][key]}")
+    base = train_preset(preset_name, stage)
+    try:
+        changed = base.with_overrides(list(assignments))
+    except ConfigError as exc:
+        raise UsageError(f"{PROG}: error: {flag}: {exc}") from None
+    before, after = config_to_dict(base), config_to_dict(changed)
+    return {key: after[key] for key in sorted(after) if after[key] != before[key]}
+
+
 def _describe(settings: dict) -> str:
-    """``--preset smoke --data-seed 0 --stage0-seed 0`` (the locked settings as flags)."""
-    return " ".join(f"{_FLAGS[k]} {settings[k]}" for k in LOCKED_SETTINGS if k != "experiment")
+    """``--preset smoke --data-seed 0 --stage0-seed 0 --stage1-set epochs=100`` (the locked
+    settings as flags)."""
+    flags = [f"{_FLAGS[k]} {settings[k]}" for k in LOCKED_SETTINGS if k != "experiment"]
+    for key, (_, flag) in OVERRIDE_SETTINGS.items():
+        flags += [f"{flag} {item}" for item in override_assignments(settings.get(key, {}))]
+    return " ".join(flags)
 
 
 def _infer_settings(root: Path) -> dict:
@@ -118,7 +161,8 @@ def _check_settings(root: Path, settings: dict, seeds: Sequence[int]) -> None:
         except (OSError, ValueError) as exc:
             raise UsageError(f"{PROG}: error: {path} is unreadable ({str(exc).splitlines()[0][:100]}); "
                              f"restore it or use a new --out") from None
-        if any(recorded[k] != settings[k] for k in LOCKED_SETTINGS):
+        if any(recorded[k] != settings[k] for k in LOCKED_SETTINGS) or any(
+                recorded.get(k, {}) != settings[k] for k in OVERRIDE_SETTINGS):
             raise UsageError(f"{PROG}: error: {root} was made with {_describe(recorded)} ({path}), not "
                              f"{_describe(settings)}: use a new --out for other settings")
     else:
@@ -131,11 +175,19 @@ def _check_settings(root: Path, settings: dict, seeds: Sequence[int]) -> None:
                 flag = _FLAGS["preset" if key == "stage0_preset" else key]
                 raise UsageError(f"{PROG}: error: {root / where} was made with {flag} {found[key]}, not "
                                  f"{flag} {want}: use a new --out for other settings")
+        # Artefacts made before experiment.json existed were made without overrides.
+        made = {"stage0_overrides": (root / "stage0" / "stage0.pt").is_file(),
+                "stage1_overrides": any(_run_finished(run) for run in (root / "runs").glob("*-seed*"))}
+        for key, (stage, flag) in OVERRIDE_SETTINGS.items():
+            if settings[key] and made[key]:
+                raise UsageError(f"{PROG}: error: {root} holds {stage} artefacts made before {SETTINGS_FILE} "
+                                 f"recorded overrides, so without {flag}: use a new --out for other settings")
         recorded["seeds"] = []
     merged = sorted({*recorded.get("seeds", []), *seeds})
     if path.exists() and merged == recorded.get("seeds"):
         return  # unchanged: a plain rerun rewrites nothing
-    record = {**{k: settings[k] for k in LOCKED_SETTINGS}, "seeds": merged}
+    record = {**{k: settings[k] for k in LOCKED_SETTINGS}, **{k: settings[k] for k in OVERRIDE_SETTINGS},
+              "seeds": merged}
     root.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(record, indent=1) + "\n")
@@ -227,8 +279,12 @@ def label_efficiency(args: argparse.Namespace, say: Callable[[str], None]) -> in
     data, stage0_dir, eval_dir = root / "data", root / "stage0", root / "eval"
     seeds = list(range(args.seed_offset, args.seed_offset + args.seeds))
     _check_seeds(args.preset, args.data_seed, args.stage0_seed, seeds)
+    overrides = {f"{stage}_overrides": resolve_overrides(args.preset, stage, getattr(args, f"{stage}_set"))
+                 for stage in ("stage0", "stage1")}
     _check_settings(root, {"experiment": "label-efficiency", "preset": args.preset, "data_seed": args.data_seed,
-                           "stage0_seed": args.stage0_seed}, seeds)
+                           "stage0_seed": args.stage0_seed, **overrides}, seeds)
+    sets = {stage: [arg for item in override_assignments(overrides[f"{stage}_overrides"]) for arg in ("--set", item)]
+            for stage in ("stage0", "stage1")}
     log = lambda row: _log_timing(root, row)  # noqa: E731
     quiet = ["--no-progress"] if args.no_progress else []
     alone = ["--threads", str(_threads_per_run(1))]  # a step run in this process, one at a time
@@ -238,7 +294,8 @@ def label_efficiency(args: argparse.Namespace, say: Callable[[str], None]) -> in
                                 *(["--force"] if data.exists() else []), *quiet])),
         ("stage 0", (stage0_dir / "stage0.pt").is_file(),
          lambda: cli_train.main(["stage0", "--preset", args.preset, "--data", str(data), "--out",
-                                 str(stage0_dir), "--seed", str(args.stage0_seed), *alone, *quiet])),
+                                 str(stage0_dir), "--seed", str(args.stage0_seed), *sets["stage0"], *alone,
+                                 *quiet])),
     ]
     training: list[tuple[str, bool, list[str], Path]] = []  # name, finished, swarm-train argv, run folder
     for seed in seeds:
@@ -247,7 +304,7 @@ def label_efficiency(args: argparse.Namespace, say: Callable[[str], None]) -> in
             training.append((f"stage 1 {method} seed {seed}", _run_finished(out),
                              ["stage1", "--preset", args.preset, "--data", str(data), "--stage0",
                               str(stage0_dir / "stage0.pt"), "--method", method, "--seed", str(seed),
-                              "--out", str(out)], out))
+                              "--out", str(out), *sets["stage1"]], out))
     if args.jobs == 1:
         steps += [(name, done, lambda argv=argv: cli_train.main([*argv, *alone, *quiet]))
                   for name, done, argv, _ in training]

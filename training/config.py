@@ -253,6 +253,30 @@ def _coerce(stage: str, name: str, hint: Any, value: Any) -> Any:
     return value
 
 
+def set_text(value: Any) -> str:
+    """A config value as ``--set KEY=TEXT`` parses it back exactly (the inverse of ``_parse_text``:
+    lists comma-separated, floats by ``repr``)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (list, tuple)):
+        return ",".join(map(set_text, value))
+    return repr(value) if isinstance(value, float) else str(value)
+
+
+# Fields that name a stage-1 run rather than how it was trained.
+_RUN_IDENTITY = ("seed", "method")
+
+
+def stage1_deviations(recorded: dict[str, Any]) -> list[str]:
+    """``"field = value (paper: default)"`` for every field of a recorded stage-1 config
+    (``RUN/config.json``'s ``config``) that departs from the paper preset. Seed and method name the
+    run, so they are not deviations; a field the record predates had its default value then."""
+    paper = Stage1Config().to_dict()
+    return [f"{key} = {set_text(recorded[key])} (paper: {set_text(default)})"
+            for key, default in paper.items()
+            if key not in _RUN_IDENTITY and key in recorded and recorded[key] != default]
+
+
 def _parse_text(stage: str, name: str, hint: Any, raw: str) -> Any:
     """Parse a CLI string by the field's type (tuples as comma-separated lists)."""
     try:
@@ -287,4 +311,6 @@ __all__ = [
     "config_from_dict",
     "config_to_dict",
     "config_json",
+    "set_text",
+    "stage1_deviations",
 ]
