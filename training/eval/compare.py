@@ -25,7 +25,7 @@ import numpy as np
 from training.cli_common import OneLineParser, UsageError, run_cli
 from training.eval.cohort import CANDIDATE_METHOD, METRICS, REFERENCE_METHOD
 from training.eval.pipeline import FEATURE_KINDS
-from training.eval.reports import FAMILY_LABELS, KIND_LABELS, METHOD_LABELS, _effect_cell, _p
+from training.eval.reports import FAMILY_LABELS, KIND_LABELS, METHOD_LABELS, effect_cell, p_text
 from training.eval.statistics import paired_effect
 
 PROG = "python -m training.eval.compare"
@@ -93,7 +93,7 @@ def compare(base: dict[str, Any], other: dict[str, Any], seeds: Sequence[int] | 
 
 def _cell(effect: dict[str, Any]) -> str:
     """``mean [low, high], favourable/seeds, p value`` of one paired effect."""
-    return f"{_effect_cell(effect)}, {effect['n_favourable']}/{effect['n_seeds']}, p {_p(effect['p_value'])}"
+    return f"{effect_cell(effect)}, {effect['n_favourable']}/{effect['n_seeds']}, p {p_text(effect['p_value'])}"
 
 
 def markdown(comparison: dict[str, Any], base_name: str, other_name: str) -> str:

@@ -32,11 +32,13 @@ def _num(x: float) -> str:
     return text.replace("0.", ".", 1) if abs(x) < 1 else text
 
 
-def _effect_cell(effect: dict[str, Any]) -> str:
+def effect_cell(effect: dict[str, Any]) -> str:
+    """``mean [low, high]`` of a paired effect, paper style."""
     return f"{_num(effect['mean'])} [{_num(effect['ci_low'])}, {_num(effect['ci_high'])}]"
 
 
-def _p(x: float) -> str:
+def p_text(x: float) -> str:
+    """A p value: six decimals, or scientific below 1e-4."""
     return f"{x:.6f}" if x >= 1e-4 else f"{x:.2e}"
 
 
@@ -56,9 +58,9 @@ def effects_table(results: dict[str, Any], kind: str) -> str:
     for family in list(results["config"]["families"]) + ["equal_weighted"]:
         acc, agr = effects["acc"][family]["auc"], effects["agr"][family]["auc"]
         lines.append(
-            f"| {FAMILY_LABELS.get(family, family)} | {_effect_cell(acc)} | {_effect_cell(agr)} | "
+            f"| {FAMILY_LABELS.get(family, family)} | {effect_cell(acc)} | {effect_cell(agr)} | "
             f"{acc['n_favourable']}/{acc['n_seeds']} / {agr['n_favourable']}/{agr['n_seeds']} | "
-            f"{_p(acc['p_value'])} / {_p(agr['p_value'])} |"
+            f"{p_text(acc['p_value'])} / {p_text(agr['p_value'])} |"
         )
     return "\n".join(lines)
 
@@ -94,8 +96,8 @@ def quantity_table(results: dict[str, Any], kind: str) -> str:
     lines = [header, rule]
     for q, (name, acc, agr) in enumerate(zip(names, acc_rows, agr_rows)):
         share = f"{100 * acc['mean'] / total:.0f} %" if abs(total) > 1e-12 else "-"
-        line = (f"| {name} | {_effect_cell(acc)} | {acc['n_favourable']}/{acc['n_seeds']} | {share} | "
-                f"{_effect_cell(agr)} | {agr['n_favourable']}/{agr['n_seeds']} |")
+        line = (f"| {name} | {effect_cell(acc)} | {acc['n_favourable']}/{acc['n_seeds']} | {share} | "
+                f"{effect_cell(agr)} | {agr['n_favourable']}/{agr['n_seeds']} |")
         if spread is not None:
             line += f" {spread[q]:.4f} ({100 * spread[q] / sum(spread):.0f} %) |"
         lines.append(line)
@@ -200,7 +202,7 @@ def plot_seed_effects(results: dict[str, Any], path: Path, kind: str = "z") -> N
         ax.set_title(f"{title}\nΔ = {effect['mean']:.5f} [{effect['ci_low']:.5f}, {effect['ci_high']:.5f}]",
                      fontsize=9)
         ax.set_xlabel(f"CS-JEPA advantage ({effect['n_favourable']}/{effect['n_seeds']} seeds, "
-                      f"p = {_p(effect['p_value'])})", fontsize=8)
+                      f"p = {p_text(effect['p_value'])})", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=150)
     plt.close(fig)
