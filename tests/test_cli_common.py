@@ -1,8 +1,12 @@
-"""The shared CLI entry wrapper: one-line errors, exit codes, SIGTERM handled like Ctrl-C."""
+"""The shared CLI entry wrapper: one-line errors, exit codes, SIGTERM handled like Ctrl-C, a closed
+stdout (``... | head``) ended quietly."""
 from __future__ import annotations
 
 import os
 import signal
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -61,3 +65,27 @@ def test_parser_error_names_the_subcommand():
         parser.parse_args(["go", "--n", "x"])
     with pytest.raises(UsageError, match=r"^tool: error: "):
         parser.parse_args([])
+
+
+RESULTS = Path(__file__).resolve().parents[1] / "results" / "replication"
+
+
+def test_a_closed_stdout_ends_the_command_with_141_and_no_traceback():
+    # The comparison prints ~20 kB, more than a pipe buffers, so writing it meets the closed pipe.
+    proc = subprocess.Popen([sys.executable, "-m", "training.eval.compare", str(RESULTS / "eval"),
+                             str(RESULTS / "eval_ridge_alpha10")], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            start_new_session=True)
+    try:
+        assert proc.stdout.readline().startswith(b"# eval_ridge_alpha10 against eval")
+        proc.stdout.close()  # what `head -1` does after its line
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 141 and err == b"", err.decode()
+
+
+def test_a_broken_pipe_that_is_not_stdout_is_not_swallowed():
+    with pytest.raises(BrokenPipeError):
+        run_cli("prog", _raiser(BrokenPipeError("a pipe to some child process")), [])

@@ -3,6 +3,7 @@ entry-point wrapper (SIGTERM handled like Ctrl-C, exit codes 2 / 130)."""
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from typing import Callable, NoReturn, Sequence
 
@@ -34,7 +35,7 @@ def run_cli(prog: str, run: Callable[[Sequence[str] | None], int], argv: Sequenc
     ``UsageError`` and ``user_errors`` print their first line (prefixed ``PROG: error:`` unless it
     already starts with ``prog``) and return 2 (a ``UsageError`` may carry another code); Ctrl-C,
     SIGTERM and SIGHUP print ``PROG: interrupted (...)`` and return 130 after the ``finally``
-    blocks of ``run`` have cleaned up."""
+    blocks of ``run`` have cleaned up; a closed stdout (``PROG | head``) returns 141 silently."""
     try:
         with terminate_as_interrupt():  # kill PID cleans up like Ctrl-C
             return run(argv)
@@ -47,6 +48,26 @@ def run_cli(prog: str, run: Callable[[Sequence[str] | None], int], argv: Sequenc
     except KeyboardInterrupt:
         print(f"{prog}: interrupted ({interrupted})", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        if not _stdout_closed():
+            raise  # a pipe of ours, not the reader of our output: a real failure
+        return 141  # the reader (``| head``) closed stdout: stop quietly, like a SIGPIPE'd program
+
+
+def _stdout_closed() -> bool:
+    """True when stdout is a pipe whose reader has gone (poll reports an error on its write end);
+    stdout then points at /dev/null, so the interpreter's final flush does not raise again."""
+    import select
+
+    try:
+        poller = select.poll()
+        poller.register(sys.stdout.fileno(), select.POLLOUT)
+        gone = any(events & select.POLLERR for _, events in poller.poll(0))
+    except (AttributeError, OSError, ValueError):  # no poll (Windows) or no real stdout
+        return False
+    if gone:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    return gone
 
 
 __all__ = ["OneLineParser", "UsageError", "run_cli"]
