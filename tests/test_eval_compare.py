@@ -50,6 +50,14 @@ def test_change_and_improvements_are_per_seed_differences_of_the_two_results(coh
     # alpha = 10 lowers both methods' error in every seed (README, "Probe regularisation").
     assert e["cs-jepa improvement"]["n_favourable"] == e["future-recon improvement"]["n_favourable"] == 4
     assert e["change"]["n_seeds"] == 4 and e["change"]["p_value"] >= 2 / 2**4  # the exact test's floor
+    assert result["notes"] == []
+
+
+def test_results_over_different_quantities_are_compared_with_a_note():
+    text = (RESULTS / "comparisons" / "eval_no_cluster_count.md").read_text()
+    result = compare(load_results(RESULTS / "eval"), load_results(RESULTS / "eval_no_cluster_count"))
+    assert len(result["notes"]) == 1 and "cluster_count in one only" in result["notes"][0]
+    assert result["notes"][0] in text  # the committed comparison says so too
 
 
 def test_mismatched_results_are_refused(cohort):

@@ -54,7 +54,7 @@ def seed_aucs(results: dict[str, Any], seeds: Sequence[int], kind: str, metric: 
 
 def compare(base: dict[str, Any], other: dict[str, Any], seeds: Sequence[int] | None = None) -> dict[str, Any]:
     """Paired effects of BASE, OTHER and their differences (module docstring) as a JSON-ready dict
-    ``{"seeds", "effects": {kind: {metric: {group: {...}}}}}``."""
+    ``{"seeds", "notes", "effects": {kind: {metric: {group: {...}}}}}``."""
     if base["dataset_manifest_sha256"] != other["dataset_manifest_sha256"]:
         raise UsageError(f"{PROG}: error: the two results evaluate different datasets "
                          f"({base['dataset_manifest_sha256'][:12]}... vs {other['dataset_manifest_sha256'][:12]}...)")
@@ -70,6 +70,13 @@ def compare(base: dict[str, Any], other: dict[str, Any], seeds: Sequence[int] | 
         raise UsageError(f"{PROG}: error: seed {missing[0][1]} has no pair in {missing[0][0]}")
     if not seeds:
         raise UsageError(f"{PROG}: error: the two results share no seed")
+    notes = []
+    names = [r.get("quantity_names") for r in (base, other)]
+    if names[0] != names[1]:
+        notes.append(f"The two results average different quantities ({len(names[0] or [])} vs {len(names[1] or [])}: "
+                     f"{', '.join(sorted(set(names[0] or []) ^ set(names[1] or [])))} in one only), so the "
+                     "methods' improvements compare different endpoints; only the change of the contrast reads "
+                     "as an effect.")
     stats = dict(n_resamples=base["config"]["n_bootstrap"], confidence=base["config"]["confidence"],
                  seed=base["config"]["stats_seed"])
     effects: dict[str, Any] = {}
@@ -88,7 +95,7 @@ def compare(base: dict[str, Any], other: dict[str, Any], seeds: Sequence[int] | 
                     **{f"{method} improvement": paired_effect(b[method], o[method], **stats).to_dict()
                        for method in (CANDIDATE_METHOD, REFERENCE_METHOD)},
                 }
-    return {"seeds": list(seeds), "effects": effects}
+    return {"seeds": list(seeds), "notes": notes, "effects": effects}
 
 
 def _cell(effect: dict[str, Any]) -> str:
@@ -104,6 +111,7 @@ def markdown(comparison: dict[str, Any], base_name: str, other_name: str) -> str
              "error AUC (positive favours CS-JEPA), mean [interval], favourable seeds, exact sign-flip p. "
              "Change = OTHER's contrast minus BASE's (positive: OTHER favours CS-JEPA more). "
              "Improvement = BASE minus OTHER error AUC of one method (positive: OTHER is better).", ""]
+    parts += [f"**Note:** {note}\n" for note in comparison.get("notes", [])]
     for kind, by_metric in comparison["effects"].items():
         for metric, by_group in by_metric.items():
             parts += [f"## {KIND_LABELS.get(kind, kind)}, {METRIC_LABELS.get(metric, metric)}", "",
