@@ -151,7 +151,7 @@ def run(argv: Sequence[str] | None) -> int:
     text = markdown(comparison, name(base_path), name(other_path))
     if args.out:
         out = Path(args.out).with_suffix(".md")
-        record = {"base": str(base_path.resolve()), "other": str(other_path.resolve()), **comparison}
+        record = {"base": str(base_path), "other": str(other_path), **comparison}  # as given: relative stays relative
         try:
             out.parent.mkdir(parents=True, exist_ok=True)
             for path, content in ((out, text + "\n"), (out.with_suffix(".json"), json.dumps(record, indent=1) + "\n")):
