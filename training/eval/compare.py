@@ -45,7 +45,8 @@ def load_results(path: Path) -> dict[str, Any]:
     return results
 
 
-def seed_aucs(results: dict[str, Any], seeds: Sequence[int], kind: str, metric: str, group: str) -> dict[str, np.ndarray]:
+def seed_aucs(results: dict[str, Any], seeds: Sequence[int], kind: str, metric: str,
+              group: str) -> dict[str, np.ndarray]:
     """``{method: [S] error AUC}`` of each method's run of every seed, in ``seeds`` order."""
     by_seed = {pair["seed"]: pair for pair in results["pairs"]}
     return {method: np.array([results["per_run"][by_seed[s][method]][kind][metric][group]["auc"] for s in seeds])
@@ -116,7 +117,8 @@ def markdown(comparison: dict[str, Any], base_name: str, other_name: str) -> str
         for metric, by_group in by_metric.items():
             parts += [f"## {KIND_LABELS.get(kind, kind)}, {METRIC_LABELS.get(metric, metric)}", "",
                       f"| Split | contrast, {base_name} | contrast, {other_name} | change | "
-                      f"{METHOD_LABELS[CANDIDATE_METHOD]} improvement | {METHOD_LABELS[REFERENCE_METHOD]} improvement |",
+                      f"{METHOD_LABELS[CANDIDATE_METHOD]} improvement | "
+                      f"{METHOD_LABELS[REFERENCE_METHOD]} improvement |",
                       "|---|---|---|---|---|---|"]
             for group, e in by_group.items():
                 parts.append(f"| {FAMILY_LABELS.get(group, group)} | {_cell(e['base'])} | {_cell(e['other'])} | "
