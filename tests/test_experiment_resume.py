@@ -138,19 +138,38 @@ def test_bad_stage_overrides_are_one_line_errors_before_anything_is_written(tmp_
     assert calls == [] and not root.exists()
 
 
-def test_overrides_are_refused_on_artefacts_made_before_they_were_recorded(tmp_path, monkeypatch, capsys):
-    """A ROOT without experiment.json was made without overrides: new ones must not reuse its
-    finished stage 0 or runs; a stage whose artefacts do not exist yet may take them."""
+def test_finished_artefacts_trained_otherwise_are_refused_and_matching_ones_reused(tmp_path, monkeypatch, capsys):
+    """A finished stage 0 or run is skipped as done, so its recorded config must be what this
+    experiment trains: a ROOT made before overrides existed (or with runs copied in) is checked."""
     from test_eval_cli_robustness import _one_line_refusal
     from training import cli_experiment
+    from training.config import config_to_dict, preset
 
     root = tmp_path / "legacy"
     (root / "stage0").mkdir(parents=True)
     (root / "stage0" / "stage0.pt").write_bytes(b"stage0")
+    (root / "stage0" / "stage0_config.json").write_text(json.dumps({"config": config_to_dict(preset("smoke", "stage0"))}))
     calls: list[str] = []
     _stub_recording_argv(monkeypatch, calls, {})
     base = ["label-efficiency", "--seeds", "1", "--preset", "smoke", "--out", str(root), "--no-progress"]
     err = _one_line_refusal(capsys, cli_experiment.main([*base, "--stage0-set", "epochs=1"]))
-    assert "--stage0-set" in err and calls == [] and not (root / "experiment.json").exists()
-    assert cli_experiment.main([*base, "--stage1-set", "epochs=5"]) == 0  # no run existed yet
-    assert json.loads((root / "experiment.json").read_text())["stage1_overrides"] == {"epochs": 5}
+    assert "stage0 was trained with epochs = 2 (this experiment: 1)" in err, err
+    assert calls == [] and not (root / "experiment.json").exists()
+
+    # A finished 100-epoch run copied in is reused by an experiment that trains 100 epochs, and
+    # refused by one that trains the preset's 3.
+    run = root / "runs" / "cs-jepa-seed0"
+    run.mkdir(parents=True)
+    (run / "deploy.pt").write_bytes(b"deploy")
+    stage1 = {**config_to_dict(preset("smoke", "stage1")), "epochs": 100, "seed": 0, "method": "cs-jepa"}
+    (run / "config.json").write_text(json.dumps({"config": stage1}))
+    err = _one_line_refusal(capsys, cli_experiment.main(base))
+    assert "cs-jepa-seed0 was trained with epochs = 100 (this experiment: 3)" in err and calls == [], err
+    assert cli_experiment.main([*base, "--stage1-set", "epochs=100"]) == 0
+    assert calls == ["dataset", "stage1 future-recon", "evaluation"]  # stage 0 and the copied run reused
+    assert json.loads((root / "experiment.json").read_text())["stage1_overrides"] == {"epochs": 100}
+    # A run whose folder names another seed or method than it records is refused too.
+    (run / "config.json").write_text(json.dumps({"config": {**stage1, "seed": 5}}))
+    capsys.readouterr()
+    err = _one_line_refusal(capsys, cli_experiment.main([*base, "--stage1-set", "epochs=100"]))
+    assert "seed = 5 (this experiment: 0)" in err, err

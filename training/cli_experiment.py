@@ -175,14 +175,8 @@ def _check_settings(root: Path, settings: dict, seeds: Sequence[int]) -> None:
                 flag = _FLAGS["preset" if key == "stage0_preset" else key]
                 raise UsageError(f"{PROG}: error: {root / where} was made with {flag} {found[key]}, not "
                                  f"{flag} {want}: use a new --out for other settings")
-        # Artefacts made before experiment.json existed were made without overrides.
-        made = {"stage0_overrides": (root / "stage0" / "stage0.pt").is_file(),
-                "stage1_overrides": any(_run_finished(run) for run in (root / "runs").glob("*-seed*"))}
-        for key, (stage, flag) in OVERRIDE_SETTINGS.items():
-            if settings[key] and made[key]:
-                raise UsageError(f"{PROG}: error: {root} holds {stage} artefacts made before {SETTINGS_FILE} "
-                                 f"recorded overrides, so without {flag}: use a new --out for other settings")
         recorded["seeds"] = []
+    _check_finished_artefacts(root, settings, seeds)
     merged = sorted({*recorded.get("seeds", []), *seeds})
     if path.exists() and merged == recorded.get("seeds"):
         return  # unchanged: a plain rerun rewrites nothing
@@ -192,6 +186,43 @@ def _check_settings(root: Path, settings: dict, seeds: Sequence[int]) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(record, indent=1) + "\n")
     tmp.replace(path)
+
+
+def _read_config(path: Path) -> dict | None:
+    """The ``config`` mapping of a ``config.json`` / ``stage0_config.json``; None if there is none."""
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    config = record.get("config") if isinstance(record, dict) else None
+    return config if isinstance(config, dict) else None
+
+
+def _check_finished_artefacts(root: Path, settings: dict, seeds: Sequence[int]) -> None:
+    """Refuse a finished stage 0 or stage-1 run of this invocation whose recorded config is not
+    what this experiment trains (made with other settings, by an older version, or copied in):
+    it would be skipped as done. Fields a record predates are not compared; a record that cannot
+    be read is left to the step itself."""
+    from training.config import config_to_dict, preset as train_preset
+
+    def expected(stage: str, **fields) -> dict:
+        return {**config_to_dict(train_preset(settings["preset"], stage)), **settings[f"{stage}_overrides"], **fields}
+
+    def refuse_if_other(where: Path, recorded: dict | None, want: dict) -> None:
+        other = [f"{key} = {recorded[key]!r} (this experiment: {want[key]!r})"
+                 for key in want if key in (recorded or {}) and recorded[key] != want[key]]
+        if other:
+            raise UsageError(f"{PROG}: error: {where} was trained with {', '.join(other[:3])}: use a new --out "
+                             f"for other settings, or remove it to retrain it")
+
+    if (root / "stage0" / "stage0.pt").is_file():
+        refuse_if_other(root / "stage0", _read_config(root / "stage0" / "stage0_config.json"),
+                        expected("stage0", seed=settings["stage0_seed"]))
+    for seed in seeds:
+        for method in METHODS:
+            run = run_dir(root, method, seed)
+            if _run_finished(run):
+                refuse_if_other(run, _read_config(run / "config.json"), expected("stage1", seed=seed, method=method))
 
 
 def _check_seeds(preset_name: str, data_seed: int, stage0_seed: int, seeds: Sequence[int]) -> None:
