@@ -67,17 +67,15 @@ def test_parser_error_names_the_subcommand():
         parser.parse_args([])
 
 
-RESULTS = Path(__file__).resolve().parents[1] / "results" / "replication"
-
-
 def test_a_closed_stdout_ends_the_command_with_141_and_no_traceback():
-    # The comparison prints ~20 kB, more than a pipe buffers, so writing it meets the closed pipe.
-    proc = subprocess.Popen([sys.executable, "-m", "training.eval.compare", str(RESULTS / "eval"),
-                             str(RESULTS / "eval_ridge_alpha10")], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            start_new_session=True)
+    # 1 MB of output, far more than a pipe buffers (64 KiB), so the writer meets the closed pipe.
+    code = ("import sys; from training.cli_common import run_cli; "
+            "sys.exit(run_cli('prog', lambda argv: print('x' * 1_000_000) or 0, []))")
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            cwd=Path(__file__).resolve().parents[1], start_new_session=True)
     try:
-        assert proc.stdout.readline().startswith(b"# eval_ridge_alpha10 against eval")
-        proc.stdout.close()  # what `head -1` does after its line
+        assert proc.stdout.read(10) == b"x" * 10
+        proc.stdout.close()  # what `head -c 10` does
         _, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
