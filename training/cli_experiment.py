@@ -121,22 +121,13 @@ def _infer_settings(root: Path) -> dict:
     from training.data.config import preset as data_preset
 
     found: dict = {}
-
-    def read(path: Path):
-        try:
-            return json.loads(path.read_text())
-        except (OSError, ValueError):
-            return None
-
-    manifest = read(root / "data" / "manifest.json")
-    data_cfg = manifest.get("config") if isinstance(manifest, dict) else None
+    data_cfg = _read_config(root / "data" / "manifest.json")
     if isinstance(data_cfg, dict) and isinstance(data_cfg.get("seed"), int):
         found["data_seed"] = data_cfg["seed"]
         for name in ("paper", "smoke"):
             if {**data_preset(name).to_dict(), "seed": data_cfg["seed"]} == data_cfg:
                 found["preset"] = name
-    stage0 = read(root / "stage0" / "stage0_config.json")
-    stage0_cfg = stage0.get("config") if isinstance(stage0, dict) else None
+    stage0_cfg = _read_config(root / "stage0" / "stage0_config.json")
     if isinstance(stage0_cfg, dict) and isinstance(stage0_cfg.get("seed"), int):
         found["stage0_seed"] = stage0_cfg["seed"]
         # Older checkpoints may lack newer fields: compare the fields both know.
@@ -189,7 +180,8 @@ def _check_settings(root: Path, settings: dict, seeds: Sequence[int]) -> None:
 
 
 def _read_config(path: Path) -> dict | None:
-    """The ``config`` mapping of a ``config.json`` / ``stage0_config.json``; None if there is none."""
+    """The ``config`` mapping of a ``config.json``, ``stage0_config.json`` or data ``manifest.json``;
+    None if there is none."""
     try:
         record = json.loads(path.read_text())
     except (OSError, ValueError):
