@@ -1,8 +1,20 @@
 """Shared pytest fixtures."""
 from __future__ import annotations
 
+import signal
+
 import pytest
 import torch
+
+
+@pytest.fixture(scope="session", autouse=True)
+def sigint_as_from_a_terminal():
+    """Tests send SIGINT as a terminal's Ctrl-C would. A test run started in the background by a
+    non-interactive shell (``cmd &``) inherits SIGINT ignored, and so would every process it
+    starts: give this process, and through exec its children, Python's usual handler instead."""
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
 
 
 @pytest.fixture
