@@ -196,9 +196,14 @@ def _finish(run_dir: Path, code: int) -> int:
             messages["rejected_by_reason"][reason] = messages["rejected_by_reason"].get(reason, 0) + count
             messages["rejected"] += count
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=1))
-    print(format_summary(summary))
-    print(f"run record: {run_dir}")
-    if code == 0 and summary["aborted"]:
+    aborted = code == 0 and bool(summary["aborted"])
+    try:
+        print(format_summary(summary))
+        print(f"run record: {run_dir}", flush=True)
+    except BrokenPipeError:  # `swarm-run ... | head` closed stdout; the record and summary.json are written
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # so the exit flush cannot raise
+        code = code or 141  # a failure code wins; else exit like a program stopped by SIGPIPE
+    if aborted:
         print(f"swarm-run: error: the run was aborted ({summary['aborted']})", file=sys.stderr)
         return 1
     return code

@@ -169,3 +169,30 @@ def test_robot_stats_file_holds_link_counters_and_latencies(tmp_path):
     assert stats["links"]["1"]["received"] == 1 and stats["links"]["1"]["delivered"] == 1
     assert stats["links"]["2"]["received"] == 1
     assert len(stats["latency_us"]) == 2 and 3000 <= stats["latency_us"][0] < 1_000_000
+
+
+_FINISH_ONCE_STDOUT_CLOSED = """
+import select, sys
+from pathlib import Path
+from swarm_runtime.run_cli import _finish
+poller = select.poll()
+poller.register(sys.stdout.fileno(), select.POLLOUT)
+while not any(events & select.POLLERR for _, events in poller.poll(100)):
+    pass  # wait until the reader is gone, so the summary's print must fail
+sys.exit(_finish(Path(sys.argv[1]), int(sys.argv[2])))
+"""
+
+
+@pytest.mark.parametrize("run_code, expected", [(0, 141), (1, 1)])
+def test_a_closed_stdout_ends_the_summary_quietly_after_the_record_is_written(tmp_path, run_code, expected):
+    import subprocess
+    import sys
+
+    run_dir = _record(tmp_path)
+    proc = subprocess.Popen([sys.executable, "-c", _FINISH_ONCE_STDOUT_CLOSED, str(run_dir), str(run_code)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc.stdout.close()  # `swarm-run ... | head` after head has exited
+    err = proc.communicate(timeout=60)[1]
+    assert proc.returncode == expected, err
+    assert "Traceback" not in err and "BrokenPipe" not in err, err
+    assert json.loads((run_dir / "summary.json").read_text())["messages"]["rejected"] == 0
