@@ -45,13 +45,11 @@ def test_random_fourier_standardisation_reads_only_the_label_pool():
     np.testing.assert_allclose(maps["z"].mean, np.concatenate(rows).mean(axis=0), rtol=1e-9, atol=1e-12)
 
 
-@pytest.fixture(scope="module")
-def excluded_eval(smoke_data_dir, tmp_path_factory):
+def _untrained_pair(root, data_dir) -> list[str]:
+    """Run folders of an untrained seed-0 agent under both methods' names, on ``data_dir``."""
     from agents import Agent
-    from training import cli_eval
 
-    root = tmp_path_factory.mktemp("r2eval")
-    manifest = open_dataset(smoke_data_dir).manifest_sha256
+    manifest = open_dataset(data_dir).manifest_sha256
     runs = []
     for method in ("cs-jepa", "future-recon"):
         run = root / "runs" / f"{method}-seed0"
@@ -61,6 +59,15 @@ def excluded_eval(smoke_data_dir, tmp_path_factory):
                                                      "dataset_manifest_sha256": manifest,
                                                      "stage0_sha256": "a" * 64}))
         runs.append(str(run))
+    return runs
+
+
+@pytest.fixture(scope="module")
+def excluded_eval(smoke_data_dir, tmp_path_factory):
+    from training import cli_eval
+
+    root = tmp_path_factory.mktemp("r2eval")
+    runs = _untrained_pair(root, smoke_data_dir)
     out = root / "eval"
     assert cli_eval.main(["--data", str(smoke_data_dir), "--runs", *runs, "--out", str(out), "--preset", "smoke",
                           "--no-progress", "--set", "families=id_test",
@@ -78,3 +85,32 @@ def test_reported_scales_follow_the_excluded_quantities(excluded_eval):
     assert len(excluded_eval["label_variance_in_scale_units"]["id_test"]) == len(kept)
     assert "exclude_quantities = cluster_count (paper: none)" in excluded_eval["protocol_deviations"]
 
+
+
+def test_label_variance_scaling_reuses_the_cache_and_divides_by_the_reported_variances(smoke_data_dir, tmp_path):
+    """`--set quantity_scaling=label_variance` rescores nothing; each per-quantity AUC is the fixed
+    one divided by the reported label variance (E_acc) or by it times s_d^2 (E_agr)."""
+    import shutil
+
+    from training import cli_eval
+
+    runs = _untrained_pair(tmp_path, smoke_data_dir)
+    common = ["--data", str(smoke_data_dir), "--runs", *runs, "--preset", "smoke", "--no-progress",
+              "--set", "families=id_test,ring"]
+    assert cli_eval.main([*common, "--out", str(tmp_path / "fixed")]) == 0
+    shutil.copytree(tmp_path / "fixed" / "cache", tmp_path / "scaled" / "cache")
+    assert cli_eval.main([*common, "--out", str(tmp_path / "scaled"), "--set", "quantity_scaling=label_variance"]) == 0
+    fixed, scaled = (json.loads((tmp_path / name / "results.json").read_text()) for name in ("fixed", "scaled"))
+    assert all(meta["from_cache"] for meta in scaled["runs"].values())
+    assert "quantity_scaling = label_variance (paper: fixed)" in scaled["protocol_deviations"]
+    assert "quantity_scaling" not in " ".join(fixed["protocol_deviations"])
+    variance = np.asarray(scaled["label_variance_in_scale_units"]["equal_weighted"])  # [Q]
+    scales = np.asarray(scaled["quantity_scales"])
+    for run_id in fixed["per_run"]:
+        for kind in ("z", "h"):
+            for metric, divisor in (("acc", variance), ("agr", variance * scales**2)):
+                for group in ("id_test", "ring", "equal_weighted"):
+                    plain = np.asarray(fixed["per_run"][run_id][kind][metric][group]["per_quantity_auc"])
+                    new = scaled["per_run"][run_id][kind][metric][group]["per_quantity_auc"]
+                    assert new == pytest.approx((plain / divisor).tolist(), rel=1e-9)
+    assert "divided by the variance of its scored labels" in (tmp_path / "scaled" / "table.md").read_text()

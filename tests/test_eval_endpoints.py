@@ -121,3 +121,26 @@ def test_scaled_label_variance_is_the_variance_in_scale_units():
     np.testing.assert_allclose(scaled_label_variance(labels, np.array([0.5, 2.0])), [(1 / 6) / 0.25, (8 / 3) / 4])
     with pytest.raises(ValueError, match="W > 0"):
         scaled_label_variance(np.zeros((0, 2)), np.ones(2))
+
+
+def test_label_variance_weights_give_the_endpoints_of_standardised_quantities():
+    """Fixed-scale endpoints times the weights equal the endpoints of predictions and labels that
+    are divided by each quantity's label standard deviation (E_acc and E_agr alike)."""
+    from training.eval.endpoints import label_variance_weights, scaled_label_variance, window_endpoints
+
+    rng = np.random.default_rng(3)
+    w, n, q = 40, 5, 4
+    labels = rng.normal(0.0, [0.5, 2.0, 0.1, 1.0], (w, q))  # [W, Q]
+    decoded = labels[:, None, :] + rng.normal(0.0, 0.3, (w, n, q))  # [W, N, Q]
+    active = rng.random((w, n)) > 0.2
+    scales = np.array([1.0, 0.25, 0.1, 0.5])
+    weights = label_variance_weights(scaled_label_variance(labels, scales), scales)
+    acc, agr, valid = window_endpoints(decoded, active, labels, scales)
+    std = labels.std(axis=0)
+    acc_std, agr_std, _ = window_endpoints(decoded / std, active, labels / std, np.ones(q))
+    np.testing.assert_allclose((acc * weights["acc"])[valid], acc_std[valid], rtol=1e-10)
+    np.testing.assert_allclose((agr * weights["agr"])[valid], agr_std[valid], rtol=1e-10)
+    flat = labels.copy()
+    flat[:, 2] = 0.7
+    with pytest.raises(ValueError, match="no label variance for c"):
+        label_variance_weights(scaled_label_variance(flat, scales), scales, ["a", "b", "c", "d"])

@@ -217,3 +217,43 @@ def test_config_values_written_as_set_text_parse_back_exactly():
             changed = cfg.replace(lr=cfg.lr * (1 + 1e-15) + 1.2345678901234567e-9)  # needs all 17 digits
             text = [f"{key}={set_text(value)}" for key, value in changed.to_dict().items()]
             assert cfg.with_overrides(text) == changed
+
+
+def test_label_variance_scaling_reweighs_every_quantity_of_every_endpoint():
+    runs = _runs(3)
+    rng = np.random.default_rng(7)
+    weights = {"acc": rng.uniform(0.5, 3.0, 10), "agr": rng.uniform(0.5, 3.0, 10)}
+    fixed = summarise_runs(runs, EvalConfig(n_bootstrap=200), NAMES)
+    cfg = EvalConfig(n_bootstrap=200, quantity_scaling="label_variance")
+    scaled = summarise_runs(runs, cfg, NAMES, weights)
+    for run_id in fixed["per_run"]:
+        for kind in ("z", "h"):
+            for metric in ("acc", "agr"):
+                for group in (*FAMILIES, "equal_weighted"):
+                    plain = fixed["per_run"][run_id][kind][metric][group]
+                    new = scaled["per_run"][run_id][kind][metric][group]
+                    expected = np.asarray(plain["per_quantity_auc"]) * weights[metric]
+                    assert new["per_quantity_auc"] == pytest.approx(expected.tolist())
+                    assert new["auc"] == pytest.approx(expected.mean())  # the mean over the ten, reweighted
+    effect = scaled["effects"]["z"]["acc"]["equal_weighted"]["auc"]
+    ref = [scaled["per_run"][f"future-recon-seed{s}"]["z"]["acc"]["equal_weighted"]["auc"] for s in range(3)]
+    cand = [scaled["per_run"][f"cs-jepa-seed{s}"]["z"]["acc"]["equal_weighted"]["auc"] for s in range(3)]
+    assert effect["mean"] == pytest.approx(np.mean(np.subtract(ref, cand)))
+    assert "quantity_scaling = label_variance (paper: fixed)" in cfg.protocol_deviations()
+    text = markdown_report({"config": cfg.to_dict(), "dataset_manifest_sha256": "0" * 64, **scaled})
+    assert "divided by the variance of its scored labels" in text
+    assert "divided by the variance" not in markdown_report(_results(EvalConfig(n_bootstrap=200), runs))
+
+
+def test_label_variance_scaling_is_checked_and_does_not_change_the_cache_key():
+    weights = {"acc": np.ones(10), "agr": np.ones(10)}
+    with pytest.raises(EvalConfigError, match="quantity_scaling must be one of fixed, label_variance"):
+        EvalConfig(quantity_scaling="std")
+    with pytest.raises(EvalConfigError, match="missing"):
+        summarise_runs(_runs(2), EvalConfig(n_bootstrap=50, quantity_scaling="label_variance"), NAMES)
+    with pytest.raises(EvalConfigError, match="given but unused"):
+        summarise_runs(_runs(2), EvalConfig(n_bootstrap=50), NAMES, weights)
+    assert cache_key("a" * 64, "b" * 64, EvalConfig(), SCALES) == cache_key(
+        "a" * 64, "b" * 64, EvalConfig(quantity_scaling="label_variance"), SCALES)
+    cfg = EvalConfig(quantity_scaling="label_variance")
+    assert EvalConfig.from_dict(cfg.to_dict()) == cfg

@@ -36,6 +36,7 @@ from training.eval.pipeline import (
     score_run,
 )
 from training.eval.budgets import union_of_draws
+from training.eval.endpoints import label_variance_weights
 from training.eval.reports import write_reports
 from training.eval.runs import check_runs, load_agent, read_run, training_deviations
 from training.cli_common import OneLineParser, UsageError, run_cli
@@ -206,6 +207,15 @@ def run(argv: Sequence[str] | None) -> int:
         draws = make_draws(DatasetSource(dataset, None, cfg.window_stride), cfg)
     except ValueError as exc:
         raise UsageError(f"swarm-eval: error: {exc}") from None
+    spread = None if args.score_only else _label_spread(dataset, cfg.families, scales, kept, cfg.window_stride,
+                                                        records[0].max_horizon)
+    weights = None
+    if cfg.quantity_scaling == "label_variance" and spread is not None:  # refuses a flat quantity before any compute
+        try:
+            weights = label_variance_weights(np.asarray(spread["equal_weighted"]), scales[kept],
+                                             [QUANTITY_NAMES[i] for i in kept])
+        except ValueError as exc:
+            raise UsageError(f"swarm-eval: error: {exc}") from None
     keys = {rec.run_id: cache_key(rec.deploy_sha256, manifest_sha, cfg, scales) for rec in records}
     _make_out(out)
     for rec in records:
@@ -253,11 +263,10 @@ def run(argv: Sequence[str] | None) -> int:
         "dataset": str(Path(args.data).resolve()),
         "dataset_manifest_sha256": manifest_sha,
         "quantity_scales": scales[kept].tolist(),
-        "label_variance_in_scale_units": _label_spread(dataset, cfg.families, scales, kept, cfg.window_stride,
-                                                       records[0].max_horizon),
+        "label_variance_in_scale_units": spread,
         "draws": [{"draw": d.draw, "subsets": {str(k): list(v) for k, v in d.subsets.items()}} for d in draws],
         "runs": run_meta,
-        **summarise_runs(scored, cfg, QUANTITY_NAMES),
+        **summarise_runs(scored, cfg, QUANTITY_NAMES, weights),
     }
     out.mkdir(parents=True, exist_ok=True)
     tmp = out / "results.json.tmp"

@@ -29,13 +29,15 @@ class ScoredRun:
     scores: RunScores
 
 
-def run_summary(scores: RunScores, cfg: EvalConfig,
-                kept: Sequence[int] | None = None) -> dict[str, dict[str, dict[str, dict[str, Any]]]]:
+def run_summary(scores: RunScores, cfg: EvalConfig, kept: Sequence[int] | None = None,
+                quantity_weights: dict[str, np.ndarray] | None = None,
+                ) -> dict[str, dict[str, dict[str, dict[str, Any]]]]:
     """``kind -> metric -> family|'equal_weighted' -> {by_budget_draw, by_budget, auc, per_quantity_*}``.
 
     Episode values are task-balanced per family; ``by_budget`` averages the draws (and the ``kept``
     quantity indices, default all); ``auc`` applies the budget weights; ``equal_weighted`` is the
     mean of the families' values; ``per_quantity_*`` lists the kept quantities only.
+    ``quantity_weights`` (``metric -> [Q_kept]``) multiplies each kept quantity's values first.
     """
     from training.eval.endpoints import budget_auc, task_balanced_mean
 
@@ -49,6 +51,8 @@ def run_summary(scores: RunScores, cfg: EvalConfig,
             }  # fam -> [K, Dr, Q]
             if kept is not None:
                 per_family = {fam: tb[..., list(kept)] for fam, tb in per_family.items()}  # [K, Dr, Q_kept]
+            if quantity_weights is not None:
+                per_family = {fam: tb * quantity_weights[metric] for fam, tb in per_family.items()}  # [K, Dr, Q]
             per_family["equal_weighted"] = np.mean([per_family[fam] for fam in cfg.families], axis=0)
             entry = {}
             for fam, tb in per_family.items():
@@ -84,12 +88,14 @@ def pair_runs(runs: Sequence[ScoredRun]) -> list[tuple[int, ScoredRun, ScoredRun
     return [(s, by_key[(REFERENCE_METHOD, s)], by_key[(CANDIDATE_METHOD, s)]) for s in seeds]
 
 
-def summarise_runs(runs: Sequence[ScoredRun], cfg: EvalConfig,
-                   quantity_names: Sequence[str] | None = None) -> dict[str, Any]:
+def summarise_runs(runs: Sequence[ScoredRun], cfg: EvalConfig, quantity_names: Sequence[str] | None = None,
+                   quantity_weights: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
     """Per-run summaries, paired effects, learning curves and relative AUC reductions.
 
     ``quantity_names`` (the scores' Q axis) is needed only when ``cfg.exclude_quantities`` is set;
-    the result's ``quantity_names`` are the quantities it averaged over."""
+    the result's ``quantity_names`` are the quantities it averaged over. ``quantity_weights``
+    (``metric -> [Q_kept]``, ``training.eval.endpoints.label_variance_weights``) is needed, and
+    only allowed, when ``cfg.quantity_scaling`` is ``label_variance``."""
     from training.eval.statistics import mean_ci, paired_effect
 
     pairs = pair_runs(runs)
@@ -98,7 +104,10 @@ def summarise_runs(runs: Sequence[ScoredRun], cfg: EvalConfig,
         if quantity_names is None:
             raise EvalConfigError("exclude_quantities needs the quantity names")
         kept = cfg.kept_quantities(quantity_names)
-    summaries = {run.run_id: run_summary(run.scores, cfg, kept) for run in runs}
+    if (quantity_weights is None) != (cfg.quantity_scaling == "fixed"):
+        raise EvalConfigError(f"quantity_scaling {cfg.quantity_scaling}: quantity weights are "
+                              f"{'missing' if quantity_weights is None else 'given but unused'}")
+    summaries = {run.run_id: run_summary(run.scores, cfg, kept, quantity_weights) for run in runs}
     stat_kw = dict(n_resamples=cfg.n_bootstrap, confidence=cfg.confidence, seed=cfg.stats_seed)
     groups = list(cfg.families) + ["equal_weighted"]
     effects: dict[str, Any] = {}

@@ -34,6 +34,7 @@ from training.eval.probes import RidgeStats, episode_stats, fit_ridge
 FEATURE_KINDS = ("z", "h")  # z: Z_hat(t+4) tokens (1105-D); h: recurrent memory h_t (64-D)
 FAMILIES = ("id_test", "ring", "mutual_knn", "size_ood")
 CACHE_FORMAT = 1
+QUANTITY_SCALINGS = ("fixed", "label_variance")  # fixed: the paper's scales s_d (equation 8)
 SELECTION_SPLIT = "model_selection"  # stage 0 and stage 1 select their checkpoint on it, nothing else reads it
 
 
@@ -53,6 +54,11 @@ class EvalConfig:
     (default ``linear``, the paper's) puts ``fourier_features`` random Fourier features of an RBF
     kernel in front of the same ridge (``training.eval.feature_maps``; ``fourier_seed`` draws
     them) -- a sensitivity analysis of the probe family, not the paper's protocol.
+    ``quantity_scaling`` ``label_variance`` (default ``fixed``, the paper's equation 8) divides every
+    quantity's E_acc and E_agr term by the variance of its scored labels (the mean of the families'
+    variances, the same in every family) instead of weighing it by the fixed scales, so each quantity
+    counts by how well it is predicted relative to its spread -- a sensitivity analysis of the fixed
+    scales, not the paper's protocol. It reweights cached scores and reuses every cached run.
     """
 
     ridge_alpha: float = 1e-3
@@ -70,6 +76,7 @@ class EvalConfig:
     probe_features: str = "linear"
     fourier_features: int = 1024
     fourier_seed: int = 0
+    quantity_scaling: str = "fixed"
 
     def __post_init__(self) -> None:
         _check_number("ridge_alpha", self.ridge_alpha)
@@ -115,6 +122,9 @@ class EvalConfig:
         if self.probe_features not in PROBE_FEATURES:
             raise EvalConfigError(f"probe_features must be one of {', '.join(PROBE_FEATURES)}, "
                                   f"got {self.probe_features!r}")
+        if self.quantity_scaling not in QUANTITY_SCALINGS:
+            raise EvalConfigError(f"quantity_scaling must be one of {', '.join(QUANTITY_SCALINGS)}, "
+                                  f"got {self.quantity_scaling!r}")
 
     def kept_quantities(self, names: Sequence[str]) -> list[int]:
         """Indices into ``names`` of the quantities the endpoints average over; an unknown excluded
@@ -163,7 +173,8 @@ class EvalConfig:
         probe's key leaves the probe-feature fields out, so it equals the key before they existed
         (caches stay valid)."""
         d = self._effective_dict()
-        for key in ("auc_weights", "n_bootstrap", "confidence", "stats_seed", "exclude_quantities"):
+        for key in ("auc_weights", "n_bootstrap", "confidence", "stats_seed", "exclude_quantities",
+                    "quantity_scaling"):
             d.pop(key)
         if self.probe_features == "linear":
             d.pop("probe_features")

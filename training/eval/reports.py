@@ -128,12 +128,20 @@ def markdown_report(results: dict[str, Any]) -> str:
         label = "The" if deviations else "**Sensitivity analysis, not the paper's protocol:** the"
         parts += [f"{label} endpoints average {len(results['quantity_names'])} quantities; left out: "
                   f"{', '.join(excluded)}.", ""]
+    by_variance = results["config"].get("quantity_scaling", "fixed") == "label_variance"
+    if by_variance:
+        parts += ["Every quantity's E_acc and E_agr term is divided by the variance of its scored labels "
+                  "(the mean of the families' variances), not weighed by the fixed scales: each quantity "
+                  "counts by its error relative to its spread.", ""]
+    spread_note = ("the variance of the evaluation labels in units of each quantity's fixed scale, which "
+                   "these endpoints divide by" if by_variance else
+                   "the variance of the evaluation labels in units of each quantity's fixed scale, i.e. how "
+                   "much that quantity can weigh in E_acc")
     for kind in ("z", "h"):
         parts += [f"## {KIND_LABELS[kind]}", "", effects_table(results, kind), "",
                   "Equal-weighted four-family absolute accuracy error:", "", curve_table(results, kind), "",
                   "Per collective quantity (equal-weighted over the families; the last column, where "
-                  "present, is the variance of the evaluation labels in units of each quantity's fixed "
-                  "scale, i.e. how much that quantity can weigh in E_acc):", "",
+                  f"present, is {spread_note}):", "",
                   quantity_table(results, kind), ""]
     parts += [f"Dataset manifest sha256: `{results['dataset_manifest_sha256']}`", ""]
     return "\n".join(parts)
