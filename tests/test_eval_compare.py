@@ -60,6 +60,14 @@ def test_results_over_different_quantities_are_compared_with_a_note():
     assert result["notes"][0] in text  # the committed comparison says so too
 
 
+def test_results_scaled_differently_are_compared_with_a_note(cohort):
+    base = cohort[0]
+    other = {**base, "config": {**base["config"], "quantity_scaling": "label_variance"}}
+    result = compare(base, other, seeds=[0, 1])
+    assert len(result["notes"]) == 1 and "(fixed vs label_variance)" in result["notes"][0]
+    assert compare(base, {**base, "config": {**base["config"], "quantity_scaling": "fixed"}})["notes"] == []
+
+
 def test_mismatched_results_are_refused(cohort):
     base, other = cohort
     with pytest.raises(UsageError, match="seed 12 has no pair in BASE"):

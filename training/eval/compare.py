@@ -78,6 +78,11 @@ def compare(base: dict[str, Any], other: dict[str, Any], seeds: Sequence[int] | 
                      f"{', '.join(sorted(set(names[0] or []) ^ set(names[1] or [])))} in one only), so the "
                      "methods' improvements compare different endpoints; only the change of the contrast reads "
                      "as an effect.")
+    scalings = [r["config"].get("quantity_scaling", "fixed") for r in (base, other)]  # older results: fixed
+    if scalings[0] != scalings[1]:
+        notes.append(f"The two results scale the quantities differently ({scalings[0]} vs {scalings[1]}), so "
+                     "their error AUCs are in different units: the change and the improvements are no effect "
+                     "sizes; compare each contrast's favourable seeds and p.")
     stats = dict(n_resamples=base["config"]["n_bootstrap"], confidence=base["config"]["confidence"],
                  seed=base["config"]["stats_seed"])
     effects: dict[str, Any] = {}
