@@ -34,6 +34,14 @@ def test_evaluation_is_redone_when_a_run_or_the_config_changed(tmp_path):
     assert not _eval_up_to_date(eval_dir, [run], "paper")
     write_results({**preset("smoke").to_dict(), "ridge_alpha": 1.0})
     assert not _eval_up_to_date(eval_dir, [run], "smoke")
+    older = preset("smoke").to_dict()
+    del older["quantity_scaling"]  # a report written before the field existed is still this protocol
+    write_results(older)
+    assert _eval_up_to_date(eval_dir, [run], "smoke")
+    write_results({**preset("smoke").to_dict(), "quantity_scaling": "label_variance"})
+    assert not _eval_up_to_date(eval_dir, [run], "smoke")
+    write_results({**preset("smoke").to_dict(), "no_such_field": 1})
+    assert not _eval_up_to_date(eval_dir, [run], "smoke")
 
 
 def test_a_rerun_with_only_another_stage0_seed_is_refused(tmp_path, monkeypatch, capsys):

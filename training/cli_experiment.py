@@ -243,12 +243,13 @@ def _log_timing(root: Path, row: dict) -> None:
 def _eval_up_to_date(eval_dir: Path, runs: Sequence[Path], preset_name: str) -> bool:
     """True when ``results.json`` covers exactly these runs (current ``deploy.pt``) under this preset."""
     from training.checkpointing import file_sha256
-    from training.eval.pipeline import preset
+    from training.eval.pipeline import EvalConfig, preset
 
     try:
         results = json.loads((eval_dir / "results.json").read_text())
         recorded = {meta["path"]: meta["deploy_sha256"] for meta in results["runs"].values()}
-        same_config = results["config"] == preset(preset_name).to_dict()
+        # via the config class: a field added since reads as its default (the report stays valid)
+        same_config = EvalConfig.from_dict(results["config"]) == preset(preset_name)
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return False
     current = {str(p.resolve()): file_sha256(p / "deploy.pt") for p in runs}
