@@ -133,10 +133,8 @@ def markdown_report(results: dict[str, Any]) -> str:
         parts += ["Every quantity's E_acc and E_agr term is divided by the variance of its scored labels "
                   "(the mean of the families' variances), not weighed by the fixed scales: each quantity "
                   "counts by its error relative to its spread.", ""]
-    spread_note = ("the variance of the evaluation labels in units of each quantity's fixed scale, which "
-                   "these endpoints divide by" if by_variance else
-                   "the variance of the evaluation labels in units of each quantity's fixed scale, i.e. how "
-                   "much that quantity can weigh in E_acc")
+    spread_note = "the variance of the evaluation labels in units of each quantity's fixed scale, " + (
+        "which these endpoints divide by" if by_variance else "i.e. how much that quantity can weigh in E_acc")
     for kind in ("z", "h"):
         parts += [f"## {KIND_LABELS[kind]}", "", effects_table(results, kind), "",
                   "Equal-weighted four-family absolute accuracy error:", "", curve_table(results, kind), "",
