@@ -13,7 +13,8 @@ from training.data import open_dataset
 def test_cache_key_changes_with_the_checkpoint_and_the_draw_seed():
     """A retrained checkpoint, other label draws (seed, count) or another label split never reuse
     cached scores."""
-    from training.eval.pipeline import EvalConfig, cache_key
+    from training.eval.pipeline import EvalConfig
+    from training.eval.score_cache import cache_key
 
     scales = np.ones(10)
     key = cache_key("a" * 64, "b" * 64, EvalConfig(), scales)

@@ -272,6 +272,45 @@ def test_reported_label_variance_matches_the_scored_frames_of_the_dataset(cohort
     np.testing.assert_allclose(results["label_variance_in_scale_units"]["id_test"], expected, rtol=1e-12)
 
 
+def test_reported_constant_probe_is_the_label_mean_of_the_recorded_draws(cohort):
+    """The constant probe of ``results.json``, re-derived from the dataset files, the recorded draws
+    and the smoke protocol (stride 4, windows t = 15 .. T-5, labels of t+4)."""
+    from physics_server.collective import QUANTITY_SCALES
+    from training.data import open_dataset
+
+    data, _, scored = cohort
+    results = json.loads((scored / "results.json").read_text())
+    dataset = open_dataset(data)
+    scales = np.asarray(QUANTITY_SCALES)
+
+    def scored_windows(episode):
+        ends = np.arange(15, episode.n_steps - 4, 4)
+        active = np.asarray(episode.active)[ends]  # [W, N]
+        return active, np.asarray(episode.labels, dtype=np.float64)[ends + 4]  # [W, 10]
+
+    pool = dataset.split("train")
+    position = {int(m.index): p for p, m in enumerate(pool.episodes)}
+    family = dataset.split("id_test")
+    budgets = results["config"]["budgets"]
+    by_budget = np.zeros((len(budgets), len(results["draws"])))
+    for d, draw in enumerate(results["draws"]):
+        for k, budget in enumerate(budgets):
+            rows = [np.repeat(labels, active.sum(axis=1), axis=0)  # one row per active robot
+                    for active, labels in map(scored_windows, (pool.load(position[i]) for i in draw["subsets"][str(budget)]))]
+            constant = np.concatenate(rows).mean(axis=0)  # [10]
+            per_task: dict[str, list[float]] = {}
+            for i, meta in enumerate(family.episodes):
+                active, labels = scored_windows(family.load(i))
+                error = (((constant - labels) / scales) ** 2).mean(axis=1)[active.any(axis=1)]  # [W_valid]
+                per_task.setdefault(meta.task, []).append(error.mean())
+            by_budget[k, d] = np.mean([np.mean(v) for v in per_task.values()])
+    reported = results["constant_probe"]["acc"]
+    np.testing.assert_allclose(reported["id_test"]["by_budget"], by_budget.mean(axis=1), rtol=1e-6)
+    assert reported["equal_weighted"]["auc"] == pytest.approx(reported["id_test"]["auc"], rel=1e-12)
+    table = (scored / "table.md").read_text()
+    assert "| Constant probe (label mean) |" in table and "Accuracy AUC against the constant probe" in table
+
+
 # Defect 7: non-finite point-mass parameters are refused before anything is simulated.
 @pytest.mark.parametrize("value", ["NaN", "1e400", "-Infinity", "[1, NaN]"])
 def test_non_finite_pointmass_values_are_refused_up_front(tmp_path, capsys, value):

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from training.eval.feature_maps import RandomFourierFitter, fit_random_fourier
-from training.eval.pipeline import EvalConfig, EvalConfigError, cache_key, score_run
+from training.eval.pipeline import EvalConfig, EvalConfigError, score_run
+from training.eval.score_cache import cache_key
 from test_eval_endpoints import Meta, Pred  # the episode metadata / prediction stand-ins
 
 SCALES = np.ones(10)  # the fixed quantity scales s_d enter the cache key

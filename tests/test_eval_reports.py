@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from training.eval.cohort import ScoredRun, pair_runs, summarise_runs
-from training.eval.pipeline import EvalConfig, EvalConfigError, RunScores, cache_key, load_scores, save_scores
+from training.eval.pipeline import EvalConfig, EvalConfigError, RunScores
+from training.eval.score_cache import cache_key, load_scores, save_scores
 from training.eval.reports import markdown_report, write_reports
 
 SCALES = np.ones(10)  # the fixed quantity scales s_d enter the cache key
@@ -74,6 +75,45 @@ def test_markdown_table_and_figures(tmp_path):
     assert [p.name for p in written] == ["table.md", "learning_curve.png", "auc_reduction.png", "seed_effects.png"]
     for png in written[1:]:
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
+
+
+def test_the_constant_probe_is_reported_next_to_both_methods_only_where_present(tmp_path):
+    from training.eval.constant_probe import constant_probe_summary
+
+    cfg = EvalConfig(n_bootstrap=500)
+    results = _results(cfg, _runs(3))
+    assert "constant probe" not in markdown_report(results).lower()  # results written before it existed
+    floor = _scores(1.5, 7)
+    floor.agr = {f: np.zeros_like(v) for f, v in floor.agr.items()}  # a constant agrees with itself
+    results["constant_probe"] = {"acc": constant_probe_summary(floor, cfg)}
+    text = markdown_report(results)
+    curve_rows = [line for line in text.splitlines() if line.startswith("| Constant probe (label mean) |")]
+    assert len(curve_rows) == 2  # Z_hat and h curve tables
+    by_budget = results["constant_probe"]["acc"]["equal_weighted"]["by_budget"]
+    assert curve_rows[0].split("|")[2].strip() == f"{by_budget[0]:.6f}".replace("0.", ".", 1)
+    rows = [line.split("|") for line in text.splitlines() if line.startswith("| all (E_acc AUC) |")]
+    assert len(rows) == 2
+    for kind, row in zip(("z", "h"), rows):
+        for method, column in (("cs-jepa", 5), ("future-recon", 6)):
+            auc = np.mean([results["per_run"][f"{method}-seed{s}"][kind]["acc"]["equal_weighted"]["auc"]
+                           for s in range(3)])
+            assert float(row[column]) == pytest.approx(auc / results["constant_probe"]["acc"]["equal_weighted"]["auc"],
+                                                       abs=0.006)
+    assert len([line for line in text.splitlines() if line.startswith("| quantity 3 |")]) == 4  # 2 tables x 2 probes
+    write_reports(results, tmp_path)  # the learning curve draws the constant's line
+
+
+def test_quantity_shares_are_left_out_when_the_accuracy_delta_may_be_zero():
+    cfg = EvalConfig(n_bootstrap=500)
+    results = _results(cfg, _runs(3))
+    effect = results["effects"]["z"]["acc"]["equal_weighted"]["auc"]
+    assert effect["ci_low"] > 0  # CS-JEPA clearly better: the shares are given
+    rows = [line.split("|") for line in markdown_report(results).splitlines() if line.startswith("| quantity ")]
+    assert all(row[4].strip().endswith("%") for row in rows)
+    effect["ci_low"] = -effect["ci_high"]  # an interval that covers zero
+    rows = [line.split("|") for line in markdown_report(results).splitlines() if line.startswith("| quantity ")]
+    assert [row[4].strip() for row in rows[:10]] == ["-"] * 10  # the Z_hat block
+    assert all(row[4].strip().endswith("%") for row in rows[10:])  # the h block's delta is unchanged
 
 
 def test_pairing_refuses_unpaired_duplicate_and_unknown_runs():

@@ -18,6 +18,7 @@ import argparse
 import json
 import sys
 import time
+import typing
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -25,17 +26,10 @@ import numpy as np
 from tqdm import tqdm
 
 from training.eval.cohort import ScoredRun, summarise_runs
-from training.eval.pipeline import (
-    EvalConfig,
-    EvalConfigError,
-    cache_key,
-    load_scores,
-    make_draws,
-    preset,
-    save_scores,
-    score_run,
-)
+from training.eval.pipeline import EvalConfig, EvalConfigError, make_draws, preset, score_run
+from training.eval.score_cache import cache_key, load_scores, save_scores
 from training.eval.budgets import union_of_draws
+from training.eval.constant_probe import constant_probe_scores, constant_probe_summary
 from training.eval.endpoints import label_variance_weights
 from training.eval.reports import write_reports
 from training.eval.runs import check_runs, load_agent, read_run, training_deviations
@@ -74,7 +68,7 @@ def resolve_config(args: argparse.Namespace) -> EvalConfig:
         default = data[key]
         try:
             if isinstance(default, list):
-                kind = type(default[0]) if default else str
+                kind = _item_type(key)
                 data[key] = [kind(part) for part in raw.split(",") if part.strip()]
             else:
                 data[key] = type(default)(raw)
@@ -87,11 +81,22 @@ def resolve_config(args: argparse.Namespace) -> EvalConfig:
     return EvalConfig.from_dict(data)
 
 
-class DatasetSource:
-    """``PredictionSource`` of one agent over an opened dataset (episodes loaded one at a time)."""
+def _item_type(key: str) -> type:
+    """The element type of the tuple-valued ``EvalConfig`` field ``key`` (from its annotation, so an
+    empty default, e.g. ``ridge_alpha_grid = ()``, still parses as numbers)."""
+    hint = typing.get_type_hints(EvalConfig)[key]  # e.g. tuple[float, ...] or tuple[float, ...] | None
+    for option in (typing.get_args(hint) if typing.get_origin(hint) is not tuple else (hint,)):
+        if typing.get_origin(option) is tuple:
+            return typing.get_args(option)[0]
+    raise EvalConfigError(f"--set {key}: not a list field")
 
-    def __init__(self, dataset: Any, agent: Any, stride: int):
-        self.dataset, self.agent, self.stride = dataset, agent, stride
+
+class LabelSource:
+    """``PredictionSource`` of an opened dataset without a model: every scored window's labels and
+    active robots, no features (``training.predict.label_windows``); what the constant probe reads."""
+
+    def __init__(self, dataset: Any, stride: int, max_horizon: int = 4):
+        self.dataset, self.stride, self.max_horizon = dataset, stride, max_horizon
         self._splits: dict[str, Any] = {}
 
     def _split(self, name: str) -> Any:
@@ -103,6 +108,19 @@ class DatasetSource:
 
     def episodes(self, split: str) -> Sequence[Any]:
         return self._split(split).episodes
+
+    def predict(self, split: str, position: int) -> Any:
+        from training.predict import label_windows
+
+        return label_windows(self._split(split).load(position), self.stride, self.max_horizon)
+
+
+class DatasetSource(LabelSource):
+    """``PredictionSource`` of one agent over an opened dataset (episodes loaded one at a time)."""
+
+    def __init__(self, dataset: Any, agent: Any, stride: int):
+        super().__init__(dataset, stride)
+        self.agent = agent
 
     def predict(self, split: str, position: int) -> Any:
         from training.predict import predict_episode
@@ -121,33 +139,22 @@ def _finite_or_null(value: Any) -> Any:
     return value
 
 
-def scored_label_frames(n_frames: int, active: np.ndarray, stride: int, max_horizon: int) -> np.ndarray:
-    """Frame indices whose labels the endpoints score: t+4 for every window end t that
-    ``training.predict.predict_episode`` evaluates (t = 15 .. T-1-max_horizon, every ``stride``-th)
-    and that has an active robot at t (``episode_endpoints`` skips the others). ``active [T, N]``."""
-    from training.predict import CONTEXT_FRAMES, PREDICTED_HORIZON
-    from training.windows import window_end_frames
-
-    ends = window_end_frames(n_frames, CONTEXT_FRAMES, max_horizon)[::stride]  # [W], as predict_episode
-    valid = np.asarray(active, dtype=bool)[ends].any(axis=1)  # [W]
-    return ends[valid] + PREDICTED_HORIZON
-
-
 def _label_spread(dataset: Any, families: Sequence[str], scales: np.ndarray, kept: Sequence[int],
                   stride: int = 1, max_horizon: int = 4) -> dict[str, list]:
     """Per evaluation family (and their mean, ``equal_weighted``): the variance of every kept
     quantity's labels in units of its scale (how much it can weigh in E_acc), over exactly the
-    frames that are scored (``scored_label_frames``), not every frame of the episodes."""
+    labels that are scored (``training.predict.label_windows`` of windows with an active robot,
+    which are the ones ``episode_endpoints`` keeps), not every frame of the episodes."""
     from training.eval.endpoints import scaled_label_variance
+    from training.predict import label_windows
 
     spread = {}
     for family in families:
         split = dataset.split(family)
         parts = []
         for i in range(len(split.episodes)):
-            episode = split.load(i)
-            frames = scored_label_frames(episode.n_steps, episode.active, stride, max_horizon)
-            parts.append(np.asarray(episode.labels)[frames])  # [W_valid, 10]
+            windows = label_windows(split.load(i), stride, max_horizon)
+            parts.append(windows.labels[windows.active.any(axis=1)])  # [W_valid, 10]
         spread[family] = scaled_label_variance(np.concatenate(parts), scales)[list(kept)]
     spread["equal_weighted"] = np.mean([spread[f] for f in families], axis=0)
     return {k: v.tolist() for k, v in spread.items()}
@@ -204,7 +211,7 @@ def run(argv: Sequence[str] | None) -> int:
     if missing:
         raise UsageError(f"swarm-eval: error: dataset {args.data} has no split(s) {', '.join(missing)}")
     try:  # the draws depend on the dataset only: refuse impossible budgets before any compute
-        draws = make_draws(DatasetSource(dataset, None, cfg.window_stride), cfg)
+        draws = make_draws(LabelSource(dataset, cfg.window_stride), cfg)
     except ValueError as exc:
         raise UsageError(f"swarm-eval: error: {exc}") from None
     spread = None if args.score_only else _label_spread(dataset, cfg.families, scales, kept, cfg.window_stride,
@@ -257,6 +264,11 @@ def run(argv: Sequence[str] | None) -> int:
     if args.score_only:
         say(f"scored {len(records)} run(s) into {out / 'cache'}; no report (--score-only)")
         return 0
+    start = time.perf_counter()  # the floor of every probe: the labels only, no model (seconds)
+    constant = constant_probe_summary(
+        constant_probe_scores(LabelSource(dataset, cfg.window_stride, records[0].max_horizon), cfg, scales),
+        cfg, kept if cfg.exclude_quantities else None, weights)
+    say(f"constant probe scored in {time.perf_counter() - start:.1f} s")
     results = {
         "config": cfg.to_dict(),
         "protocol_deviations": cfg.protocol_deviations() + training_deviations(records),
@@ -267,6 +279,9 @@ def run(argv: Sequence[str] | None) -> int:
         "draws": [{"draw": d.draw, "subsets": {str(k): list(v) for k, v in d.subsets.items()}} for d in draws],
         "runs": run_meta,
         **summarise_runs(scored, cfg, QUANTITY_NAMES, weights),
+        "constant_probe": {"acc": constant},
+        **({"selected_ridge_alpha": {run.run_id: {kind: a.tolist() for kind, a in run.scores.alphas.items()}
+                                     for run in scored}} if cfg.ridge_alpha_grid else {}),
     }
     out.mkdir(parents=True, exist_ok=True)
     tmp = out / "results.json.tmp"

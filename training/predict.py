@@ -52,7 +52,7 @@ def predict_episode(agent: Agent, episode: EpisodeLike, stride: int = 1) -> Wind
     e = agent.encode(obs)  # [T, N, 64]
     active = torch.from_numpy(np.array(episode.active, dtype=bool))  # [T, N]
     norm_adj = torch.from_numpy(row_normalised_adjacency(episode.adjacency))  # [T, N, N]
-    ends = window_end_frames(n_frames, CONTEXT_FRAMES, max(horizons))[::stride]  # [W]
+    ends = scored_window_ends(n_frames, stride, max(horizons))  # [W]
     offsets = np.arange(-CONTEXT_FRAMES + 1, 1, dtype=np.int64)  # [16]
     chunk = max(1, _CHUNK_ELEMENTS // (CONTEXT_FRAMES * n_robots * max(n_robots, 8)))
     z_parts, h_parts = [], []
@@ -66,6 +66,31 @@ def predict_episode(agent: Agent, episode: EpisodeLike, stride: int = 1) -> Wind
     empty = (0, n_robots)
     z_hat = torch.cat(z_parts).numpy() if z_parts else np.zeros(empty + (agent.cfg.target_dim,), np.float32)
     h = torch.cat(h_parts).numpy() if h_parts else np.zeros(empty + (agent.cfg.memory,), np.float32)
+    return _window_predictions(episode, ends, z_hat, h)
+
+
+def label_windows(episode: EpisodeLike, stride: int = 1, max_horizon: int = PREDICTED_HORIZON) -> WindowPredictions:
+    """The windows ``predict_episode`` would score (an agent predicting up to ``max_horizon``), with
+    their labels and active robots but no features (``z_hat`` and ``h`` are ``[W, N, 0]``): what the
+    constant probe reads. No model is run."""
+    if stride < 1:
+        raise ValueError(f"stride must be >= 1, got {stride}")
+    ends = scored_window_ends(int(np.shape(episode.active)[0]), stride, max_horizon)  # [W]
+    n_robots = int(np.shape(episode.active)[1])
+    empty = np.zeros((len(ends), n_robots, 0), dtype=np.float32)  # [W, N, 0]
+    return _window_predictions(episode, ends, empty, empty)
+
+
+def scored_window_ends(n_frames: int, stride: int, max_horizon: int) -> np.ndarray:
+    """End frames t of the windows evaluation scores: t = 15 .. T-1-max_horizon, every
+    ``stride``-th (``[W]`` int64). Their labels are those of frame t+4."""
+    if max_horizon < PREDICTED_HORIZON:
+        raise ValueError(f"max_horizon {max_horizon} < the scored horizon t+{PREDICTED_HORIZON}")
+    return window_end_frames(n_frames, CONTEXT_FRAMES, max_horizon)[::stride]
+
+
+def _window_predictions(episode: EpisodeLike, ends: np.ndarray, z_hat: np.ndarray, h: np.ndarray) -> WindowPredictions:
+    """``WindowPredictions`` of the windows ending at ``ends [W]``: labels of t+4, robots active at t."""
     labels = np.asarray(episode.labels, dtype=np.float32)[ends + PREDICTED_HORIZON]  # [W, 10]
     meta = getattr(episode, "meta", None)
     task = str(getattr(meta, "task", getattr(episode, "task", "")))
@@ -76,7 +101,7 @@ def predict_episode(agent: Agent, episode: EpisodeLike, stride: int = 1) -> Wind
         active=np.asarray(episode.active, dtype=bool)[ends],
         labels=labels,
         task=task,
-        n_robots=n_robots,
+        n_robots=int(np.shape(episode.active)[1]),
     )
 
 
@@ -85,4 +110,5 @@ def load_run_agent(run_dir: str | os.PathLike) -> Agent:
     return Agent.load(Path(run_dir) / "deploy.pt")
 
 
-__all__ = ["WindowPredictions", "predict_episode", "load_run_agent", "CONTEXT_FRAMES"]
+__all__ = ["WindowPredictions", "predict_episode", "label_windows", "scored_window_ends", "load_run_agent",
+           "CONTEXT_FRAMES"]

@@ -16,16 +16,14 @@ deltas and statistics.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import math
 import numbers
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 
+from training.eval.alpha_selection import fit_ridge_per_quantity, fold_of, select_alphas
 from training.eval.budgets import LabelDraw, draw_label_subsets, union_of_draws
 from training.eval.endpoints import episode_endpoints, log_budget_weights
 from training.eval.feature_maps import PROBE_FEATURES, RandomFourierFitter, RandomFourierMap
@@ -33,7 +31,6 @@ from training.eval.probes import RidgeStats, episode_stats, fit_ridge
 
 FEATURE_KINDS = ("z", "h")  # z: Z_hat(t+4) tokens (1105-D); h: recurrent memory h_t (64-D)
 FAMILIES = ("id_test", "ring", "mutual_knn", "size_ood")
-CACHE_FORMAT = 1
 QUANTITY_SCALINGS = ("fixed", "label_variance")  # fixed: the paper's scales s_d (equation 8)
 SELECTION_SPLIT = "model_selection"  # stage 0 and stage 1 select their checkpoint on it, nothing else reads it
 
@@ -59,6 +56,11 @@ class EvalConfig:
     variances, the same in every family) instead of weighing it by the fixed scales, so each quantity
     counts by how well it is predicted relative to its spread -- a sensitivity analysis of the fixed
     scales, not the paper's protocol. It reweights cached scores and reuses every cached run.
+    ``ridge_alpha_grid`` (default empty: the fixed ``ridge_alpha``, the paper's) lets every probe
+    choose, per quantity, the alpha of the grid with the smallest held-out error in ``cv_folds``-fold
+    cross-validation over its own labelled episodes, grouped by episode
+    (``training.eval.alpha_selection``) -- a sensitivity analysis of the fixed alpha, not the
+    paper's protocol; ``ridge_alpha`` is then unused.
     """
 
     ridge_alpha: float = 1e-3
@@ -77,6 +79,8 @@ class EvalConfig:
     fourier_features: int = 1024
     fourier_seed: int = 0
     quantity_scaling: str = "fixed"
+    ridge_alpha_grid: tuple[float, ...] = ()
+    cv_folds: int = 3
 
     def __post_init__(self) -> None:
         _check_number("ridge_alpha", self.ridge_alpha)
@@ -122,6 +126,15 @@ class EvalConfig:
         if self.probe_features not in PROBE_FEATURES:
             raise EvalConfigError(f"probe_features must be one of {', '.join(PROBE_FEATURES)}, "
                                   f"got {self.probe_features!r}")
+        for value in self.ridge_alpha_grid:
+            _check_number("ridge_alpha_grid", value)
+        grid = list(self.ridge_alpha_grid)
+        if grid and (grid != sorted(set(grid)) or grid[0] <= 0):
+            raise EvalConfigError(f"ridge_alpha_grid must be increasing positive numbers, got {grid}")
+        _check_integer("cv_folds", self.cv_folds, minimum=2)
+        if grid and self.cv_folds > min(self.budgets):
+            raise EvalConfigError(f"cv_folds {self.cv_folds} exceeds the smallest label budget "
+                                  f"{min(self.budgets)}: a fold would have no episode")
         if self.quantity_scaling not in QUANTITY_SCALINGS:
             raise EvalConfigError(f"quantity_scaling must be one of {', '.join(QUANTITY_SCALINGS)}, "
                                   f"got {self.quantity_scaling!r}")
@@ -147,11 +160,14 @@ class EvalConfig:
                 if key not in ("draw_seed", "stats_seed") and value != paper[key]]
 
     def _effective_dict(self) -> dict[str, Any]:
-        """``to_dict`` without the Fourier settings when the probe is linear (they do nothing then)."""
+        """``to_dict`` without the settings that do nothing: the Fourier ones when the probe is
+        linear, the cross-validation ones without an alpha grid, ``ridge_alpha`` with one."""
         d = self.to_dict()
         if self.probe_features == "linear":
             for key in ("fourier_features", "fourier_seed"):
                 d.pop(key)
+        for key in (("ridge_alpha_grid", "cv_folds") if not self.ridge_alpha_grid else ("ridge_alpha",)):
+            d.pop(key)
         return d
 
     def to_dict(self) -> dict[str, Any]:
@@ -170,8 +186,8 @@ class EvalConfig:
 
     def run_cache_key(self) -> dict[str, Any]:
         """The fields that change a run's per-episode scores (statistics settings excluded). A linear
-        probe's key leaves the probe-feature fields out, so it equals the key before they existed
-        (caches stay valid)."""
+        probe with a fixed alpha leaves the probe-feature and cross-validation fields out, so its key
+        equals the key before they existed (caches stay valid)."""
         d = self._effective_dict()
         for key in ("auc_weights", "n_bootstrap", "confidence", "stats_seed", "exclude_quantities",
                     "quantity_scaling"):
@@ -200,7 +216,7 @@ def _check_integer(key: str, value: Any, minimum: int | None = None) -> None:
 def _setting(value: Any) -> str:
     """A config value as written on the command line (``--set``): lists comma-separated."""
     if isinstance(value, (list, tuple)):
-        return ",".join(map(str, value)) if value else "none"
+        return ",".join(map(_setting, value)) if value else "none"
     return f"{value:g}" if isinstance(value, float) else str(value)
 
 
@@ -235,11 +251,13 @@ class PredictionSource(Protocol):
 
 @dataclass
 class RunScores:
-    """Episode endpoints of one run: ``acc/agr[family]`` are ``[E, F, K, D, Q]``."""
+    """Episode endpoints of one run: ``acc/agr[family]`` are ``[E, F, K, D, Q]``; with an alpha grid,
+    ``alphas[kind]`` ``[K, D, Q]`` is the ridge alpha each probe chose."""
 
     tasks: dict[str, list[str]]
     acc: dict[str, np.ndarray]
     agr: dict[str, np.ndarray]
+    alphas: dict[str, np.ndarray] | None = None
 
 
 def make_draws(source: PredictionSource, cfg: EvalConfig) -> list[LabelDraw]:
@@ -275,13 +293,16 @@ def fit_feature_maps(source: PredictionSource, cfg: EvalConfig, draws: Sequence[
 
 def fit_probes(source: PredictionSource, cfg: EvalConfig, draws: Sequence[LabelDraw],
                progress: Callable[[str], None] | None = None,
-               maps: FeatureMaps | None = None) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """Fit every (kind, budget, draw) probe on the (mapped) features; returns
-    ``kind -> (weight [D_f, K*Dr*Q], bias [K*Dr*Q])``."""
+               maps: FeatureMaps | None = None) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray | None]]:
+    """Fit every (kind, budget, draw) probe on the (mapped) features; returns ``kind -> (weight
+    [D_f, K*Dr*Q], bias [K*Dr*Q], alphas)``, ``alphas`` the ``[K, Dr, Q]`` ridge alphas chosen by
+    cross-validation with an alpha grid, else None (the fixed ``ridge_alpha``)."""
     maps = maps or {}
     metas = source.episodes(cfg.label_split)
     position_of = {int(m.index): pos for pos, m in enumerate(metas)}
-    stats: dict[str, list[list[RidgeStats]]] = {}
+    n_folds = cfg.cv_folds if cfg.ridge_alpha_grid else 1  # one fold: nothing is held out
+    fold = [fold_of(draw.order, n_folds) for draw in draws]  # per draw: episode -> fold
+    stats: dict[str, list[list[list[RidgeStats]]]] = {}  # kind -> [K][Dr][fold]
     for episode_index in union_of_draws(draws):
         pred = source.predict(cfg.label_split, position_of[episode_index])
         active = np.asarray(pred.active, dtype=bool)  # [W, N]
@@ -289,20 +310,32 @@ def fit_probes(source: PredictionSource, cfg: EvalConfig, draws: Sequence[LabelD
         for kind, feats in _features(pred, maps).items():
             ep = episode_stats(feats, active, labels)
             if kind not in stats:
-                stats[kind] = [[RidgeStats.zeros(feats.shape[-1], labels.shape[-1]) for _ in draws]
-                               for _ in cfg.budgets]
+                stats[kind] = [[[RidgeStats.zeros(feats.shape[-1], labels.shape[-1]) for _ in range(n_folds)]
+                                for _ in draws] for _ in cfg.budgets]
             for k, budget in enumerate(cfg.budgets):
                 for d, draw in enumerate(draws):
                     if episode_index in draw.subsets[budget]:
-                        stats[kind][k][d].add(ep)
+                        stats[kind][k][d][fold[d][episode_index]].add(ep)
         if progress:
             progress(f"label pool episode {episode_index}")
     probes = {}
     for kind, per_budget in stats.items():
-        fitted = [fit_ridge(s, cfg.ridge_alpha) for row in per_budget for s in row]  # K*Dr, budget-major
+        fitted, chosen = [], []
+        for row in per_budget:  # budget-major, then draws: the K*Dr order of the decoded columns
+            for fold_stats in row:
+                if not cfg.ridge_alpha_grid:
+                    fitted.append(fit_ridge(fold_stats[0], cfg.ridge_alpha))
+                    continue
+                alphas = select_alphas(fold_stats, cfg.ridge_alpha_grid)  # [Q]
+                total = fold_stats[0].copy()
+                for other in fold_stats[1:]:
+                    total.add(other)
+                fitted.append(fit_ridge_per_quantity(total, alphas))
+                chosen.append(alphas)
         weight = np.concatenate([p.weight for p in fitted], axis=1)  # [D_f, K*Dr*Q]
         bias = np.concatenate([p.bias for p in fitted])  # [K*Dr*Q]
-        probes[kind] = (weight, bias)
+        alphas_chosen = np.reshape(chosen, (len(cfg.budgets), len(draws), -1)) if chosen else None  # [K, Dr, Q]
+        probes[kind] = (weight, bias, alphas_chosen)
     return probes
 
 
@@ -329,8 +362,8 @@ def score_run(source: PredictionSource, cfg: EvalConfig, scales: np.ndarray,
             q = labels.shape[-1]
             kind_acc, kind_agr = [], []
             for kind, feats in _features(pred, maps).items():
-                weight, bias = probes[kind]
-                decoded = feats.reshape(w * n, -1).astype(np.float64) @ weight + bias  # [W*N, K*Dr*Q]
+                weight, bias, _ = probes[kind]
+                decoded = feats.reshape(w * n, feats.shape[-1]).astype(np.float64) @ weight + bias  # [W*N, K*Dr*Q]
                 decoded = decoded.reshape(w, n, n_budgets, n_draws, q)  # [W, N, K, Dr, Q]
                 e_acc, e_agr = episode_endpoints(decoded, active, labels, scales)  # [K, Dr, Q] each
                 kind_acc.append(e_acc)
@@ -343,56 +376,5 @@ def score_run(source: PredictionSource, cfg: EvalConfig, scales: np.ndarray,
         tasks[family] = fam_tasks
         acc[family] = np.stack(fam_acc)  # [E, F, K, Dr, Q]
         agr[family] = np.stack(fam_agr)
-    return RunScores(tasks=tasks, acc=acc, agr=agr)
-
-
-def cache_key(checkpoint_sha256: str, manifest_sha256: str, cfg: EvalConfig, scales) -> str:
-    """sha256 over the run checkpoint, the dataset manifest, the score-relevant eval config and the
-    fixed quantity scales s_d the endpoints divide by (scores of other scales are other numbers)."""
-    blob = json.dumps({"format": CACHE_FORMAT, "checkpoint": checkpoint_sha256, "manifest": manifest_sha256,
-                       "eval": cfg.run_cache_key(), "scales": [float(s) for s in np.ravel(scales)]},
-                      sort_keys=True)
-    return hashlib.sha256(blob.encode()).hexdigest()
-
-
-def save_scores(path: Path, key: str, scores: RunScores) -> None:
-    """Write ``scores`` to ``path`` (npz) atomically, tagged with its cache ``key``."""
-    arrays: dict[str, np.ndarray] = {"key": np.array(key)}
-    for family in scores.acc:
-        arrays[f"acc/{family}"] = scores.acc[family]
-        arrays[f"agr/{family}"] = scores.agr[family]
-        arrays[f"tasks/{family}"] = np.array(scores.tasks[family])
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez_compressed(tmp, **arrays)
-    tmp.replace(path)
-
-
-def load_scores(path: Path, key: str, families: Sequence[str],
-                on_damaged: Callable[[str], None] | None = None) -> RunScores | None:
-    """Cached scores at ``path`` if present, readable and made under the same ``key``; else None.
-
-    A file that exists but cannot be read as a score cache (truncated, overwritten, wrong arrays)
-    is reported through ``on_damaged`` (one line) and treated as absent, so it is recomputed."""
-    if not path.exists():
-        return None
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            if str(data["key"]) != key:
-                return None  # stale (other checkpoint, dataset or config): silently recomputed
-            scores = RunScores(
-                tasks={f: [str(t) for t in data[f"tasks/{f}"]] for f in families},
-                acc={f: data[f"acc/{f}"] for f in families},
-                agr={f: data[f"agr/{f}"] for f in families},
-            )
-        for f in families:  # [E, F, K, Dr, Q], one task per episode
-            shape = scores.acc[f].shape
-            if (len(shape) != 5 or shape[0] != len(scores.tasks[f]) or shape[1] != len(FEATURE_KINDS)
-                    or scores.agr[f].shape != shape):
-                raise ValueError(f"{f} scores have shape {list(shape)}")
-        return scores
-    except Exception as exc:  # zipfile, zlib, npy and key errors alike: a cache entry is disposable
-        if on_damaged is not None:
-            line = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-            on_damaged(f"{path} is damaged ({type(exc).__name__}: {line[:120]}); recomputing it")
-        return None
+    alphas = {kind: a for kind, (_, _, a) in probes.items() if a is not None}
+    return RunScores(tasks=tasks, acc=acc, agr=agr, alphas=alphas or None)

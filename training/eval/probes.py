@@ -100,7 +100,7 @@ class RidgeProbe:
     bias: np.ndarray  # [Q]
     feature_mean: np.ndarray  # [D]
     feature_scale: np.ndarray  # [D]
-    alpha: float
+    alpha: float | np.ndarray  # one value, or one per output column (alpha_selection)
     n_rows: int
 
     def predict(self, x: np.ndarray) -> np.ndarray:
@@ -108,8 +108,12 @@ class RidgeProbe:
         return np.asarray(x, dtype=np.float64) @ self.weight + self.bias
 
 
-def fit_ridge(stats: RidgeStats, alpha: float) -> RidgeProbe:
-    """Closed-form ridge on standardised features with an unpenalised intercept (module docstring)."""
+def standardised_system(stats: RidgeStats) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                                    np.ndarray, np.ndarray]:
+    """The ridge's normal equations before the penalty: ``(mean_x [D], mean_y [Q], scale [D],
+    constant [D] bool, gram [D, D], rhs [D, Q])``, the Gram matrix of the standardised, centred
+    rows and their cross-products with the centred targets, constant features zeroed (module
+    docstring). The standardised coefficients at ``alpha`` solve ``(gram + alpha I) c = rhs``."""
     if stats.n < 2:
         raise ValueError("a ridge probe needs at least two training rows")
     n = stats.n
@@ -127,14 +131,18 @@ def fit_ridge(stats: RidgeStats, alpha: float) -> RidgeProbe:
     gram[constant, :] = 0.0
     gram[:, constant] = 0.0
     rhs[constant] = 0.0  # -> coefficient exactly 0 for constant features
-    gram[np.diag_indices_from(gram)] += alpha
-    # The system is symmetric positive definite for alpha > 0; fall back to least squares if
-    # rounding makes the Cholesky factorisation fail.
     if not (np.isfinite(gram).all() and np.isfinite(rhs).all()):
         raise ValueError("ridge probe features or labels contain NaN or inf")
+    return mean_x, mean_y, scale, constant, gram, rhs
+
+
+def fit_ridge(stats: RidgeStats, alpha: float) -> RidgeProbe:
+    """Closed-form ridge on standardised features with an unpenalised intercept (module docstring)."""
+    mean_x, mean_y, scale, _, gram, rhs = standardised_system(stats)
+    gram[np.diag_indices_from(gram)] += alpha
     # Cholesky: the system is symmetric positive definite for alpha > 0 (finiteness was checked
-    # above, so scipy's own check -- which dominated the solve time -- is skipped).  Rounding on a
-    # near-singular Gram can still break the factorisation; least squares is the fallback.
+    # in standardised_system, so scipy's own check -- which dominated the solve time -- is skipped).
+    # Rounding on a near-singular Gram can still break the factorisation; least squares is the fallback.
     try:
         factor = scipy.linalg.cho_factor(gram, check_finite=False)
         coef_std = scipy.linalg.cho_solve(factor, rhs, check_finite=False)  # [D, Q]
@@ -143,4 +151,4 @@ def fit_ridge(stats: RidgeStats, alpha: float) -> RidgeProbe:
     weight = coef_std / scale[:, None]  # [D, Q] back to raw feature units
     bias = mean_y - mean_x @ weight  # [Q]
     return RidgeProbe(weight=weight, bias=bias, feature_mean=mean_x, feature_scale=scale,
-                      alpha=float(alpha), n_rows=int(n))
+                      alpha=float(alpha), n_rows=int(stats.n))

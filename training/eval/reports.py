@@ -75,19 +75,52 @@ def curve_table(results: dict[str, Any], kind: str) -> str:
         cells = [f"{_num(c['mean'])} [{_num(c['ci_low'])}, {_num(c['ci_high'])}]"
                  for c in curves[method]["equal_weighted"]]
         lines.append(f"| {METHOD_LABELS[method]} | " + " | ".join(cells) + " |")
+    constant = (results.get("constant_probe") or {}).get("acc")
+    if constant is not None:  # one value per budget: it depends on no run, so it has no seed interval
+        cells = [_num(v) for v in constant["equal_weighted"]["by_budget"]]
+        lines.append("| Constant probe (label mean) | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _method_mean(results: dict[str, Any], kind: str, method: str, field: str) -> np.ndarray:
+    """Mean over the seeds of ``method``'s equal-weighted accuracy ``field`` (``auc`` or
+    ``per_quantity_auc``)."""
+    runs = [pair[method] for pair in results["pairs"]]
+    return np.mean([np.asarray(results["per_run"][r][kind]["acc"]["equal_weighted"][field]) for r in runs], axis=0)
+
+
+def constant_table(results: dict[str, Any], kind: str) -> str:
+    """Equal-weighted accuracy AUC per quantity of both methods (seed means) next to the constant
+    probe's, and their ratio to it: below 1 the probe reads something from its features."""
+    names = results.get("quantity_names") or [f"quantity {i}" for i in range(len(
+        results["constant_probe"]["acc"]["equal_weighted"]["per_quantity_auc"]))]
+    constant = results["constant_probe"]["acc"]["equal_weighted"]
+    methods = ("cs-jepa", "future-recon")
+    rows = [(name, [_method_mean(results, kind, m, "per_quantity_auc")[q] for m in methods],
+             constant["per_quantity_auc"][q]) for q, name in enumerate(names)]
+    rows.append(("all (E_acc AUC)", [float(_method_mean(results, kind, m, "auc")) for m in methods], constant["auc"]))
+    lines = ["| Quantity | CS-JEPA | Future-Recon | Constant | CS-JEPA / constant | Future-Recon / constant |",
+             "|---|---|---|---|---|---|"]
+    for name, (cs, fr), floor in rows:
+        ratios = [f"{value / floor:.2f}" if floor > 1e-12 else "-" for value in (cs, fr)]
+        lines.append(f"| {name} | {_num(cs)} | {_num(fr)} | {_num(floor)} | {ratios[0]} | {ratios[1]} |")
     return "\n".join(lines)
 
 
 def quantity_table(results: dict[str, Any], kind: str) -> str:
     """Equal-weighted accuracy and agreement delta per collective quantity, with each quantity's
-    share of the accuracy delta (E_acc averages the quantities, so the shares add up to 100 %) and,
+    share of the accuracy delta (E_acc averages the quantities, so the shares add up to 100 %; left
+    out, as "-", when the delta's interval covers zero: shares of a delta that may be zero say
+    nothing and run to hundreds of percent) and,
     where the results carry it, the label variance in scale units (its weight in E_acc)."""
     effects = results["effects"][kind]
     acc_rows = effects["acc"]["equal_weighted"]["per_quantity_auc"]
     agr_rows = effects["agr"]["equal_weighted"]["per_quantity_auc"]
     names = results.get("quantity_names") or [f"quantity {i}" for i in range(len(acc_rows))]
     spread = (results.get("label_variance_in_scale_units") or {}).get("equal_weighted")
-    total = effects["acc"]["equal_weighted"]["auc"]["mean"] * len(acc_rows)
+    overall = effects["acc"]["equal_weighted"]["auc"]
+    total = overall["mean"] * len(acc_rows)
+    shared = abs(total) > 1e-12 and not overall["ci_low"] <= 0.0 <= overall["ci_high"]
     ci = _ci_label(results)
     header = f"| Quantity | Accuracy Δ [{ci}] | Fav. seeds | Share of accuracy Δ | Agreement Δ [{ci}] | Fav. seeds |"
     rule = "|---|---|---|---|---|---|"
@@ -95,13 +128,39 @@ def quantity_table(results: dict[str, Any], kind: str) -> str:
         header, rule = header + " Label var / scale² (share) |", rule + "---|"
     lines = [header, rule]
     for q, (name, acc, agr) in enumerate(zip(names, acc_rows, agr_rows)):
-        share = f"{100 * acc['mean'] / total:.0f} %" if abs(total) > 1e-12 else "-"
+        share = f"{100 * acc['mean'] / total:.0f} %" if shared else "-"
         line = (f"| {name} | {effect_cell(acc)} | {acc['n_favourable']}/{acc['n_seeds']} | {share} | "
                 f"{effect_cell(agr)} | {agr['n_favourable']}/{agr['n_seeds']} |")
         if spread is not None:
             line += f" {spread[q]:.4f} ({100 * spread[q] / sum(spread):.0f} %) |"
         lines.append(line)
     return "\n".join(lines)
+
+
+def alpha_table(results: dict[str, Any], kind: str) -> str:
+    """The ridge alpha each quantity's probes chose by cross-validation: per method and budget, the
+    lower median over the draws and seeds, so a grid value (``results["selected_ridge_alpha"]``)."""
+    budgets = results["config"]["budgets"]
+    names = results.get("quantity_names") or [f"quantity {i}" for i in range(len(
+        next(iter(results["selected_ridge_alpha"].values()))[kind][0][0]))]
+    methods = ("cs-jepa", "future-recon")
+    chosen = {m: np.stack([np.asarray(results["selected_ridge_alpha"][pair[m]][kind]) for pair in results["pairs"]])
+              for m in methods}  # [S, K, Dr, Q]
+    header = "| Quantity | " + " | ".join(f"{METHOD_LABELS[m]}, {b} labels" for m in methods for b in budgets) + " |"
+    lines = [header, "|---|" + "---|" * (len(methods) * len(budgets))]
+    for q, name in enumerate(names):
+        cells = [f"{np.quantile(chosen[m][:, k, :, q], 0.5, method='lower'):.0e}"  # a grid value
+                 for m in methods for k in range(len(budgets))]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _unshared_note(results: dict[str, Any], kind: str) -> str:
+    """The caption's note when ``quantity_table`` leaves the shares out (the delta may be zero)."""
+    overall = results["effects"][kind]["acc"]["equal_weighted"]["auc"]
+    if overall["ci_low"] <= 0.0 <= overall["ci_high"]:
+        return "; no shares of the accuracy Δ, whose interval covers zero"
+    return ""
 
 
 def markdown_report(results: dict[str, Any]) -> str:
@@ -139,14 +198,25 @@ def markdown_report(results: dict[str, Any]) -> str:
         parts += [f"## {KIND_LABELS[kind]}", "", effects_table(results, kind), "",
                   "Equal-weighted four-family absolute accuracy error:", "", curve_table(results, kind), "",
                   "Per collective quantity (equal-weighted over the families; the last column, where "
-                  f"present, is {spread_note}):", "",
+                  f"present, is {spread_note}{_unshared_note(results, kind)}):", "",
                   quantity_table(results, kind), ""]
+        if results.get("constant_probe"):
+            parts += ["Accuracy AUC against the constant probe (equal-weighted over the families; methods "
+                      "averaged over the seeds). The constant predicts, for every robot, the mean label of the "
+                      "rows its probe would be fitted on; a ratio below 1 means the probe reads the quantity "
+                      "from its features:", "", constant_table(results, kind), ""]
+        if results.get("selected_ridge_alpha"):
+            grid = ", ".join(f"{a:g}" for a in results["config"]["ridge_alpha_grid"])
+            parts += [f"Ridge alpha chosen per quantity by {results['config']['cv_folds']}-fold cross-validation "
+                      f"over each probe's labelled episodes, grouped by episode (grid {grid}; lower median over the "
+                      "draws and seeds):", "", alpha_table(results, kind), ""]
     parts += [f"Dataset manifest sha256: `{results['dataset_manifest_sha256']}`", ""]
     return "\n".join(parts)
 
 
 def plot_learning_curve(results: dict[str, Any], path: Path, kind: str = "z") -> None:
-    """Equal-weighted absolute accuracy error at each budget, both methods, 95 % seed intervals."""
+    """Equal-weighted absolute accuracy error at each budget, both methods, 95 % seed intervals, and
+    the constant probe where the results carry it."""
     budgets = np.asarray(results["config"]["budgets"])
     fig, ax = plt.subplots(figsize=(4.8, 3.6))
     for method in ("future-recon", "cs-jepa"):
@@ -159,6 +229,10 @@ def plot_learning_curve(results: dict[str, Any], path: Path, kind: str = "z") ->
         for b, m in zip(budgets, mean):
             ax.annotate(f"{m:.4f}", (b, m), textcoords="offset points", xytext=(6, 4), fontsize=7,
                         color=METHOD_COLOURS[method])
+    constant = (results.get("constant_probe") or {}).get("acc")
+    if constant is not None:  # the floor: a probe above this line reads nothing from its features
+        ax.plot(budgets, constant["equal_weighted"]["by_budget"], ls="--", color="grey", lw=1.0,
+                label="Constant probe (label mean)")
     ax.set_xscale("log", base=2)
     ax.set_xticks(budgets, [str(b) for b in budgets])
     ax.set_xlabel("Globally labelled episodes")
