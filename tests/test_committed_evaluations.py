@@ -16,8 +16,11 @@ def _load(name: str) -> dict:
     return json.loads((RESULTS / name / "results.json").read_text())
 
 
-def test_the_label_variance_evaluation_is_the_fixed_one_divided_by_the_label_variances():
-    fixed, scaled = _load("eval"), _load("eval_label_variance")
+@pytest.mark.parametrize("fixed_name, scaled_name", [("eval", "eval_label_variance"),
+                                                     ("eval_ridge_alpha_cv", "eval_ridge_alpha_cv_label_variance")])
+def test_the_label_variance_evaluation_is_the_fixed_one_divided_by_the_label_variances(fixed_name, scaled_name):
+    fixed, scaled = _load(fixed_name), _load(scaled_name)
+    assert scaled["config"] == {**fixed["config"], "quantity_scaling": "label_variance"}
     assert scaled["config"]["quantity_scaling"] == "label_variance"
     assert "quantity_scaling = label_variance (paper: fixed)" in scaled["protocol_deviations"]
     for group, values in fixed["label_variance_in_scale_units"].items():  # the data's, whatever the scaling
