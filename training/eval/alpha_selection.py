@@ -22,7 +22,7 @@ from typing import Sequence
 import numpy as np
 import scipy.linalg
 
-from training.eval.probes import RidgeProbe, RidgeStats, fit_ridge, standardised_system
+from training.eval.probes import RidgeProbe, RidgeStats, probe_from_coefficients, solve_ridge, standardised_system
 
 
 def fold_of(order: Sequence[int], n_folds: int) -> dict[int, int]:
@@ -76,17 +76,12 @@ def select_alphas(fold_stats: Sequence[RidgeStats], alphas: Sequence[float]) -> 
 
 
 def fit_ridge_per_quantity(stats: RidgeStats, alphas: np.ndarray) -> RidgeProbe:
-    """``fit_ridge`` with its own alpha per output column (``alphas [Q]``): one solve per distinct
-    value, each column taken from the solve of its alpha (columns are independent ridges)."""
+    """``fit_ridge`` with its own alpha per output column (``alphas [Q]``): the normal equations are
+    built once, and each distinct alpha solves only its own columns (columns are independent ridges)."""
     alphas = np.asarray(alphas, dtype=np.float64)
-    weight = np.zeros((stats.sum_x.shape[0], alphas.shape[0]))  # [D, Q]
-    bias = np.zeros(alphas.shape[0])  # [Q]
-    probe = None
+    mean_x, mean_y, scale, _, gram, rhs = standardised_system(stats)
+    coef_std = np.zeros_like(rhs)  # [D, Q]
     for alpha in np.unique(alphas):
         columns = alphas == alpha
-        probe = fit_ridge(stats, float(alpha))
-        weight[:, columns] = probe.weight[:, columns]
-        bias[columns] = probe.bias[columns]
-    assert probe is not None, "need at least one quantity"
-    return RidgeProbe(weight=weight, bias=bias, feature_mean=probe.feature_mean, feature_scale=probe.feature_scale,
-                      alpha=alphas.copy(), n_rows=probe.n_rows)
+        coef_std[:, columns] = solve_ridge(gram, rhs[:, columns], float(alpha))
+    return probe_from_coefficients(mean_x, mean_y, scale, coef_std, alphas.copy(), stats.n)

@@ -136,19 +136,32 @@ def standardised_system(stats: RidgeStats) -> tuple[np.ndarray, np.ndarray, np.n
     return mean_x, mean_y, scale, constant, gram, rhs
 
 
-def fit_ridge(stats: RidgeStats, alpha: float) -> RidgeProbe:
-    """Closed-form ridge on standardised features with an unpenalised intercept (module docstring)."""
-    mean_x, mean_y, scale, _, gram, rhs = standardised_system(stats)
-    gram[np.diag_indices_from(gram)] += alpha
+def solve_ridge(gram: np.ndarray, rhs: np.ndarray, alpha: float) -> np.ndarray:
+    """Standardised coefficients ``[D, Q]`` solving ``(gram + alpha I) c = rhs`` (``gram`` is not
+    modified)."""
+    penalised = gram.copy()
+    penalised[np.diag_indices_from(penalised)] += alpha
     # Cholesky: the system is symmetric positive definite for alpha > 0 (finiteness was checked
     # in standardised_system, so scipy's own check -- which dominated the solve time -- is skipped).
     # Rounding on a near-singular Gram can still break the factorisation; least squares is the fallback.
     try:
-        factor = scipy.linalg.cho_factor(gram, check_finite=False)
-        coef_std = scipy.linalg.cho_solve(factor, rhs, check_finite=False)  # [D, Q]
+        factor = scipy.linalg.cho_factor(penalised, check_finite=False)
+        return scipy.linalg.cho_solve(factor, rhs, check_finite=False)  # [D, Q]
     except scipy.linalg.LinAlgError:
-        coef_std = scipy.linalg.lstsq(gram, rhs, check_finite=False)[0]
+        return scipy.linalg.lstsq(penalised, rhs, check_finite=False)[0]
+
+
+def probe_from_coefficients(mean_x: np.ndarray, mean_y: np.ndarray, scale: np.ndarray, coef_std: np.ndarray,
+                            alpha: float | np.ndarray, n_rows: float) -> RidgeProbe:
+    """The ``RidgeProbe`` in raw feature units of standardised coefficients ``coef_std [D, Q]``, with
+    the training rows' ``mean_x [D]``, ``mean_y [Q]`` and feature ``scale [D]``."""
     weight = coef_std / scale[:, None]  # [D, Q] back to raw feature units
     bias = mean_y - mean_x @ weight  # [Q]
     return RidgeProbe(weight=weight, bias=bias, feature_mean=mean_x, feature_scale=scale,
-                      alpha=float(alpha), n_rows=int(stats.n))
+                      alpha=alpha, n_rows=int(n_rows))
+
+
+def fit_ridge(stats: RidgeStats, alpha: float) -> RidgeProbe:
+    """Closed-form ridge on standardised features with an unpenalised intercept (module docstring)."""
+    mean_x, mean_y, scale, _, gram, rhs = standardised_system(stats)
+    return probe_from_coefficients(mean_x, mean_y, scale, solve_ridge(gram, rhs, alpha), float(alpha), stats.n)
