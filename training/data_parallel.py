@@ -27,6 +27,8 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
+from training.vector_math import warm_up_vector_math
+
 # The losses of some windows of a batch: window ids -> {"total": scalar tensor, other components}.
 ShardLoss = Callable[[np.ndarray], dict[str, torch.Tensor]]
 
@@ -53,6 +55,7 @@ class ShardedBatches:
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
         self.workers = workers
+        warm_up_vector_math()  # before workers make first calls side by side (training.vector_math)
         self._caller_threads = torch.get_num_threads()
         self._pool = (ThreadPoolExecutor(workers, thread_name_prefix="shard", initializer=_one_intra_op_thread)
                       if workers > 1 else None)

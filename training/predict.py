@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from agents import Agent, unroll_window_embedded
+from training.vector_math import warm_up_vector_math
 from training.windows import EpisodeLike, episode_observations, row_normalised_adjacency, window_end_frames
 
 CONTEXT_FRAMES = 16  # frames per window (paper)
@@ -45,6 +46,7 @@ def predict_episode(agent: Agent, episode: EpisodeLike, stride: int = 1) -> Wind
     if PREDICTED_HORIZON not in horizons:
         raise ValueError(f"agent predicts horizons {horizons}; evaluation needs t+{PREDICTED_HORIZON}")
     slot = horizons.index(PREDICTED_HORIZON)
+    warm_up_vector_math()  # before the first multi-threaded op: repeatable predictions
     was_training = agent.training
     agent.eval()
     obs = torch.from_numpy(episode_observations(episode))  # [T, N, 10]

@@ -52,6 +52,7 @@ from training.config import ConfigError, Stage0Config, Stage1Config, config_to_d
 from training.heads import MeanTargetHead
 from training.objectives import mean_target_loss
 from training.selection import evaluate_split_loss
+from training.vector_math import warm_up_vector_math
 from training.windows import WindowSet, build_window_set, split_episodes, window_end_frames
 
 STAGE0_FILE, RESUME_FILE, LOG_FILE, CONFIG_FILE = "stage0.pt", "stage0_last.pt", "stage0_log.jsonl", "stage0_config.json"
@@ -177,6 +178,7 @@ def train_stage0(cfg: Stage0Config, dataset, out_dir: str | Path, *, progress: b
             return Stage0Result(run, final_path, 0, f"{run}: stage 0 already finished ({cfg.epochs} epochs); "
                                                      f"nothing to do -> {final_path}")
     check_split_windows(dataset, cfg)
+    warm_up_vector_math()  # before any multi-threaded op: bitwise-repeatable runs
     seed_global_rngs(cfg.seed)
     model = Stage0Model(agent_cfg, cfg.seed)
     optimizer = torch.optim.Adam(model.online_parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)

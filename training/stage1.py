@@ -58,6 +58,7 @@ from training.objectives import LossNormalisers, ObjectiveConfig, anchor_loss, l
 from training.selection import SelectionState, evaluate_split_loss
 from training.stage0 import check_split_windows
 from training.tokenizer import raw_field, tokenize
+from training.vector_math import warm_up_vector_math
 from training.windows import WindowSet, build_window_set, split_episodes
 
 
@@ -257,6 +258,7 @@ def train_stage1(cfg: Stage1Config, dataset, stage0_path: str | Path, out_dir: s
     if tuple(cfg.horizons) != tuple(agent_cfg.horizons):
         raise ConfigError(f"horizons {list(cfg.horizons)} differ from the stage-0 agent's {list(agent_cfg.horizons)}")
     check_split_windows(dataset, cfg)
+    warm_up_vector_math()  # before any multi-threaded op: bitwise-repeatable runs
     seed_global_rngs(cfg.seed)
     model = Stage1Model(agent_cfg, cfg.method, cfg.seed)
     target_encoder = LocalEncoder(agent_cfg)
