@@ -233,6 +233,7 @@ class _Split:
 class _Dataset:
     def __init__(self, splits):
         self._splits = splits
+        self.splits = list(splits)
 
     def split(self, name):
         return self._splits[name]
@@ -246,7 +247,7 @@ def test_label_variance_uses_only_the_scored_target_frames():
     active = np.ones((n_frames, 3), dtype=bool)
     active[19] = False  # no robot active at t = 19: that window is skipped by the endpoints
     dataset = _Dataset({"id_test": _Split([_Episode(labels, active)])})
-    spread = cli_eval._label_spread(dataset, ["id_test"], np.ones(10), list(range(10)), 4, 4)
+    spread = cli_eval._label_spread(cli_eval.LabelSource(dataset, 4, 4), ["id_test"], np.ones(10), list(range(10)))
     # windows end at t = 15, 19, ..., 35 (stride 4, last t = T-1-4); t = 19 has no active robot;
     # the targets are frames t + 4
     scored = np.array([15, 23, 27, 31, 35]) + 4

@@ -93,11 +93,14 @@ def _item_type(key: str) -> type:
 
 class LabelSource:
     """``PredictionSource`` of an opened dataset without a model: every scored window's labels and
-    active robots, no features (``training.predict.label_windows``); what the constant probe reads."""
+    active robots, no features (``training.predict.label_windows``); what the constant probe and
+    the label-variance column read. Each episode is read once and its windows kept (labels and
+    active flags only, a few MB for the paper dataset), so the two share one pass over the files."""
 
     def __init__(self, dataset: Any, stride: int, max_horizon: int = 4):
         self.dataset, self.stride, self.max_horizon = dataset, stride, max_horizon
         self._splits: dict[str, Any] = {}
+        self._windows: dict[tuple[str, int], Any] = {}  # (split, position) -> WindowPredictions
 
     def _split(self, name: str) -> Any:
         if name not in self._splits:
@@ -112,7 +115,10 @@ class LabelSource:
     def predict(self, split: str, position: int) -> Any:
         from training.predict import label_windows
 
-        return label_windows(self._split(split).load(position), self.stride, self.max_horizon)
+        key = (split, int(position))
+        if key not in self._windows:
+            self._windows[key] = label_windows(self._split(split).load(position), self.stride, self.max_horizon)
+        return self._windows[key]
 
 
 class DatasetSource(LabelSource):
@@ -139,21 +145,19 @@ def _finite_or_null(value: Any) -> Any:
     return value
 
 
-def _label_spread(dataset: Any, families: Sequence[str], scales: np.ndarray, kept: Sequence[int],
-                  stride: int = 1, max_horizon: int = 4) -> dict[str, list]:
+def _label_spread(labels: LabelSource, families: Sequence[str], scales: np.ndarray,
+                  kept: Sequence[int]) -> dict[str, list]:
     """Per evaluation family (and their mean, ``equal_weighted``): the variance of every kept
     quantity's labels in units of its scale (how much it can weigh in E_acc), over exactly the
-    labels that are scored (``training.predict.label_windows`` of windows with an active robot,
-    which are the ones ``episode_endpoints`` keeps), not every frame of the episodes."""
+    labels that are scored (``labels``' windows with an active robot, which are the ones
+    ``episode_endpoints`` keeps), not every frame of the episodes."""
     from training.eval.endpoints import scaled_label_variance
-    from training.predict import label_windows
 
     spread = {}
     for family in families:
-        split = dataset.split(family)
         parts = []
-        for i in range(len(split.episodes)):
-            windows = label_windows(split.load(i), stride, max_horizon)
+        for i in range(len(labels.episodes(family))):
+            windows = labels.predict(family, i)
             parts.append(windows.labels[windows.active.any(axis=1)])  # [W_valid, 10]
         spread[family] = scaled_label_variance(np.concatenate(parts), scales)[list(kept)]
     spread["equal_weighted"] = np.mean([spread[f] for f in families], axis=0)
@@ -210,12 +214,12 @@ def run(argv: Sequence[str] | None) -> int:
     missing = [name for name in (cfg.label_split, *cfg.families) if name not in dataset.splits]
     if missing:
         raise UsageError(f"swarm-eval: error: dataset {args.data} has no split(s) {', '.join(missing)}")
+    labels = LabelSource(dataset, cfg.window_stride, records[0].max_horizon)  # draws, label variance, constant
     try:  # the draws depend on the dataset only: refuse impossible budgets before any compute
-        draws = make_draws(LabelSource(dataset, cfg.window_stride), cfg)
+        draws = make_draws(labels, cfg)
     except ValueError as exc:
         raise UsageError(f"swarm-eval: error: {exc}") from None
-    spread = None if args.score_only else _label_spread(dataset, cfg.families, scales, kept, cfg.window_stride,
-                                                        records[0].max_horizon)
+    spread = None if args.score_only else _label_spread(labels, cfg.families, scales, kept)
     weights = None
     if cfg.quantity_scaling == "label_variance" and spread is not None:  # refuses a flat quantity before any compute
         try:
@@ -266,7 +270,7 @@ def run(argv: Sequence[str] | None) -> int:
         return 0
     start = time.perf_counter()  # the floor of every probe: the labels only, no model (seconds)
     constant = constant_probe_summary(
-        constant_probe_scores(LabelSource(dataset, cfg.window_stride, records[0].max_horizon), cfg, scales),
+        constant_probe_scores(labels, cfg, scales),
         cfg, kept if cfg.exclude_quantities else None, weights)
     say(f"constant probe scored in {time.perf_counter() - start:.1f} s")
     results = {
