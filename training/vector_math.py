@@ -2,16 +2,16 @@
 multi-threaded.
 
 Why: torch evaluates exp, tanh, log, sqrt, ... of contiguous float tensors with MKL's vector math
-library (``ATen/cpu/vml.h``), in chunks of 2,048 elements spread over the intra-op threads (or,
-in ``training.data_parallel``, over the shard workers). MKL evidently sets each function up on its
+library (``ATen/cpu/vml.h``), in chunks of 2,048 elements spread over the intra-op threads (or, in
+``training.data_parallel``, over the shard workers). MKL evidently sets each function up on its
 first call: when two threads make that first call at once, one of them can compute it less
-accurately, and a serial first call of the same function (not of another) prevents it. Measured on the development VM
-(``results/benchmarks/first_call_determinism.txt``, ``python
-benchmarks/check_first_call_determinism.py``): ``torch.exp`` of 3,840 float32 at two threads, as
-the first exp of a fresh process, differed from the usual result in 8 of 100 processes, by up to
-1.5e-4 relative (5.8e-8 otherwise); with this warm-up first, 0 of 100; after a serial call of
-another function (log1p) instead, 6 of 100. The stage-1 targets (Gaussian anchor weights) are such
-an exp, so about 1 sharded ``--threads 2`` training run in 30 was not bitwise repeatable.
+accurately, and a serial first call of the same function (not of another) prevents it. Measured on
+the development VM (``results/benchmarks/first_call_determinism.txt``, ``python
+benchmarks/check_first_call_determinism.py``): ``torch.exp`` of 3,840 float32 at two threads, as the
+first exp of a fresh process, differed from the usual result in 8 of 100 processes, by up to 1.5e-4
+relative (5.8e-8 otherwise); with this warm-up first, 0 of 100; after a serial call of another
+function (log1p) instead, 6 of 100. The stage-1 targets (Gaussian anchor weights) are such an exp,
+so about 1 sharded ``--threads 2`` training run in 30 was not bitwise repeatable.
 """
 from __future__ import annotations
 
