@@ -143,9 +143,14 @@ class Keys:
 
 
 def key_index(key: object) -> int | None:
-    """The trailing integer of a key (``.../mem/7`` -> 7), None if there is none."""
+    """The trailing robot index of a key (``.../mem/7`` -> 7), None if the last chunk is not one.
+
+    Only the canonical spelling counts (ASCII digits, no leading zero), so ``.../03`` or a
+    non-ASCII digit cannot alias robot 3: another process could otherwise declare and drop such a
+    token and make a live robot look dead."""
     tail = str(key).rsplit("/", 1)[-1]
-    return int(tail) if tail.isdigit() else None
+    canonical = tail.isascii() and tail.isdigit() and (tail == "0" or not tail.startswith("0"))
+    return int(tail) if canonical else None
 
 
 def run_router(port: int) -> int:

@@ -2,8 +2,9 @@
 
 Every decision is a pure function of (run seed, episode, directed link or robot, model step): a
 link's whole schedule for an episode is drawn from its own ``numpy`` stream seeded by
-``SeedSequence([seed, episode, src, dst, salt])``, so compared controllers (and repeated runs)
-see the same faults whatever order messages arrive in.
+``SeedSequence([seed, episode, src, dst, salt])``, step by step, so compared controllers (and
+repeated runs) see the same faults whatever order messages arrive in, and the episode's length
+does not change the faults of its first steps.
 
 Timing model. Robot i's model step s belongs to control tick ``s * ticks + phase_i`` of the model
 period (phase 0 unless async updates are on); the runtime does one bus round trip per model step,
@@ -33,10 +34,10 @@ class LinkSchedule:
     release: np.ndarray  # [steps] int64, receiver step at which the message becomes usable
 
 
-def gilbert_elliott_losses(cfg: FaultConfig, rng: np.random.Generator, steps: int) -> np.ndarray:
-    """Bursty losses [steps] bool from a two-state (good/bad) Markov chain started in 'good'."""
-    u_state = rng.random(steps)  # [steps]
-    u_loss = rng.random(steps)  # [steps]
+def gilbert_elliott_losses(cfg: FaultConfig, u_state: np.ndarray, u_loss: np.ndarray) -> np.ndarray:
+    """Bursty losses [steps] bool from a two-state (good/bad) Markov chain started in 'good', driven
+    by the uniform draws ``u_state`` (the chain's move at each step) and ``u_loss`` [steps]."""
+    steps = len(u_state)
     lost = np.zeros(steps, dtype=bool)
     bad = False
     for s in range(steps):
@@ -82,11 +83,14 @@ class FaultModel:
         if key not in self._links:
             rng = np.random.default_rng(np.random.SeedSequence(
                 [self.seed, self.episode, src, dst, _SALT_LINK]))
+            # The draws of one step sit together (row-major), so step s's faults do not depend on
+            # the episode's length: a shorter run sees a prefix of a longer one's faults.
+            u_loss, u_jitter, u_state = rng.random((self.steps, 3)).T  # [steps] each
             if self.cfg.burst:
-                lost = gilbert_elliott_losses(self.cfg, rng, self.steps)  # [steps]
+                lost = gilbert_elliott_losses(self.cfg, u_state, u_loss)  # [steps]
             else:
-                lost = rng.random(self.steps) < self.cfg.loss_prob  # [steps]
-            jitter = (rng.random(self.steps) < self.cfg.jitter_prob).astype(np.int64)  # [steps]
+                lost = u_loss < self.cfg.loss_prob  # [steps]
+            jitter = (u_jitter < self.cfg.jitter_prob).astype(np.int64)  # [steps]
             order = 1 if self.phase(src) >= self.phase(dst) else 0
             release = np.arange(self.steps) + self.cfg.delay_steps + jitter + order  # [steps]
             self._links[key] = LinkSchedule(~lost, release)

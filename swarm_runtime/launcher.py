@@ -215,7 +215,7 @@ class Launcher:
         def on_progress(sample) -> None:
             try:
                 self.progress_line = progress_line(json.loads(sample.payload.to_bytes()), self.cfg)
-            except (ValueError, TypeError, KeyError):  # not our server's progress message
+            except (ValueError, TypeError, KeyError, RecursionError):  # not our server's progress message
                 self.rejected_progress += 1
 
         expected = self.cfg.robots - len(self.cfg.absent)
@@ -282,14 +282,30 @@ def progress_line(p: object, cfg: RunConfig) -> str:
     if not isinstance(p, dict):
         raise TypeError("not a dict")
     if p["kind"] == "step":
-        episode, step, alive = (int(p[k]) for k in ("episode", "step", "alive"))
-        utility, wall_s = float(p["utility"]), float(p["wall_s"])
+        episode, step, alive = (_count_field(p, k) for k in ("episode", "step", "alive"))
+        utility, wall_s = (_number_field(p, k) for k in ("utility", "wall_s"))
         return (f"episode {episode + 1}/{cfg.episodes}  step {step}/{cfg.steps}  "
                 f"utility {utility:+.3f}  alive {alive}/{cfg.robots}  "
                 f"speed {step * 0.1 / max(wall_s, 1e-9):.2f}x")
     if p["kind"] == "wait":
-        return f"waiting for robots: {int(p['alive'])}/{cfg.robots} alive"
+        return f"waiting for robots: {_count_field(p, 'alive')}/{cfg.robots} alive"
     raise ValueError(f"unknown progress kind {p['kind']!r}")
+
+
+def _count_field(p: dict, key: str) -> int:
+    """An integer field of a progress message (JSON numbers such as 1e400 or Infinity are not)."""
+    value = p[key]
+    if not isinstance(value, int) or isinstance(value, bool):
+        raise TypeError(f"{key} is not an integer")
+    return value
+
+
+def _number_field(p: dict, key: str) -> float:
+    """A number field of a progress message (NaN prints as nan: only the line shows it)."""
+    value = p[key]
+    if not isinstance(value, (int, float)) or isinstance(value, bool):
+        raise TypeError(f"{key} is not a number")
+    return float(value)
 
 
 def _last_message(log: Path) -> str:

@@ -21,6 +21,12 @@ from swarm_runtime.config import RunConfig
 from swarm_runtime.faults import FaultModel
 from swarm_runtime.inbox import MemoryInbox
 
+# Every process of a run shares this host's clock, and a memory is sent the moment it exists, so a
+# send time outside this window of the receiver's clock is not a real memory (it would also turn
+# into an absurd latency sample).
+MAX_MEMORY_AGE_NS = 60_000_000_000
+MAX_CLOCK_AHEAD_NS = 1_000_000_000
+
 
 class MemoryIntake:
     """Receiver ``me``'s memory intake across episodes (see module docstring)."""
@@ -33,6 +39,9 @@ class MemoryIntake:
         self.pending: list[codec.Memory] = []  # memories of a future episode, replayed at its start
         self.episode = -1
         self.inbox: MemoryInbox | None = None
+        # The episode before, still counting its last memories: a neighbour's memory of an
+        # episode's last step can arrive after this robot has moved on (whether it does is timing).
+        self.previous: tuple[int, MemoryInbox, int] | None = None  # (episode, inbox, its last step)
         self.current_step = 0  # the model step the main thread is at (for the late-memory count)
         self.rejected: dict[str, int] = {}
         self.link_totals: dict[int, dict] = {}  # per sender, summed over the closed episodes
@@ -60,6 +69,10 @@ class MemoryIntake:
         if not (0 <= msg.episode < self.cfg.episodes and 0 <= msg.step < self.cfg.steps):
             self._count("out_of_range")
             return
+        age_ns = time.time_ns() - msg.sent_ns
+        if not -MAX_CLOCK_AHEAD_NS <= age_ns <= MAX_MEMORY_AGE_NS:
+            self._count("bad_timestamp")
+            return
         if msg.episode > self.episode:
             # Early memories of the next episode are kept for its start; a flood of them is not.
             if len(self.pending) >= 4 * self.cfg.robots:
@@ -67,11 +80,15 @@ class MemoryIntake:
                 return
             self.pending.append(msg)
         elif msg.episode == self.episode and self.inbox is not None:
-            self._offer(msg)
+            self._offer(msg, self.inbox, self.current_step)
+        elif self.previous is not None and msg.episode == self.previous[0]:
+            self._offer(msg, self.previous[1], self.previous[2])  # counted; never used
+        else:  # two episodes old: nothing left to count it in
+            self._count("stale_episode")
 
-    def _offer(self, msg: codec.Memory) -> None:
+    def _offer(self, msg: codec.Memory, inbox: MemoryInbox, current_step: int) -> None:
         latency_us = max(0, (time.time_ns() - msg.sent_ns) // 1000)
-        self.inbox.offer(msg.sender, msg.step, msg.h, latency_us, self.current_step)
+        inbox.offer(msg.sender, msg.step, msg.h, latency_us, current_step)
 
     def _count(self, reason: str) -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
@@ -95,7 +112,7 @@ class MemoryIntake:
             pending, self.pending = self.pending, []
             for msg in pending:
                 if msg.episode == episode:
-                    self._offer(msg)
+                    self._offer(msg, self.inbox, self.current_step)
                 elif msg.episode > episode:
                     self.pending.append(msg)
 
@@ -103,19 +120,30 @@ class MemoryIntake:
         """Close the open episode; copies of the reject counts, the per-sender link counters and
         the memory latencies (us) of the whole run (callbacks may still be filing)."""
         with self.lock:
-            self._close_episode_locked()
+            self._close_episode_locked(keep_counting=False)
             return (dict(self.rejected), {j: dict(v) for j, v in self.link_totals.items()},
                     list(self.latencies_us))
 
-    def _close_episode_locked(self) -> None:
+    def _close_episode_locked(self, *, keep_counting: bool = True) -> None:
+        """Move the open episode to ``previous`` (or, at the run's end, to the totals) and add the
+        one it replaces to the totals."""
+        if self.previous is not None:
+            self._add_to_totals(self.previous[1])
+            self.previous = None
         if self.inbox is None:
             return
-        for j, st in self.inbox.stats.items():
+        if keep_counting:
+            self.previous = (self.episode, self.inbox, self.current_step)
+        else:
+            self._add_to_totals(self.inbox)
+        self.inbox = None
+
+    def _add_to_totals(self, inbox: MemoryInbox) -> None:
+        for j, st in inbox.stats.items():
             tot = self.link_totals.setdefault(j, {k: 0 for k in vars(st)})
             for k, v in vars(st).items():
                 tot[k] += v
-        self.latencies_us.extend(self.inbox.latencies_us)
-        self.inbox = None
+        self.latencies_us.extend(inbox.latencies_us)
 
     def listen(self, dropped: Iterable[int], new: Iterable[int], step: int) -> None:
         """Tell the inbox about subscriptions: ``dropped`` senders are forgotten, ``new`` ones

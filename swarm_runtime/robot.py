@@ -90,6 +90,7 @@ class RobotNode:
         self.wait_timeouts = 0
         self.model_steps = 0
         self.states = 0  # state messages accepted: one per model step (+1 pre-episode round)
+        self.last_state_at = (-1, -2)  # (episode, step) of the newest state accepted
         self.skipped = 0
         self.last_server = time.monotonic()
         self.heard_server = False
@@ -175,6 +176,8 @@ class RobotNode:
             self._on_state_msg(payload)
         elif kind == "think":  # a state acted on early (see _wait_for_expected)
             self._think(payload)
+        elif kind == "episode_state":  # a new episode's state, decoded while a step waited
+            self._take_state(payload)
         elif kind == "mem_ready":  # a memory arrived while waiting (already filed)
             pass
         elif kind == "control":
@@ -186,8 +189,10 @@ class RobotNode:
                 return
             if isinstance(ctl, dict) and ctl.get("run") == self.cfg.run_id and ctl.get("kind") == "stop":
                 raise _Stop
-        elif kind == "robot_alive" and extra is not None:
-            if payload.endswith("DELETE"):
+        elif kind == "robot_alive":
+            if extra is None or not 0 <= extra < self.cfg.robots:  # not a robot of this run
+                self.intake.reject("unknown_robot_token")
+            elif payload.endswith("DELETE"):
                 # After the run's last state a neighbour leaves because the server said stop (which
                 # follows this robot's own last command), having sent every memory it owed: it still
                 # counts for the last step, or whether it left first would be timing, not seed.
@@ -228,8 +233,10 @@ class RobotNode:
 
     def _on_state_msg(self, payload: bytes) -> None:
         st = self._decode_state(payload)
-        if st is None:
-            return
+        if st is not None:
+            self._take_state(st)
+
+    def _take_state(self, st: codec.State) -> None:
         if st.episode != self.episode:
             self._start_episode(st.episode)
         self._act(st)
@@ -249,6 +256,12 @@ class RobotNode:
         if not (max(self.episode, 0) <= st.episode < self.cfg.episodes and -1 <= st.step < self.cfg.steps):
             self.intake.reject("out_of_range")
             return None
+        # The server sends each (episode, step) once, in order, so an older or repeated one is a
+        # replay: stepping the GRU on it would corrupt this robot's memory and predictions.
+        if (st.episode, st.step) <= self.last_state_at:
+            self.intake.reject("stale_state")
+            return None
+        self.last_state_at = (st.episode, st.step)
         self.last_server, self.heard_server = time.monotonic(), True
         self.states += 1
         return st
@@ -320,7 +333,7 @@ class RobotNode:
                     self._act(st)
                     self.backlog.append(("think", st, 0))
                 elif st is not None:  # a new episode: everything of it waits for this step
-                    self.backlog.append((kind, payload, extra))
+                    self.backlog.append(("episode_state", st, 0))
             elif kind in ("control", "server_alive"):
                 self.backlog.append((kind, payload, extra))
             else:

@@ -69,6 +69,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
     overrides = {f.name: getattr(args, f"fault_{f.name}") for f in fields(FaultConfig)
                  if getattr(args, f"fault_{f.name}") is not None}
     fault = FaultConfig.from_dict({**vars(FaultConfig.preset(args.faults)), **overrides})
+    _check_loss_flags(overrides, fault)
     run_id = f"{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(3)}"
     return RunConfig(robots=args.robots, faults=args.faults, fault=fault, controller=args.controller,
                      clock=args.clock, episodes=args.episodes, steps=args.steps, seed=args.seed,
@@ -159,6 +160,17 @@ def _check_out_dir(run_dir: Path) -> None:
             if not parent.is_dir():
                 raise ValueError(f"--out {run_dir}: {parent} is not a folder")
             break
+
+
+def _check_loss_flags(overrides: dict, fault: FaultConfig) -> None:
+    """A loss flag of the model that is not in use would be ignored in silence: refuse it."""
+    bursty = [name for name in overrides if name.startswith("ge_")]
+    if fault.burst and "loss_prob" in overrides:
+        raise ValueError("--loss-prob has no effect with --burst (Gilbert-Elliott loss); "
+                         "set --ge-loss-good / --ge-loss-bad instead")
+    if not fault.burst and bursty:
+        flags = " ".join("--" + name.replace("_", "-") for name in bursty)
+        raise ValueError(f"{flags} only apply with --burst (Gilbert-Elliott loss)")
 
 
 def _check_engine_config(cfg: RunConfig) -> None:

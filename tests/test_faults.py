@@ -61,14 +61,27 @@ def test_async_phase_orders_release():
 
 def test_gilbert_elliott_is_bursty():
     cfg = FaultConfig(burst=True, ge_p_good_bad=0.05, ge_p_bad_good=0.2, ge_loss_good=0.0, ge_loss_bad=1.0)
-    lost = gilbert_elliott_losses(cfg, np.random.default_rng(0), 20000)
+    lost = gilbert_elliott_losses(cfg, *np.random.default_rng(0).random((2, 20000)))
     rate = lost.mean()
     assert 0.15 < rate < 0.25  # stationary bad share 0.05 / 0.25 = 0.2
     p_loss_after_loss = lost[1:][lost[:-1]].mean()
     assert p_loss_after_loss > 0.6  # bursts, unlike Bernoulli(0.2)
     # the good state loses too (the default ge_loss_good is 0.02): a chain that never leaves it
     never_bad = FaultConfig(burst=True, ge_p_good_bad=0.0, ge_p_bad_good=1.0, ge_loss_good=0.1, ge_loss_bad=1.0)
-    assert 0.08 < gilbert_elliott_losses(never_bad, np.random.default_rng(0), 20000).mean() < 0.12
+    assert 0.08 < gilbert_elliott_losses(never_bad, *np.random.default_rng(0).random((2, 20000))).mean() < 0.12
+
+
+@pytest.mark.parametrize("fault", [FaultConfig.preset(name) for name in ("loss", "delay", "combined")]
+                         + [FaultConfig(burst=True, delay_steps=1, jitter_prob=0.5, async_updates=True)])
+def test_a_shorter_episode_sees_a_prefix_of_a_longer_ones_faults(fault):
+    # The draws of a step must not depend on how many steps the episode has (--steps).
+    short, long = FaultModel(fault, 3, 1, 100, 4), FaultModel(fault, 3, 1, 200, 4)
+    for src, dst in [(0, 1), (1, 0), (4, 2)]:
+        for s in range(100):
+            assert short.delivered(src, dst, s) == long.delivered(src, dst, s), (src, dst, s)
+            assert short.release(src, dst, s) == long.release(src, dst, s), (src, dst, s)
+    assert [short.skips(2, s) for s in range(100)] == [long.skips(2, s) for s in range(100)]
+    assert short.phase(2) == long.phase(2)
 
 
 def test_inbox_keeps_newest_released_and_counts():

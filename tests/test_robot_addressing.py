@@ -1,12 +1,16 @@
 """A robot takes only its own states and memories from their senders' own keys (in-process, no
-Zenoh): a well-formed message under the wrong key is rejected and counted, never used."""
+Zenoh): a well-formed message under the wrong key, a replayed state or a liveliness token under a
+key that merely looks like a robot's is rejected and counted, never used."""
 
 from __future__ import annotations
 
 import numpy as np
 
+import pytest
+
 from agents.agent import Agent
 from swarm_runtime import codec
+from swarm_runtime.bus import key_index
 from swarm_runtime.config import RunConfig
 from swarm_runtime.faults import FaultModel
 from swarm_runtime.memory_intake import MemoryIntake
@@ -31,3 +35,36 @@ def test_a_state_addressed_to_another_robot_is_rejected(tmp_path):
                                      empty, empty, empty, [], False)
     assert node._decode_state(for_robot_1) is None
     assert node.intake.rejected == {"sender_mismatch": 1} and node.states == 0
+
+
+def _state_payload(node: RobotNode, episode: int, step: int) -> bytes:
+    empty = np.zeros((0, 2), dtype=np.float32)
+    return codec.encode_state(node.rh, node.me, episode, step, np.ones(codec.OBS_DIM, dtype=np.float32), [],
+                              empty, empty, empty, [], False)
+
+
+def test_a_replayed_or_reordered_state_is_rejected_and_does_not_step_the_memory(tmp_path):
+    cfg = RunConfig(robots=2, faults="clean", steps=10, episodes=2, run_id="replay")
+    node = RobotNode(0, cfg, port=0, agent=Agent(seed=0), out_dir=tmp_path)
+    order = [(0, -1), (0, 0), (0, 1), (0, 2), (0, 1), (0, 2), (0, 3), (1, -1), (0, 4), (1, 0)]
+    accepted = [node._decode_state(_state_payload(node, e, s)) is not None for e, s in order]
+    assert accepted == [True, True, True, True, False, False, True, True, False, True]
+    assert node.intake.rejected == {"stale_state": 3} and node.states == 7
+
+
+@pytest.mark.parametrize("tail, index", [("3", 3), ("0", 0), ("12", 12), ("03", None), ("00", None),
+                                         ("\u0663", None), ("\u00b2", None), ("-1", None), ("", None), ("x", None)])
+def test_key_index_takes_only_the_canonical_spelling_of_a_robot(tail, index):
+    # .../03 or an Arabic-Indic 3 must not alias robot 3 (dropping such a token made it look dead);
+    # a superscript two passed isdigit() and then raised inside the Zenoh callback.
+    assert key_index(f"run/abc/alive/robot/{tail}") == index
+
+
+def test_a_liveliness_token_that_is_not_a_robot_of_the_run_is_counted_not_used(tmp_path):
+    cfg = RunConfig(robots=3, faults="clean", steps=2, run_id="tokens")
+    node = RobotNode(0, cfg, port=0, agent=Agent(seed=0), out_dir=tmp_path)
+    node._handle("robot_alive", "SampleKind.DELETE", key_index("run/x/alive/robot/01"))
+    node._handle("robot_alive", "SampleKind.DELETE", 7)
+    assert node.alive == {0, 1, 2} and node.intake.rejected == {"unknown_robot_token": 2}
+    node._handle("robot_alive", "SampleKind.DELETE", key_index("run/x/alive/robot/1"))
+    assert node.alive == {0, 2}

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -50,7 +51,8 @@ def _node(tmp_path, robots: int, steps: int, run_id: str) -> RobotNode:
 
 
 def _memory(node: RobotNode, sender: int, step: int) -> _Sample:
-    return _Sample("mem", codec.encode_memory(node.rh, sender, 0, step, 0, np.full(64, sender, dtype=np.float32)))
+    return _Sample("mem", codec.encode_memory(node.rh, sender, 0, step, time.time_ns(),
+                                              np.full(64, sender, dtype=np.float32)))
 
 
 def _stop(node: RobotNode) -> _Sample:

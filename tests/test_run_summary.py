@@ -152,6 +152,19 @@ def test_progress_line_text():
     assert progress_line({"kind": "wait", "alive": 3}, cfg) == "waiting for robots: 3/5 alive"
 
 
+@pytest.mark.parametrize("raw", ['{"kind": "step", "episode": Infinity, "step": 1, "utility": 0, "alive": 1, "wall_s": 1}',
+                                 '{"kind": "step", "episode": 1e400, "step": 1, "utility": 0, "alive": 1, "wall_s": 1}',
+                                 '{"kind": "step", "episode": 0, "step": 1, "utility": "x", "alive": 1, "wall_s": 1}',
+                                 '{"kind": "wait", "alive": true}', '{"kind": "wait", "alive": 2.5}'])
+def test_a_progress_message_with_wrong_field_types_is_refused_as_documented(raw):
+    # Anyone on the bus can publish there: only ValueError / TypeError / KeyError may come out (the
+    # launcher's callback counts those; int(inf) raised OverflowError, which escaped it).
+    from swarm_runtime.launcher import progress_line
+
+    with pytest.raises((ValueError, TypeError, KeyError)):
+        progress_line(json.loads(raw), RunConfig(robots=5))
+
+
 def test_robot_stats_file_holds_link_counters_and_latencies(tmp_path):
     # the per-link counters and latency samples a robot writes at exit.
     from agents.agent import Agent

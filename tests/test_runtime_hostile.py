@@ -93,6 +93,8 @@ def test_children_have_own_process_groups_and_leave_after_kill_9_of_the_launcher
     (["--steps", "200000"], "--steps"),
     (["--episodes", "1000", "--steps", "100000"], "GiB"),
     (["--faults", "loss", "--skip-prob", "0.5"], "asynchronous"),
+    (["--burst", "--loss-prob", "0.3"], "--loss-prob has no effect with --burst"),
+    (["--faults", "loss", "--ge-loss-bad", "0.9", "--ge-p-bad-good", "0.1"], "--ge-p-bad-good --ge-loss-bad only apply"),
     (["--robots", "4"], "--graph small_world --robots 4: a ring lattice"),  # the default graph, named
 ])
 def test_bad_flags_are_one_line_errors(capsys, tmp_path, flags, message):
