@@ -55,21 +55,39 @@ def client_config(port: int) -> zenoh.Config:
     cfg = _base_config("client")
     cfg.insert_json5("connect/endpoints", json.dumps([endpoint(port)]))
     cfg.insert_json5("listen/endpoints", "[]")
-    # Fail fast if the router is not there (instead of retrying forever).
-    cfg.insert_json5("connect/timeout_ms", "5000")
+    # Fail fast if the router is not there (instead of retrying forever); a loopback handshake takes
+    # milliseconds, and open_client retries within its own deadline. A router that dies during the
+    # handshake otherwise holds the caller for the whole timeout.
+    cfg.insert_json5("connect/timeout_ms", "2000")
     cfg.insert_json5("connect/exit_on_failure", "true")
     return cfg
 
 
-def open_client(port: int, retries: int = 50, wait_s: float = 0.1) -> zenoh.Session:
-    """Open a client session to the router on ``port``, retrying while the router starts."""
-    last: Exception | None = None
-    for _ in range(retries):
-        try:
-            return zenoh.open(client_config(port))
-        except zenoh.ZError as exc:  # router not listening yet
-            last = exc
-            time.sleep(wait_s)
+def port_open(port: int) -> bool:
+    """Whether something accepts TCP connections on 127.0.0.1:``port`` right now."""
+    with socket.socket() as sock:
+        sock.settimeout(0.2)
+        return sock.connect_ex(("127.0.0.1", port)) == 0
+
+
+def open_client(port: int, timeout_s: float = 10.0, give_up=None) -> zenoh.Session:
+    """Open a client session to the router on ``port``, retrying for up to ``timeout_s`` (or until
+    ``give_up()`` is true) while the router starts; ConnectionError after that.
+
+    Zenoh is only asked once the port accepts connections: against a closed port each attempt
+    waited out the whole connect timeout, so a router that died at start-up kept every process
+    retrying for minutes."""
+    deadline = time.monotonic() + timeout_s
+    last: Exception | str = "nothing listens on the port"
+    while not (give_up is not None and give_up()):
+        if port_open(port):
+            try:
+                return zenoh.open(client_config(port))
+            except zenoh.ZError as exc:  # the router is not ready (or went away meanwhile)
+                last = exc
+        if time.monotonic() >= deadline:
+            break
+        time.sleep(0.1)
     raise ConnectionError(f"cannot reach the Zenoh router on {endpoint(port)}: {last}")
 
 

@@ -86,6 +86,10 @@ class FaultConfig:
         return cls(**_checked(cls, values))
 
 
+PRE_EPISODE_MIN_WAIT_S = 5.0  # the pre-episode round waits at least this long for the robots
+SILENCE_MARGIN_S = 4.0  # beyond the server's longest wait, before a robot gives the server up
+
+
 @dataclass(frozen=True)
 class RunConfig:
     """Everything one `swarm-run` needs; defaults are the paper's closed-loop settings.
@@ -162,6 +166,18 @@ class RunConfig:
             raise ValueError(f"--absent {list(self.absent)}: robot ids must lie in [0, {self.robots})")
         if not 0 <= self.port <= 65535:
             raise ValueError(f"--port {self.port} is not a TCP port")
+
+    @property
+    def pre_episode_wait_s(self) -> float:
+        """How long the server's pre-episode round (step -1) waits for the robots' answers."""
+        return max(self.step_deadline_s, PRE_EPISODE_MIN_WAIT_S)
+
+    @property
+    def server_silence_limit_s(self) -> float:
+        """How long a robot that has heard the server waits for its next message before it leaves:
+        the longest legitimate wait of the server (a lockstep step or a pre-episode round waiting for
+        a slow robot) plus a margin, so that one stalled robot cannot make the others quit."""
+        return max(self.step_deadline_s, self.pre_episode_wait_s) + SILENCE_MARGIN_S
 
     def to_dict(self) -> dict:
         """Plain, JSON-ready dict (the resolved config of the run record)."""

@@ -18,7 +18,6 @@ import json
 import multiprocessing
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -29,16 +28,13 @@ import msgpack
 
 _T_IMPORT = time.monotonic()  # swarm-run start (this module is imported first)
 ROBOT_EXIT_S = 6.0  # after the server is done, how long the robots get to leave on their own
+# After the server or router died there are no last agent steps to finish: robots get this long,
+# then SIGINT / SIGTERM / SIGKILL this far apart, so every robot is gone within 5 s.
+BROKEN_RUN_EXIT_S = 1.0
 PRED_QUIET_S = 0.3  # then record until no prediction arrived for this long (the last ones in flight)
 
 from swarm_runtime.config import RunConfig
 from swarm_runtime.lifeline import LAUNCHER_PID_ENV, stop_signals_held
-
-
-def _port_open(port: int) -> bool:
-    with socket.socket() as s:
-        s.settimeout(0.2)
-        return s.connect_ex(("127.0.0.1", port)) == 0
 
 
 def stop_processes(procs: list, grace_s: float = 3.0) -> None:
@@ -91,6 +87,7 @@ class Launcher:
         self.rejected_predictions = 0  # oversized payloads on a prediction key
         self.t_launch = _T_IMPORT
         self.measure_memory = os.environ.get("SWARM_RUN_MEASURE_PSS") == "1"
+        self.broken = False  # the server or the router died: stop the rest quickly
 
     def _prepare_agent(self):
         import torch
@@ -133,12 +130,12 @@ class Launcher:
         for log in self.logs:
             log.close()
         if router_died:
-            print(f"swarm-run: error: the Zenoh router exited unexpectedly (code {router.returncode}); "
-                  f"see {run_dir / 'router.log'}", file=sys.stderr)
+            say_error(f"swarm-run: error: the Zenoh router exited unexpectedly (code {router.returncode}); "
+                      f"see {run_dir / 'router.log'}")
             return 1
         if server.returncode != 0:
-            print(f"swarm-run: error: the server exited with code {server.returncode} "
-                  f"({_last_message(run_dir / 'server.log')}); see {run_dir / 'server.log'}", file=sys.stderr)
+            say_error(f"swarm-run: error: the server exited with code {server.returncode} "
+                      f"({_last_message(run_dir / 'server.log')}); see {run_dir / 'server.log'}")
             return 1
         return 0
 
@@ -168,7 +165,7 @@ class Launcher:
 
     def _start_router(self, env: dict) -> subprocess.Popen:
         """Start the router; with an auto-picked port, retry on another one if it was taken meanwhile."""
-        from swarm_runtime.bus import free_port
+        from swarm_runtime.bus import free_port, port_open
 
         for attempt in range(3):
             port = self.cfg.port
@@ -176,10 +173,10 @@ class Launcher:
                                       stdout=self.logs[0], stderr=subprocess.STDOUT, process_group=0)
             self.procs.append(router)
             deadline = time.monotonic() + 10.0
-            while not _port_open(port) and router.poll() is None and time.monotonic() < deadline:
+            while not port_open(port) and router.poll() is None and time.monotonic() < deadline:
                 time.sleep(0.05)
             time.sleep(0.2)  # an open port could belong to someone else: our router must still run
-            if router.poll() is None and _port_open(port):
+            if router.poll() is None and port_open(port):
                 return router
             stop_processes([router])
             if not self.auto_port or attempt == 2:
@@ -228,7 +225,15 @@ class Launcher:
                 launch["all_alive_s"] = time.monotonic() - t_fork  # from the first fork
                 launch["since_launch_s"] = time.monotonic() - self.t_launch  # from swarm-run start
 
-        session = open_client(self.cfg.port)
+        try:
+            session = open_client(self.cfg.port, give_up=lambda: router.poll() is not None)
+        except ConnectionError:
+            if router.poll() is None:
+                raise
+            stream.close()  # the router died before the recorder could connect
+            self.broken = True
+            write_json_atomic(self.run_dir / "launch.json", launch)
+            return True
         with closing(session):
             subs = [session.declare_subscriber(keys.pred("*"), on_pred),
                     session.declare_subscriber(keys.progress(), on_progress),
@@ -252,13 +257,15 @@ class Launcher:
                     last = time.monotonic()
             write_json_atomic(self.run_dir / "launch.json", launch)
             server_done = time.monotonic()
+            self.broken = router_died or server.returncode != 0
+            exit_s = BROKEN_RUN_EXIT_S if self.broken else ROBOT_EXIT_S
             # The server stops right after the last commands; each robot still finishes the agent
             # steps it began and publishes their predictions before it leaves. Keep recording until
             # every robot has gone and the bus has been quiet for a moment.
             for p in robots:
-                p.join(max(0.1, ROBOT_EXIT_S - (time.monotonic() - server_done)))
+                p.join(max(0.1, exit_s - (time.monotonic() - server_done)))
             while (time.monotonic() - last_pred[0] < PRED_QUIET_S
-                   and time.monotonic() - server_done < ROBOT_EXIT_S + 2.0):
+                   and time.monotonic() - server_done < exit_s + 2.0):
                 time.sleep(0.05)
             token.undeclare()
             for s in subs:
@@ -269,11 +276,36 @@ class Launcher:
                                        "oversized_prediction": self.rejected_predictions}
         write_json_atomic(self.run_dir / "launch.json", launch)
         if not self.quiet:
-            print(file=sys.stderr)
+            self._to_stderr("\n")
         return router_died
 
     def _print_progress(self) -> None:
-        print("\r" + self.progress_line.ljust(90), end="", file=sys.stderr, flush=True)
+        self._to_stderr("\r" + self.progress_line.ljust(90))
+
+    def _to_stderr(self, text: str) -> None:
+        """Progress goes to stderr; if nobody reads it any more (``2>&1 | head``), the run goes on
+        without it instead of dying on a broken pipe."""
+        try:
+            print(text, end="", file=sys.stderr, flush=True)
+        except OSError:
+            self.quiet = True
+            silence_stream(sys.stderr)
+
+
+def say_error(line: str) -> None:
+    """Print one line to stderr; a closed stderr is silenced, not raised (the run's exit code and
+    record carry the outcome)."""
+    try:
+        print(line, file=sys.stderr, flush=True)
+    except OSError:
+        silence_stream(sys.stderr)
+
+
+def silence_stream(stream) -> None:
+    """Point a standard stream whose reader has gone at /dev/null, so later writes (error lines,
+    the interpreter's exit flush) cannot raise."""
+    with contextlib.suppress(OSError, ValueError):
+        os.dup2(os.open(os.devnull, os.O_WRONLY), stream.fileno())
 
 
 def progress_line(p: object, cfg: RunConfig) -> str:

@@ -84,8 +84,12 @@ def write_json_atomic(path: Path, data: dict, indent: int | None = None) -> None
     short mid-write) sees the old file or the new one, never half of one."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(data, indent=indent))
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(json.dumps(data, indent=indent))
+        os.replace(tmp, path)
+    except BaseException:  # a full disk or a stop signal: no half-written temporary left behind
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def iter_stream(path: Path):

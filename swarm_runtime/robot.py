@@ -14,7 +14,8 @@ velocity PID runs inside the physics server, which holds this robot's command fo
 
 In lockstep the robot first waits (up to the step deadline) until it holds every memory the fault
 model says is delivered by now, so runs are repeatable. It exits when the server says stop, when the
-server's liveliness token goes away, or when the server has been silent for ``SILENCE_S``. The
+server's liveliness token goes away, or when the server has been silent for longer than it ever
+waits (``RunConfig.server_silence_limit_s``). The
 main thread blocks on its event queue (no polling loop beyond a 0.5 s silence check); memories are
 filed by the Zenoh callback thread (``memory_intake.MemoryIntake``) and wake the main thread only
 while it waits for one.
@@ -42,10 +43,6 @@ from swarm_runtime.lifeline import ignore_stop_signals, unblock_stop_signals, wa
 from swarm_runtime.memory_intake import MemoryIntake
 from swarm_runtime.record import write_json_atomic
 from swarm_runtime.stats import profiled
-
-SILENCE_S = 4.0
-"""A robot that hears nothing from the server this long (after first contact) exits."""
-
 
 ZENOH_ROBOT_RUNTIME = "(rx: (handover: app), acc: (handover: app), net: (handover: app), app: (worker_threads: 1))"
 """Zenoh runtime of a robot process (RON, the ZENOH_RUNTIME environment variable)."""
@@ -163,13 +160,14 @@ class RobotNode:
                     kind, payload, extra = self.events.get(timeout=0.5)
                 except queue.Empty:
                     kind = None
+            if kind is not None:
+                self._handle(kind, payload, extra)
+                continue  # silence is judged on an empty queue: after a stall it may hold the next state
             now = time.monotonic()
-            if self.heard_server and now - self.last_server > SILENCE_S:
+            if self.heard_server and now - self.last_server > self.cfg.server_silence_limit_s:
                 raise _Stop
             if not self.heard_server and now > startup_deadline:
                 raise _Stop
-            if kind is not None:
-                self._handle(kind, payload, extra)
 
     def _handle(self, kind: str, payload, extra) -> None:
         if kind == "state":
@@ -371,5 +369,9 @@ def run_robot(me: int, cfg: RunConfig, port: int, agent, out_dir: str) -> None:
             watch_launcher()
             node = RobotNode(me, cfg, port, agent, Path(out_dir))
             node.run()
-        except (KeyboardInterrupt, ConnectionError):
-            pass
+        except (KeyboardInterrupt, OSError):  # stopped; no router (ConnectionError); or a stats file
+            pass  # that could not be written (a full disk), which the summary reports
+        finally:
+            # The launcher's SIGTERM may follow its SIGINT while this process is already on its way
+            # out; raised during interpreter teardown it only printed a traceback.
+            ignore_stop_signals()

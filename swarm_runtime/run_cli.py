@@ -17,12 +17,12 @@ from dataclasses import fields
 from pathlib import Path
 
 from swarm_runtime.config import CLOCKS, CONTROLLERS, FAULT_PRESETS, FaultConfig, RunConfig
-from swarm_runtime.launcher import Launcher, _port_open, stop_processes
+from swarm_runtime.launcher import BROKEN_RUN_EXIT_S, Launcher, say_error, silence_stream, stop_processes
 
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # one line, exit 2
-        print(f"swarm-run: error: {message}", file=sys.stderr)
+        say_error(f"swarm-run: error: {message}")
         raise SystemExit(2)
 
 
@@ -85,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return _main(argv)
     except KeyboardInterrupt:  # before any child exists (imports, checks): nothing to stop
-        print("\nswarm-run: interrupted", file=sys.stderr)
+        say_error("\nswarm-run: interrupted")
         return 130
     finally:
         signal.signal(signal.SIGTERM, previous)
@@ -104,38 +104,44 @@ def _main(argv: list[str] | None) -> int:
         run_dir = args.out if args.out is not None else Path("runs") / cfg.run_id
         _check_out_dir(run_dir)
     except (ValueError, CheckpointError) as exc:
-        print(f"swarm-run: error: {exc}", file=sys.stderr)
+        say_error(f"swarm-run: error: {exc}")
         return 2
     if cfg.port == 0:
         from swarm_runtime.bus import free_port
 
         cfg = cfg.with_(port=free_port())
-    elif _port_open(cfg.port):
-        print(f"swarm-run: error: port {cfg.port} is already in use", file=sys.stderr)
+    elif _port_taken(cfg.port):
+        say_error(f"swarm-run: error: port {cfg.port} is already in use")
         return 2
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=1))
     except OSError as exc:
-        print(f"swarm-run: error: cannot write the run record to {run_dir}: {exc}", file=sys.stderr)
+        say_error(f"swarm-run: error: cannot write the run record to {run_dir}: {exc}")
         return 2
     launcher = Launcher(cfg, run_dir, quiet=args.quiet, auto_port=args.port == 0)
     code = 1
     try:
         code = launcher.run()
     except KeyboardInterrupt:
-        print("\nswarm-run: interrupted, stopping every process", file=sys.stderr)
+        say_error("\nswarm-run: interrupted, stopping every process")
         code = 130
     except Exception as exc:  # a failure of the run itself: one line, then clean up
-        print(f"swarm-run: error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        say_error(f"swarm-run: error: {type(exc).__name__}: {exc}")
         code = 1
     finally:
         # A second Ctrl-C must not cut the clean-up short: children would be left running.
         handlers = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)}
-        stop_processes(launcher.procs)
+        stop_processes(launcher.procs, grace_s=BROKEN_RUN_EXIT_S if launcher.broken else 3.0)
         for sig, handler in handlers.items():
             signal.signal(sig, handler)
     return _finish(run_dir, code)
+
+
+def _port_taken(port: int) -> bool:
+    from swarm_runtime.bus import port_open  # imports zenoh: only once the flags are known good
+
+    return port_open(port)
 
 
 def _check_agent(path: Path) -> None:
@@ -194,29 +200,33 @@ def _check_display(gui: bool, platform: str = sys.platform, environ=os.environ) 
 
 def _finish(run_dir: Path, code: int) -> int:
     """Summarize the record (also a partial one), print and write summary.json."""
-    from swarm_runtime.record import load_record, read_json
+    from swarm_runtime.record import load_record, read_json, write_json_atomic
     from swarm_runtime.stats import format_summary, summarize
 
     try:
         summary = summarize(load_record(run_dir))
     except (ValueError, OSError, TypeError, KeyError, AttributeError) as exc:  # a damaged record
-        print(f"swarm-run: error: cannot summarize {run_dir}: {type(exc).__name__}: {exc}", file=sys.stderr)
+        say_error(f"swarm-run: error: cannot summarize {run_dir}: {type(exc).__name__}: {exc}")
         return code or 1
     messages = summary["messages"]
     for reason, count in read_json(run_dir / "launch.json").get("recorder_rejected", {}).items():
         if isinstance(count, int) and count:
             messages["rejected_by_reason"][reason] = messages["rejected_by_reason"].get(reason, 0) + count
             messages["rejected"] += count
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=1))
+    try:
+        write_json_atomic(run_dir / "summary.json", summary, indent=1)
+    except OSError as exc:  # e.g. a full disk: the summary is still printed below
+        say_error(f"swarm-run: error: cannot write {run_dir / 'summary.json'}: {exc}")
+        code = code or 1
     aborted = code == 0 and bool(summary["aborted"])
     try:
         print(format_summary(summary))
         print(f"run record: {run_dir}", flush=True)
     except BrokenPipeError:  # `swarm-run ... | head` closed stdout; the record and summary.json are written
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # so the exit flush cannot raise
+        silence_stream(sys.stdout)  # so the exit flush cannot raise
         code = code or 141  # a failure code wins; else exit like a program stopped by SIGPIPE
     if aborted:
-        print(f"swarm-run: error: the run was aborted ({summary['aborted']})", file=sys.stderr)
+        say_error(f"swarm-run: error: the run was aborted ({summary['aborted']})")
         return 1
     return code
 

@@ -63,6 +63,10 @@ class ServerNode:
         self.expected_robots: frozenset[int] = frozenset(range(cfg.robots)) - frozenset(cfg.absent)
         self.ever_alive: set[int] = set()
         self.deaths: dict[int, dict] = {}
+        # Robots whose token first came after the start-up wait: the world deactivated them at the
+        # episode's reset, so they join at the next episode (reported, not silently inactive).
+        self.late_starts: dict[int, dict] = {}
+        self.startup_over = False
         self.rejected: dict[str, int] = {}
         self.late_commands = 0
         self.missing_commands = 0
@@ -101,6 +105,8 @@ class ServerNode:
                     self.alive.discard(who)
                     self.deaths[who] = {"episode": episode, "step": step}
             elif who not in self.deaths:
+                if self.startup_over and who not in self.ever_alive:
+                    self.late_starts[who] = {"episode": episode, "step": step}
                 self.alive.add(who)
                 self.ever_alive.add(who)
             return
@@ -177,6 +183,7 @@ class ServerNode:
                 self.pub_progress.put(json.dumps({"kind": "wait", "alive": len(self.alive)}))
                 last_beat = time.monotonic()
             self._drain(0.05, -1, -1, {})
+        self.startup_over = True
         return time.monotonic() - t0
 
     def _episode(self, engine, episode: int) -> float:
@@ -260,7 +267,7 @@ class ServerNode:
         of step 0 can be sent before its receivers subscribed."""
         self._publish_states(engine.observe(), episode, -1, final=False)
         commands: dict[int, np.ndarray] = {}
-        deadline = time.monotonic() + max(self.cfg.step_deadline_s, 5.0)
+        deadline = time.monotonic() + self.cfg.pre_episode_wait_s
         while not self.alive <= set(commands) and time.monotonic() < deadline:
             self._drain(deadline - time.monotonic(), -1, episode, commands)
 
@@ -308,7 +315,7 @@ class ServerNode:
                      slow_steps=[(i, round(w * 1e3, 1)) for i, w in enumerate(self.step_waits) if w > 0.1][:20],
                      step_overruns=self.step_overruns,
                      rejected=self.rejected, deaths={str(k): v for k, v in self.deaths.items()},
-                     never_started=never)
+                     never_started=never, late_starts={str(k): v for k, v in self.late_starts.items()})
         write_json_atomic(self.run_dir / "server.json", stats, indent=1)
 
 

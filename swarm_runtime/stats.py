@@ -125,7 +125,8 @@ def summarize(rec: RunRecord) -> dict:
         # died or failed to start (--absent robots are chosen, not timed): those depend on timing.
         "repeatable": (cfg.clock == "lockstep" and wait_timeouts == 0 and not srv.get("missing_commands", 0)
                        and not srv.get("deaths") and not set(srv.get("never_started", [])) - set(cfg.absent)
-                       and not srv.get("aborted")),
+                       and not srv.get("late_starts") and not srv.get("aborted")
+                       and len(srv.get("episodes_done", [])) == cfg.episodes),
         "real_time_factor": srv.get("real_time_factor"),
         "wall_s": srv.get("wall_s"), "startup_s": srv.get("startup_s"),
         "late_command_share": srv.get("missing_commands", 0) / expected if expected else None,
@@ -133,6 +134,7 @@ def summarize(rec: RunRecord) -> dict:
                      "late": srv.get("late_commands", 0)},
         "step_overruns": srv.get("step_overruns"),
         "dead_robots": srv.get("deaths", {}), "never_started": srv.get("never_started", []),
+        "late_starts": srv.get("late_starts", {}),
         "robots_without_stats": silent, "aborted": srv.get("aborted", ""),
     }
     return summary
@@ -189,6 +191,9 @@ def format_summary(s: dict) -> str:
         lines.append(f"  robots that died (inactive from then on): {s['dead_robots']}")
     if s["never_started"]:
         lines.append(f"  robots that never started: {s['never_started']}")
+    if s.get("late_starts"):
+        lines.append(f"  robots that came up after the start-up timeout (inactive until the next episode): "
+                     f"{s['late_starts']}")
     silent = [i for i in s.get("robots_without_stats", []) if i not in s["never_started"]]
     if silent:
         lines.append(f"  robots that wrote no stats (killed?): {silent}")

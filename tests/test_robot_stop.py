@@ -122,3 +122,26 @@ def test_steps_set_aside_by_a_wait_run_before_a_stop_that_came_after_them(tmp_pa
         timer.join()
     steps = [codec.decode_prediction(p, node.rh, 2).step for p in node.pub_pred.payloads]
     assert steps == [1, 2] and node.wait_timeouts == 0
+
+
+def test_a_robot_resuming_after_a_stall_takes_the_queued_state_before_judging_the_server_silent(tmp_path):
+    # SIGSTOP a robot for longer than the silence limit: when it resumes, the server's next state
+    # is already in its queue, so it must not leave as if the server had gone.
+    node = _node(tmp_path, robots=2, steps=2, run_id="stall")
+    node.heard_server, node.last_server = True, 0.0  # silent "for ages"
+    empty = np.zeros((0, 2), dtype=np.float32)
+    state = codec.encode_state(node.rh, 0, 0, 0, np.ones(codec.OBS_DIM, dtype=np.float32), [], empty, empty,
+                               empty, [], False)
+    node.events.put(("state", state, 0))
+    node._on_control(_stop(node))
+    with pytest.raises(_Stop):
+        node._loop()
+    assert node.states == 1 and node.model_steps == 1  # the state was taken; the stop ended the loop
+
+
+@pytest.mark.parametrize("deadline", [0.5, 2.0, 5.0, 30.0])
+def test_the_silence_limit_outlasts_every_wait_of_the_server(deadline):
+    # The server may be silent for a whole lockstep deadline or pre-episode round while it waits
+    # for one slow robot; the others must not take that for a dead server (they all quit before).
+    cfg = RunConfig(robots=4, step_deadline_s=deadline)
+    assert cfg.server_silence_limit_s >= max(cfg.step_deadline_s, cfg.pre_episode_wait_s) + 2.0

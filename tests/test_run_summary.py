@@ -79,10 +79,20 @@ def test_memory_latency_percentiles_are_in_ms(tmp_path):
     ({"never_started": [2]}, {}, "lockstep", (), False),
     ({"deaths": {"1": {"episode": 0, "step": 2}}}, {}, "lockstep", (), False),
     ({"aborted": "no live robots"}, {}, "lockstep", (), False),
+    ({"episodes_done": []}, {}, "lockstep", (), False),  # cut short (Ctrl-C, a dead server): where is timing
+    ({"late_starts": {"2": {"episode": 0, "step": 3}}}, {}, "lockstep", (), False),
     ({}, {}, "realtime", (), False),
 ])
 def test_repeatable_flag_follows_every_condition(tmp_path, server, robots, clock, absent, repeatable):
     assert _summary(_record(tmp_path, server=server, robots=robots, clock=clock, absent=absent))["repeatable"] is repeatable
+
+
+def test_a_robot_that_came_up_after_the_start_up_timeout_is_reported(tmp_path):
+    from swarm_runtime.stats import format_summary
+
+    s = _summary(_record(tmp_path, server={"late_starts": {"2": {"episode": 0, "step": 3}}}))
+    assert s["late_starts"] == {"2": {"episode": 0, "step": 3}}
+    assert "came up after the start-up timeout (inactive until the next episode)" in format_summary(s)
 
 
 def test_summary_timing_fields_come_from_the_right_counters(tmp_path):
@@ -209,3 +219,40 @@ def test_a_closed_stdout_ends_the_summary_quietly_after_the_record_is_written(tm
     assert proc.returncode == expected, err
     assert "Traceback" not in err and "BrokenPipe" not in err, err
     assert json.loads((run_dir / "summary.json").read_text())["messages"]["rejected"] == 0
+
+
+def test_a_json_write_cut_short_leaves_the_old_file_and_no_temporary(tmp_path, monkeypatch):
+    from pathlib import Path
+
+    from swarm_runtime.record import write_json_atomic
+
+    path = tmp_path / "summary.json"
+    write_json_atomic(path, {"old": 1})
+    real_write_text = Path.write_text
+
+    def full_disk(self, text, *args, **kw):  # half of it lands, then the disk is full
+        real_write_text(self, text[: len(text) // 2], *args, **kw)
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(Path, "write_text", full_disk)
+    with pytest.raises(OSError):
+        write_json_atomic(path, {"new": 2, "padding": "x" * 100})
+    monkeypatch.undo()
+    assert json.loads(path.read_text()) == {"old": 1} and sorted(p.name for p in tmp_path.iterdir()) == ["summary.json"]
+
+
+def test_a_summary_that_cannot_be_written_is_one_error_line_and_still_printed(tmp_path, monkeypatch, capsys):
+    from swarm_runtime import record
+    from swarm_runtime.run_cli import _finish
+
+    run_dir = _record(tmp_path)
+
+    def full_disk(path, data, indent=None):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(record, "write_json_atomic", full_disk)
+    assert _finish(run_dir, 0) == 1
+    out, err = capsys.readouterr()
+    assert "1 episode(s) completed" in out
+    assert err.strip().splitlines() == [f"swarm-run: error: cannot write {run_dir / 'summary.json'}: "
+                                        "[Errno 28] No space left on device"]

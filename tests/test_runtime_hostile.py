@@ -58,6 +58,20 @@ def test_well_formed_but_wrong_messages_are_rejected_and_counted(swarm):
     assert s["commands"]["missing"] == 0  # nobody waited on robot 99
 
 
+def test_a_closed_stderr_does_not_stop_the_run(swarm):
+    # `swarm-run ... 2>&1 | head -c 20`: the progress line met a broken pipe and the run died at
+    # once. Here stderr's reader is gone before the run starts.
+    read_end, write_end = os.pipe()
+    os.close(read_end)
+    try:
+        run = swarm("stderr", "--robots", "5", "--faults", "clean", "--steps", "30", quiet=False, stderr=write_end)
+    finally:
+        os.close(write_end)
+    rc, out, _ = run.finish()
+    assert rc == 0, out
+    assert "1 episode(s) completed" in out and run.summary()["episodes_completed"] == 1
+
+
 def test_absent_robot_is_not_waited_for(swarm):
     run = swarm("absent", "--robots", "5", "--faults", "clean", "--steps", "5", "--absent", "3",
                 "--startup-timeout", "30")

@@ -17,11 +17,11 @@ import pytest
 class SwarmRun:
     """One `swarm-run` subprocess in its own session / process group."""
 
-    def __init__(self, out: Path, *args: str):
+    def __init__(self, out: Path, *args: str, quiet: bool = True, stderr=subprocess.PIPE):
         self.out = out
-        cmd = [sys.executable, "-m", "swarm_runtime.run_cli", "--out", str(out), "--quiet", *args]
+        cmd = [sys.executable, "-m", "swarm_runtime.run_cli", "--out", str(out), *(["--quiet"] if quiet else []), *args]
         self.proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE,
-                                     stderr=subprocess.PIPE, text=True)
+                                     stderr=stderr, text=True)
 
     def wait_for(self, predicate, timeout: float = 60.0, what: str = "condition") -> None:
         """Poll ``predicate()`` until true; fail the test on timeout or if the run ended first."""
@@ -99,8 +99,8 @@ def swarm(tmp_path):
     """Factory ``swarm(name, *args) -> SwarmRun``; every run is killed at teardown."""
     runs: list[SwarmRun] = []
 
-    def start(name: str, *args: str) -> SwarmRun:
-        run = SwarmRun(tmp_path / name, *args)
+    def start(name: str, *args: str, **kw) -> SwarmRun:
+        run = SwarmRun(tmp_path / name, *args, **kw)
         runs.append(run)
         return run
 

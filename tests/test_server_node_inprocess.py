@@ -41,14 +41,15 @@ class _Session:
     """What ServerNode.run needs of a Zenoh session. ``policy(robot, step)`` -> acc, None (no
     answer) or ("stale", acc) (a command for the previous step); ``delay`` (robot -> s) answers from
     a timer thread; ``events``: (robot, step) -> (who, kind), a liveliness change of robot ``who``
-    sent as ``robot``'s state of ``step`` goes out (a robot that dies there does not answer)."""
+    sent as ``robot``'s state of ``step`` goes out (a robot that dies there does not answer);
+    ``late``: robots whose token does not exist yet when the server starts."""
 
-    def __init__(self, cfg: RunConfig, policy, delay=None, events=None):
+    def __init__(self, cfg: RunConfig, policy, delay=None, events=None, late=()):
         from swarm_runtime.bus import Keys
 
         self.cfg, self.keys, self.rh = cfg, Keys(cfg.run_id), codec.run_hash(cfg.run_id)
         self.policy, self.delay, self.events = policy, delay or {}, events or {}
-        self.tokens = [self.keys.robot_alive(i) for i in range(cfg.robots) if i not in cfg.absent]
+        self.tokens = [self.keys.robot_alive(i) for i in range(cfg.robots) if i not in cfg.absent and i not in late]
         self.tokens.append(self.keys.recorder_alive())
         self.subs, self.live_subs, self.pubs, self.timers = [], [], {}, []
 
@@ -178,6 +179,19 @@ def test_server_death_absence_missing_command_stop_and_progress(tmp_path, monkey
     # real-time factor over the stepping loops only
     assert stats["real_time_factor"] == pytest.approx(stats["sim_s"] / stats["stepping_wall_s"], rel=1e-12)
     assert stats["ticks"] == cfg.ticks_per_step * cfg.steps and stats["episodes_done"] == [0]
+
+
+def test_a_robot_that_comes_up_after_the_start_up_timeout_is_reported_as_a_late_start(tmp_path, monkeypatch):
+    # It was silently inactive for the episode before (while it stepped and published predictions).
+    cfg = _cfg(startup_timeout_s=0.3, episodes=2)
+    stats, rec, _ = _serve(tmp_path, monkeypatch, cfg, _acc, late=(4,), events={(0, 3): (4, "SampleKind.PUT")})
+    assert stats["late_starts"] == {"4": {"episode": 0, "step": 3}}
+    assert stats["never_started"] == [] and stats["deaths"] == {}
+    assert not rec.active[1:, 4].any()  # episode 0: deactivated at its reset
+    from physics_server.engine_record import EngineRecord
+
+    second = EngineRecord.load(tmp_path / "episodes" / "episode_001.npz")
+    assert second.active[1:, 4].all()  # it joins at the next episode
 
 
 def test_lockstep_waits_for_every_live_robot_and_counts_late_commands(tmp_path, monkeypatch):
