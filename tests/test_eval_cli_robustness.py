@@ -174,6 +174,21 @@ def test_bad_seeds_damaged_cache_and_out_file(cohort, tmp_path, capsys):
     assert a_file.read_text() == "keep me"
 
 
+@pytest.mark.parametrize("name", ["results.json", "table.md", "seed_effects.png"])
+def test_a_folder_where_a_report_goes_is_refused_before_the_scoring(cohort, tmp_path, capsys, name):
+    # It failed with a traceback after all the scoring, and with table.md in the way the new
+    # results.json had already replaced the old one (a mix of two evaluations).
+    data, runs, scored = cohort
+    out = tmp_path / "out"
+    shutil.copytree(scored, out)
+    (out / name).unlink()
+    (out / name).mkdir()
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    capsys.readouterr()
+    assert f"{out / name} exists and is not a file" in _one_line_refusal(capsys, _eval(data, runs, out))
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
+
+
 # Defect 4: non-finite or out-of-range numbers are refused when the config is built.
 @pytest.mark.parametrize("field, value", [("ridge_alpha", float("nan")), ("ridge_alpha", float("inf")),
                                           ("confidence", float("nan")), ("auc_weights", (float("nan"), 0.5, 0.5)),

@@ -136,3 +136,42 @@ def test_threads_are_bounded(env, tmp_path):
                               capture_output=True, text=True, timeout=120)
         assert done.returncode == 2, done.stderr[-500:]
         assert len(done.stderr.strip().splitlines()) == 1 and "--threads" in done.stderr, done.stderr
+
+
+def test_a_folder_of_another_run_or_of_nobody_is_never_overwritten(capsys, env, tmp_path):
+    # Without last.pt a stage-1 run used to start afresh and replace config.json, best.pt, log.jsonl
+    # (and a finished run's deploy.pt) of whatever the folder held.
+    foreign = tmp_path / "unrelated"
+    foreign.mkdir()
+    (foreign / "config.json").write_text('{"my": "precious settings"}')
+    (foreign / "best.pt").write_text("keep")
+    before = {p.name: p.read_bytes() for p in foreign.iterdir()}
+    _error(capsys, _stage1(env, foreign), "already holds config.json, best.pt of another run")
+    assert {p.name: p.read_bytes() for p in foreign.iterdir()} == before
+
+    finished = tmp_path / "finished"
+    assert main(_stage1(env, finished)) == 0
+    capsys.readouterr()
+    (finished / "last.pt").unlink()
+    before = {p.name: p.read_bytes() for p in finished.iterdir()}
+    other = _stage1(env, finished)
+    other[other.index("--seed") + 1] = "5"
+    _error(capsys, other, "of another run and no last.pt")
+    assert {p.name: p.read_bytes() for p in finished.iterdir()} == before
+    # the same command again: its own config.json, so it may start over (killed before epoch 0 ended)
+    assert main(_stage1(env, finished)) == 0
+
+    s0 = tmp_path / "s0_foreign"
+    s0.mkdir()
+    (s0 / "stage0.pt").write_text("someone's")
+    _error(capsys, ["stage0", "--data", str(env / "data"), "--out", str(s0), *TINY], "already holds stage0.pt")
+    assert (s0 / "stage0.pt").read_text() == "someone's"
+
+
+@pytest.mark.parametrize("name", ["deploy.pt", "best.pt", "config.json", "log.jsonl", "last.pt"])
+def test_a_folder_where_a_run_file_goes_is_refused_before_any_work(capsys, env, tmp_path, name):
+    # It trained every epoch, then died with IsADirectoryError (and a rerun said "already finished").
+    out = tmp_path / "run"
+    (out / name).mkdir(parents=True)
+    _error(capsys, _stage1(env, out), f"{out / name} is not a file")
+    assert sorted(p.name for p in out.iterdir()) == [name]

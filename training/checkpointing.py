@@ -125,6 +125,32 @@ def prepare_run_dir(run: Path) -> None:
             stale.unlink(missing_ok=True)
 
 
+def guard_run_outputs(run: Path, outputs: Sequence[str], resume_file: str, config_file: str,
+                      expected: dict[str, Any]) -> None:
+    """Refuse (one-line CheckpointError) an ``--out`` whose files this run would overwrite without
+    being their run: a folder holding some of ``outputs`` but no ``resume_file`` is another run's (or
+    none's), unless its ``config_file`` names this very run (killed before its first epoch ended:
+    the same command starts it again). Any of these names taken by a folder is refused too, before
+    any work (it failed with a traceback after the last epoch)."""
+    for name in (resume_file, *outputs):
+        path = run / name
+        if path.exists() and not path.is_file():
+            raise CheckpointError(f"{path} is not a file, but this run writes it; use another --out")
+    if (run / resume_file).exists():
+        return  # a run of its own: check_resume_compatible says whether it is this one
+    present = [name for name in outputs if (run / name).exists()]
+    if not present:
+        return
+    try:
+        saved = json.loads((run / config_file).read_text())
+        same = all(saved.get(key) == value for key, value in expected.items())
+    except (OSError, ValueError, AttributeError):  # missing, unreadable or not a JSON object
+        same = False
+    if not same:
+        raise CheckpointError(f"{run} already holds {', '.join(present)} of another run and no {resume_file} "
+                              f"to resume from; use a new --out (nothing was changed)")
+
+
 def seed_global_rngs(seed: int) -> None:
     """Seed torch's, numpy's legacy and python's global RNGs from the run seed.
 

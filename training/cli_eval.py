@@ -31,7 +31,7 @@ from training.eval.score_cache import cache_key, load_scores, save_scores
 from training.eval.budgets import union_of_draws
 from training.eval.constant_probe import constant_probe_scores, constant_probe_summary
 from training.eval.endpoints import label_variance_weights
-from training.eval.reports import write_reports
+from training.eval.reports import REPORT_FILES, write_reports
 from training.eval.runs import check_runs, load_agent, read_run, training_deviations
 from training.cli_common import OneLineParser, UsageError, run_cli
 
@@ -170,6 +170,9 @@ def _check_out(out: Path) -> None:
     for path in (out, out / "cache"):
         if path.exists() and not path.is_dir():
             raise UsageError(f"swarm-eval: error: --out {out}: {path} exists and is not a folder")
+    for name in ("results.json", "results.json.tmp", *REPORT_FILES):  # they are written after the scoring
+        if (out / name).exists() and not (out / name).is_file():
+            raise UsageError(f"swarm-eval: error: --out {out}: {out / name} exists and is not a file")
     for parent in out.absolute().parents:
         if parent.exists():
             if not parent.is_dir():

@@ -40,6 +40,7 @@ from training.checkpointing import (
     warn_on_thread_change,
     check_finite_loss,
     check_resume_compatible,
+    guard_run_outputs,
     kill_point,
     load_resume_state,
     prepare_run_dir,
@@ -171,6 +172,9 @@ def train_stage0(cfg: Stage0Config, dataset, out_dir: str | Path, *, progress: b
     sha = dataset.manifest_sha256
     identity = {**config_to_dict(cfg), "agent_config": agent_cfg.to_dict()}
     final_path, last_path = run / STAGE0_FILE, run / RESUME_FILE
+    guard_run_outputs(run, (STAGE0_FILE, LOG_FILE, CONFIG_FILE), RESUME_FILE, CONFIG_FILE,
+                      {"config": config_to_dict(cfg), "dataset_manifest_sha256": sha,
+                       "agent_config": agent_cfg.to_dict()})
     resume = load_resume_state(last_path, "stage0-epoch") if last_path.exists() else None
     if resume is not None:
         check_resume_compatible(resume, identity, sha, last_path)

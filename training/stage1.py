@@ -39,6 +39,7 @@ from training.checkpointing import (
     warn_on_thread_change,
     check_finite_loss,
     check_resume_compatible,
+    guard_run_outputs,
     file_sha256,
     kill_point,
     load_checkpoint,
@@ -240,6 +241,9 @@ def train_stage1(cfg: Stage1Config, dataset, stage0_path: str | Path, out_dir: s
             f"{sha[:12]}... (--data {dataset.root}); train stage 0 on this dataset"
         )
     last_path, best_path, deploy_path = run / "last.pt", run / "best.pt", run / "deploy.pt"
+    guard_run_outputs(run, ("config.json", "log.jsonl", "best.pt", "deploy.pt"), "last.pt", "config.json",
+                      {"config": config_to_dict(cfg), "dataset_manifest_sha256": sha,
+                       "stage0_sha256": identity["stage0_sha256"]})
     resume = load_resume_state(last_path, "stage1-epoch") if last_path.exists() else None
     selection = SelectionState()
     if resume is not None:
@@ -249,7 +253,7 @@ def train_stage1(cfg: Stage1Config, dataset, stage0_path: str | Path, out_dir: s
         except (KeyError, TypeError, ValueError):
             raise CheckpointError(f"{last_path} is a damaged stage1-epoch checkpoint (no selection state); "
                                   f"use a new --out") from None
-        if resume["epoch"] + 1 >= cfg.epochs and deploy_path.exists():
+        if resume["epoch"] + 1 >= cfg.epochs and deploy_path.is_file():
             return Stage1Result(run, sel.best_epoch, sel.best_loss, 0,
                                 f"{run}: already finished ({cfg.epochs} epochs, selected epoch "
                                 f"{sel.best_epoch}); nothing to do")

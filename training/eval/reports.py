@@ -288,12 +288,16 @@ def plot_seed_effects(results: dict[str, Any], path: Path, kind: str = "z") -> N
     plt.close(fig)
 
 
+REPORT_FILES = ("table.md", "learning_curve.png", "auc_reduction.png", "seed_effects.png")
+"""What ``write_reports`` writes into ``OUT`` (next to ``results.json``)."""
+
+
 def write_reports(results: dict[str, Any], out: Path) -> list[Path]:
     """Write ``table.md`` and the three figures into ``out``; returns the paths written."""
     out.mkdir(parents=True, exist_ok=True)
-    table = out / "table.md"
+    table = out / REPORT_FILES[0]
     table.write_text(markdown_report(results))
-    figures = [out / "learning_curve.png", out / "auc_reduction.png", out / "seed_effects.png"]
+    figures = [out / name for name in REPORT_FILES[1:]]
     plot_learning_curve(results, figures[0])
     plot_auc_reduction(results, figures[1])
     plot_seed_effects(results, figures[2])
