@@ -7,7 +7,7 @@ import os
 import torch
 from torch import nn
 
-from agents.checkpoint import CheckpointError, load_deploy, load_state_strict, save_deploy
+from agents.checkpoint import agent_config_from_dict, check_state_shapes, load_deploy, load_state_strict, save_deploy
 from agents.config import ACTIVE_CHANNEL, AgentConfig
 from agents.encoder import LocalEncoder
 from agents.memory import MemoryCell
@@ -100,12 +100,14 @@ class Agent(nn.Module):
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "Agent":
-        """Strictly load a deployment checkpoint written by ``export``; errors -> CheckpointError."""
+        """Strictly load a deployment checkpoint written by ``export``; errors -> CheckpointError.
+
+        Everything is checked before the agent is built: the payload (``load_deploy``), then the
+        tensor names and shapes against a weightless copy of the agent its config describes."""
         payload = load_deploy(path)
-        try:
-            cfg = AgentConfig.from_dict(payload["agent_config"])
-        except (TypeError, ValueError) as exc:
-            raise CheckpointError(f"{path} has an invalid agent_config: {exc}") from None
+        cfg = agent_config_from_dict(payload["agent_config"], str(path))
+        # Shapes first: a config within bounds can still describe far more weights than the file holds.
+        check_state_shapes(state_shapes(cfg), payload["state_dict"], str(path))
         agent = cls(cfg)
         load_state_strict(agent, payload["state_dict"], str(path))
         agent.eval()
@@ -115,6 +117,15 @@ class Agent(nn.Module):
     def load_meta(path: str | os.PathLike) -> dict:
         """The ``meta`` dict of a deployment checkpoint (validated like ``load``)."""
         return load_deploy(path)["meta"]
+
+
+def state_shapes(cfg: AgentConfig) -> dict[str, tuple[int, ...]]:
+    """Name -> shape of every tensor in ``Agent(cfg).state_dict()``, without allocating any weight
+    (the parts are built on the meta device, in ``Agent.__init__``'s attribute names and order)."""
+    with torch.device("meta"):
+        parts = {"encoder": LocalEncoder(cfg), "memory": MemoryCell(cfg), "predictor": CollectivePredictor(cfg)}
+    return {f"{prefix}.{name}": tuple(tensor.shape)
+            for prefix, part in parts.items() for name, tensor in part.state_dict().items()}
 
 
 def init_shared_state(agent_cfg: AgentConfig, seed: int) -> dict[str, torch.Tensor]:

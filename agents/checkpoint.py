@@ -10,9 +10,19 @@ from typing import IO, Any, Callable
 
 import torch
 
+from agents.config import AgentConfig
+
 DEPLOY_KIND = "deploy"
 DEPLOY_FORMAT_VERSION = 1
 _DEPLOY_KEYS = {"kind", "format_version", "agent_config", "state_dict", "meta"}
+# Bounds on what a checkpoint's agent_config may declare: far above the paper's widths (10..128)
+# and horizons (2, 4), far below what would exhaust memory while the model is being built.
+MAX_WIDTH = 4096
+MAX_HORIZONS = 64
+MAX_HORIZON_STEP = 4096
+# The deployed agent is float32 throughout; anything else would be cast silently on load
+# (complex -> real drops the imaginary part, float16 loses precision).
+DEPLOY_DTYPE = torch.float32
 
 
 class CheckpointError(Exception):
@@ -65,7 +75,11 @@ def atomic_write(path: str | os.PathLike, write: Callable[[IO[Any]], None], *, b
 
 
 def load_deploy(path: str | os.PathLike) -> dict[str, Any]:
-    """Read and validate a deployment checkpoint; any problem -> CheckpointError (one line)."""
+    """Read and validate a deployment checkpoint; any problem -> CheckpointError (one line).
+
+    Checked: the top-level layout, an ``agent_config`` within the bounds of
+    ``agent_config_from_dict``, and a state_dict of dense, finite float32 CPU tensors. Names and
+    shapes against the agent are ``Agent.load``'s part."""
     source = Path(path)
     if not source.is_file():
         raise CheckpointError(f"deployment checkpoint not found: {source}")
@@ -87,28 +101,72 @@ def load_deploy(path: str | os.PathLike) -> dict[str, Any]:
         extra = sorted(set(payload) - _DEPLOY_KEYS)
         missing = sorted(_DEPLOY_KEYS - set(payload))
         raise CheckpointError(f"{source} has wrong top-level keys (missing {missing}, unexpected {extra})")
+    if not isinstance(payload["agent_config"], dict) or not isinstance(payload["meta"], dict):
+        raise CheckpointError(f"{source} agent_config/meta must be dicts")
+    agent_config_from_dict(payload["agent_config"], str(source))
     state = payload["state_dict"]
-    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
-        raise CheckpointError(f"{source} state_dict is not a dict of tensors")
+    if not isinstance(state, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor)
+                                              for k, v in state.items()):
+        raise CheckpointError(f"{source} state_dict is not a dict of named tensors")
+    for name, tensor in state.items():
+        _check_tensor(name, tensor, str(source))
     bad = [name for name, tensor in state.items() if not torch.isfinite(tensor).all()]
     if bad:
         raise CheckpointError(f"{source} has non-finite values in {bad[:3]}")
-    if not isinstance(payload["agent_config"], dict) or not isinstance(payload["meta"], dict):
-        raise CheckpointError(f"{source} agent_config/meta must be dicts")
     return payload
 
 
-def load_state_strict(module: torch.nn.Module, state: dict[str, torch.Tensor], source: str) -> None:
-    """Strictly load ``state`` into ``module``; missing/unexpected keys or shapes -> CheckpointError."""
-    expected = module.state_dict()
+def _check_tensor(name: str, tensor: torch.Tensor, source: str) -> None:
+    """A deployed weight must be a plain dense float32 tensor (checked before any op runs on it:
+    sparse / quantized tensors fail deep inside torch with a page-long error)."""
+    if type(tensor) is not torch.Tensor and not isinstance(tensor, torch.nn.Parameter):
+        raise CheckpointError(f"{source} tensor {name} is a {type(tensor).__name__}, not a plain tensor")
+    if tensor.layout != torch.strided:
+        raise CheckpointError(f"{source} tensor {name} has layout {tensor.layout}, expected a dense (strided) tensor")
+    if tensor.dtype != DEPLOY_DTYPE:
+        raise CheckpointError(f"{source} tensor {name} has dtype {tensor.dtype}, expected {DEPLOY_DTYPE}")
+    if tensor.device.type != "cpu":
+        raise CheckpointError(f"{source} tensor {name} is on device {tensor.device}, expected cpu")
+
+
+def agent_config_from_dict(data: Any, source: str) -> AgentConfig:
+    """The ``AgentConfig`` a checkpoint records, within ``MAX_WIDTH`` / ``MAX_HORIZONS`` /
+    ``MAX_HORIZON_STEP``; anything else is a one-line ``CheckpointError`` (nothing is built)."""
+    try:
+        cfg = AgentConfig.from_dict(data)
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"{source} has an invalid agent_config: {_one_line(exc)[:200]}") from None
+    for name in ("obs_dim", "hidden", "latent", "memory", "n_tokens", "token_dim"):
+        value = getattr(cfg, name)
+        if value > MAX_WIDTH:
+            raise CheckpointError(f"{source} has an invalid agent_config: {name} = {value} is above {MAX_WIDTH}")
+    if len(cfg.horizons) > MAX_HORIZONS or cfg.horizons[-1] > MAX_HORIZON_STEP:
+        raise CheckpointError(f"{source} has an invalid agent_config: horizons {list(cfg.horizons)[:8]} exceed "
+                              f"{MAX_HORIZONS} horizons or step {MAX_HORIZON_STEP}")
+    return cfg
+
+
+def check_state_shapes(expected: dict[str, tuple[int, ...]], state: dict[str, torch.Tensor], source: str) -> None:
+    """Names and shapes of ``state`` must be exactly ``expected``; otherwise a one-line ``CheckpointError``."""
     missing = sorted(set(expected) - set(state))
     unexpected = sorted(set(state) - set(expected))
     if missing or unexpected:
         raise CheckpointError(f"{source} does not match the agent: missing keys {missing[:4]}, unexpected keys {unexpected[:4]}")
-    wrong = [n for n, t in state.items() if tuple(t.shape) != tuple(expected[n].shape)]
+    wrong = [n for n, t in state.items() if tuple(t.shape) != tuple(expected[n])]
     if wrong:
         name = wrong[0]
         raise CheckpointError(
-            f"{source} shape mismatch for {name}: {tuple(state[name].shape)} vs {tuple(expected[name].shape)}"
+            f"{source} shape mismatch for {name}: {tuple(state[name].shape)} vs {tuple(expected[name])}"
         )
+
+
+def load_state_strict(module: torch.nn.Module, state: dict[str, torch.Tensor], source: str) -> None:
+    """Strictly load ``state`` into ``module``: names, shapes, dtypes and layout must match the
+    module's own tensors exactly (``load_state_dict`` would cast a dtype silently); else ``CheckpointError``."""
+    expected = module.state_dict()
+    check_state_shapes({n: tuple(t.shape) for n, t in expected.items()}, state, source)
+    for name, tensor in state.items():
+        if tensor.layout != torch.strided or tensor.dtype != expected[name].dtype:
+            raise CheckpointError(f"{source} tensor {name} is {tensor.layout} {tensor.dtype}, expected a dense "
+                                  f"{expected[name].dtype} tensor")
     module.load_state_dict(state, strict=True)

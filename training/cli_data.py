@@ -71,7 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = _OneLineParser(prog=PROG, description="Generate a CS-JEPA swarm dataset family (atomic write).")
     p.add_argument("--preset", choices=sorted(PRESETS), default="paper", help="base config (default: paper)")
     p.add_argument("--out", metavar="DIR", help="output folder (refused if it exists, unless --force)")
-    p.add_argument("--force", action="store_true", help="replace an existing dataset once the new one is complete")
+    p.add_argument("--force", action="store_true", help="replace an existing dataset once the new one is complete "
+                   "(refused if the folder holds anything but the dataset)")
     p.add_argument("--dry-run", action="store_true", help="print the episode plan and exit without simulating")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--seed", type=int, metavar="S", help="base seed of every episode seed")

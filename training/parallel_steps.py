@@ -6,11 +6,15 @@ threads; the caller passes ``--threads``). On Ctrl-C or any failure the remainin
 SIGINT, then SIGTERM, then SIGKILL by PID; nothing is left running. SIGTERM and SIGHUP to the
 runner count as Ctrl-C: the children run in their own sessions, so without this a ``kill`` of the
 runner (or a closed terminal) would orphan them, and a runner started in the background by a
-non-interactive shell ignores SIGINT. Training steps resume from their own ``last.pt``, so an
+non-interactive shell ignores SIGINT. A ``kill -9`` of the runner runs none of its clean-up, so on
+Linux each child also asks the kernel for SIGTERM when the runner dies (``die_with_parent``).
+Training steps resume from their own ``last.pt``, so an
 interrupted child loses at most its current epoch.
 """
 from __future__ import annotations
 
+import ctypes
+import functools
 import os
 import signal
 import subprocess
@@ -24,6 +28,7 @@ from training.termination import terminate_as_interrupt
 
 _POLL_S = 0.5
 _GRACE_S = 5.0
+_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 
 
 @dataclass(frozen=True)
@@ -34,6 +39,33 @@ class ChildStep:
     module: str
     argv: tuple[str, ...]
     log: Path
+
+
+@functools.lru_cache(maxsize=1)
+def _prctl():
+    """libc's ``prctl`` on Linux, else None; resolved in the runner, so a forked child only calls it."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+    prctl.argtypes = [ctypes.c_int, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong]
+    prctl.restype = ctypes.c_int
+    return prctl
+
+
+def die_with_parent(parent_pid: int) -> None:
+    """In a child (a ``preexec_fn``): have Linux send it SIGTERM when ``parent_pid``, its parent,
+    dies, even by SIGKILL; a no-op elsewhere. Without it a killed ``swarm-experiment --jobs`` left
+    its trainers writing into run folders that a rerun then trained again. A parent that died
+    before the call would never send the signal, so that is checked right after arming it.
+    (The signal follows the forking thread: the runner forks from its main thread.)"""
+    prctl = _prctl()
+    if prctl is None or prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0) != 0:
+        return  # not Linux, or a kernel that refuses: the child runs unguarded
+    if os.getppid() != parent_pid:
+        os.kill(os.getpid(), signal.SIGTERM)
 
 
 def _stop(process: subprocess.Popen) -> None:
@@ -67,6 +99,8 @@ def _run(steps: Sequence[ChildStep], jobs: int, say: Callable[[str], None],
          finished: Callable[[str, float], None]) -> dict[str, int]:
     pending = list(steps)
     running: dict[str, tuple[subprocess.Popen, float, object]] = {}
+    _prctl()  # resolved here, not in a forked child
+    guard = functools.partial(die_with_parent, os.getpid())
     codes: dict[str, int] = {}
     try:
         while pending or running:
@@ -77,7 +111,7 @@ def _run(steps: Sequence[ChildStep], jobs: int, say: Callable[[str], None],
                 handle = step.log.open("ab")
                 process = subprocess.Popen([sys.executable, "-m", step.module, *step.argv], stdout=handle,
                                            stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                           start_new_session=True)
+                                           start_new_session=True, preexec_fn=guard)
                 running[step.name] = (process, time.perf_counter(), handle)
                 say(f"{step.name}: started (pid {process.pid}, log {step.log})")
             if failed and not running:

@@ -225,29 +225,102 @@ def open_dataset(path: str | os.PathLike) -> Dataset:
     return Dataset(root, manifest, hashlib.sha256(raw).hexdigest())
 
 
+# What the reader indexes in each manifest record, and the type it needs there. A manifest of the
+# right format but edited (or damaged) by hand must be one DatasetError line, not a KeyError or
+# AttributeError from deep inside Split or verify().
+_SPLIT_SCHEMA = {"name": "str", "graph": "str", "sizes": "int list", "groups": "list", "episodes": "list"}
+_GROUP_SCHEMA = {"dir": "str"}
+_EPISODE_SCHEMA = {"index": "int", "task": "str", "n_robots": "int", "graph": "str", "seed": "int",
+                   "group": "str", "row": "int"}
+_FILE_SCHEMA = {"sha256": "str", "bytes": "int", "dtype": "str", "shape": "int list"}
+
+
+def _is_count(value: Any) -> bool:
+    # bool is an int subclass, and a negative row or index would silently pick another episode.
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
+_KINDS: dict[str, tuple[Any, str]] = {
+    "str": (lambda v: isinstance(v, str), "a string"),
+    "int": (_is_count, "a non-negative integer"),
+    "list": (lambda v: isinstance(v, list), "a list"),
+    "int list": (lambda v: isinstance(v, list) and all(_is_count(x) for x in v), "a list of non-negative integers"),
+    "dict": (lambda v: isinstance(v, dict), "a mapping"),
+}
+
+
+def _expect(where: Path, label: str, value: Any, kind: str) -> None:
+    """DatasetError unless `value` (manifest item `label`) is of `kind` (a key of _KINDS)."""
+    ok, wanted = _KINDS[kind]
+    if not ok(value):
+        raise DatasetError(f"{where}: {label} must be {wanted}, got {_short(value)}; corrupt manifest")
+
+
+def _expect_record(where: Path, label: str, record: Any, schema: dict[str, str]) -> None:
+    """DatasetError unless `record` is a mapping holding every key of `schema` with its kind."""
+    _expect(where, label, record, "dict")
+    for key, kind in schema.items():
+        if key not in record:
+            raise DatasetError(f"{where}: {label} is missing key {key!r}; corrupt manifest")
+        _expect(where, f"{label}.{key}", record[key], kind)
+
+
 def _check_structure(root: Path, manifest: dict[str, Any]) -> None:
-    """Cheap checks at open time: keys present, every expected file listed, exists, right size."""
+    """Cheap checks at open time: every field the reader indexes is present and of the right type,
+    every expected file is listed, exists and has the right size. DatasetError (one line) otherwise."""
+    where = root / MANIFEST_NAME
     for key in ("config", "splits", "files"):
         if key not in manifest:
-            raise DatasetError(f"{root / MANIFEST_NAME}: missing key {key!r}; corrupt manifest")
+            raise DatasetError(f"{where}: missing key {key!r}; corrupt manifest")
+    _expect(where, "config", manifest["config"], "dict")
+    _expect(where, "splits", manifest["splits"], "list")
+    _expect(where, "files", manifest["files"], "dict")
     files = manifest["files"]
-    try:
-        for split in manifest["splits"]:
-            for group in split["groups"]:
-                for name in EPISODE_FIELDS:
-                    rel = file_path(split["name"], group["dir"], name)
-                    if rel not in files:
-                        raise DatasetError(f"{root / MANIFEST_NAME}: does not list {rel}; corrupt manifest")
-    except (KeyError, TypeError) as exc:
-        raise DatasetError(f"{root / MANIFEST_NAME}: malformed split entry ({exc!r})") from None
+    for rel, entry in files.items():
+        label = f"files[{rel!r}]"
+        parts = Path(rel).parts
+        if not parts or Path(rel).is_absolute() or ".." in parts:  # keep every read inside the folder
+            raise DatasetError(f"{where}: {label} is not a path inside the dataset; corrupt manifest")
+        _expect_record(where, label, entry, _FILE_SCHEMA)
+    names: set[str] = set()
+    for s, split in enumerate(manifest["splits"]):
+        label = f"splits[{s}]"
+        _expect_record(where, label, split, _SPLIT_SCHEMA)
+        if split["name"] in names:
+            raise DatasetError(f"{where}: split {split['name']!r} is listed twice; corrupt manifest")
+        names.add(split["name"])
+        rows: dict[str, int] = {}  # group dir -> episodes its files hold
+        for g, group in enumerate(split["groups"]):
+            _expect_record(where, f"{label}.groups[{g}]", group, _GROUP_SCHEMA)
+            held = []
+            for name in EPISODE_FIELDS:
+                rel = file_path(split["name"], group["dir"], name)
+                if rel not in files:
+                    raise DatasetError(f"{where}: does not list {rel}; corrupt manifest")
+                if not files[rel]["shape"]:
+                    raise DatasetError(f"{where}: files[{rel!r}].shape has no episode axis; corrupt manifest")
+                held.append(files[rel]["shape"][0])
+            rows[group["dir"]] = min(held)
+        for e, episode in enumerate(split["episodes"]):
+            ep_label = f"{label}.episodes[{e}]"
+            _expect_record(where, ep_label, episode, _EPISODE_SCHEMA)
+            if episode["group"] in rows and episode["row"] >= rows[episode["group"]]:
+                raise DatasetError(f"{where}: {ep_label}.row {episode['row']} is past the end of group "
+                                   f"{episode['group']} ({rows[episode['group']]} episodes); corrupt manifest")
     for rel, entry in files.items():
         path = root / rel
         try:
             size = path.stat().st_size
         except OSError:
             raise DatasetError(f"{path}: missing; the dataset is incomplete (verify or regenerate it)") from None
-        if size != entry.get("bytes"):
-            raise DatasetError(f"{path}: {size} bytes, manifest says {entry.get('bytes')}; the dataset is corrupt")
+        if size != entry["bytes"]:
+            raise DatasetError(f"{path}: {size} bytes, manifest says {entry['bytes']}; the dataset is corrupt")
+
+
+def _short(value: Any) -> str:
+    """repr of a manifest value, cut to 60 characters so the error stays one readable line."""
+    text = " ".join(repr(value).split())
+    return text if len(text) <= 60 else text[:57] + "..."
 
 
 def _one_line(exc: BaseException) -> str:

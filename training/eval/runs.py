@@ -32,6 +32,10 @@ class RunRecord:
     max_horizon: int = 4  # the agent's furthest horizon: decides which windows predict_episode scores
     # How its stage-1 config departs from the paper preset ("epochs = 100 (paper: 50)").
     training_deviations: tuple[str, ...] = ()
+    # What deploy.pt's own meta records about its training data and stage 0 (None: an older export
+    # without the key); check_runs holds config.json to it.
+    deploy_manifest_sha256: str | None = None
+    deploy_stage0_sha256: str | None = None
 
 
 def _find(record: dict[str, Any], keys: Sequence[str]) -> Any:
@@ -76,7 +80,9 @@ def read_run(path: Path) -> RunRecord:
                      stage0_sha256=_find(record, STAGE0_KEYS),
                      max_horizon=max(horizons) if horizons else 4,
                      training_deviations=tuple(stage1_deviations(record["config"]))
-                     if isinstance(record.get("config"), dict) else ())
+                     if isinstance(record.get("config"), dict) else (),
+                     deploy_manifest_sha256=_find(meta, (MANIFEST_KEY,)),
+                     deploy_stage0_sha256=_find(meta, STAGE0_KEYS))
 
 
 def _deploy_meta(deploy_path: Path) -> tuple[dict[str, Any], list[int]]:
@@ -108,8 +114,8 @@ def load_agent(record: RunRecord):
 
 
 def check_runs(records: Sequence[RunRecord], manifest_sha256: str, *, paired: bool = True) -> None:
-    """Refuse duplicate ids, dataset mismatches, and (``paired``) pairs that do not share a stage-0
-    encoder."""
+    """Refuse duplicate ids, dataset mismatches, (``paired``) pairs that do not share a stage-0
+    encoder, and runs whose deploy.pt was trained on another dataset or stage 0 than config.json says."""
     ids = [r.run_id for r in records]
     if len(set(ids)) != len(ids):
         raise UsageError(f"swarm-eval: error: run folder names must be distinct, got {ids}")
@@ -122,8 +128,31 @@ def check_runs(records: Sequence[RunRecord], manifest_sha256: str, *, paired: bo
         if r.stage0_sha256 is None:
             raise UsageError(f"swarm-eval: error: run {r.path} records no stage-0 checkpoint sha256 "
                              f"({' / '.join(STAGE0_KEYS)})")
-    if not paired:
-        return
+    if paired:
+        _check_pairs(records)
+    for r in records:
+        _check_deploy_provenance(r)
+
+
+def _check_deploy_provenance(r: RunRecord) -> None:
+    """config.json's dataset and stage-0 hashes (which every check above reads) must be the ones
+    deploy.pt's meta records: a deploy.pt swapped in from a run on another dataset or stage 0 would
+    otherwise be scored as this run. Keys the meta lacks (older exports) are not compared."""
+    for name, recorded, own in (("dataset", r.manifest_sha256, r.deploy_manifest_sha256),
+                                ("stage-0 checkpoint", r.stage0_sha256, r.deploy_stage0_sha256)):
+        if own is not None and own != recorded:
+            raise UsageError(f"swarm-eval: error: run {r.path}: config.json says {name} {_short(recorded)} but "
+                             f"deploy.pt was trained with {name} {_short(own)}; refusing a mislabelled run")
+
+
+def _short(value: Any) -> str:
+    """``value`` for an error line: a string (a sha256) cut to its first 12 characters."""
+    return f"{value[:12]}..." if isinstance(value, str) and len(value) > 12 else repr(value)
+
+
+def _check_pairs(records: Sequence[RunRecord]) -> None:
+    """Refuse paired runs that predict up to different horizons or whose seed's two runs record
+    different stage-0 checkpoints."""
     horizons = sorted({r.max_horizon for r in records})
     if len(horizons) > 1:  # predict_episode's last window is T-1-max_horizon: the runs would score different frames
         raise UsageError(f"swarm-eval: error: the runs predict up to different horizons ({horizons}), so they are "
