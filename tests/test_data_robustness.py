@@ -19,7 +19,7 @@ from typing import Any, Callable
 import pytest
 
 from training.data import DatasetError, open_dataset, smoke
-from training.data import writer
+from training.data import destination
 from training.data.writer import DestinationError, write_dataset
 
 REPO = Path(__file__).resolve().parents[1]
@@ -308,7 +308,7 @@ def test_a_write_removes_only_stale_temporaries_of_its_own_output(tmp_path):
     """Catches stale temporaries piling up, and (worse) removing one a live writer, a writer on
     another host, or another output owns."""
     out = tmp_path / "ds"
-    host, dead = writer._host_tag(), _dead_pid()
+    host, dead = destination._host_tag(), _dead_pid()
     stale = tmp_path / f"ds.tmp-{host}-{dead}-abc_12"
     kept = [
         tmp_path / f"ds.tmp-{host}-{os.getpid()}-live01",  # this (live) process
