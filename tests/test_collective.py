@@ -47,6 +47,18 @@ def test_aligned_flock():
     assert back[Q["task_score"]] == 0.0
 
 
+def test_polarization_reads_headings_not_speeds():
+    # Aligned robots at different speeds are perfectly polarized; one fast robot must not dominate
+    # two slow ones heading the other way.
+    pos = 0.4 + 0.05 * np.stack([np.arange(3), np.zeros(3)], -1)
+    aligned = np.array([[0.2, 0.0], [1.0, 0.0], [2.5, 0.0]])
+    q = collective_state(pos, aligned, np.ones(3, bool), _flock_q(3), "flocking")
+    assert q[Q["polarization"]] == pytest.approx(1.0, abs=1e-6)
+    mixed = np.array([[3.0, 0.0], [-0.1, 0.0], [-0.1, 0.0]])
+    q = collective_state(pos, mixed, np.ones(3, bool), _flock_q(3), "flocking")
+    assert q[Q["polarization"]] == pytest.approx(1.0 / 3.0, abs=1e-6)
+
+
 def test_rotating_ring():
     pos, vel = _ring(24)
     q = collective_state(pos, vel, np.ones(24, bool), _flock_q(24))

@@ -24,10 +24,38 @@ def test_mixed_case_by_hand():
     assert sign_flip_p_value(np.zeros(4)) == pytest.approx(1.0)
 
 
-def test_many_seeds_use_a_seeded_monte_carlo_permutation_test():
-    deltas = np.random.default_rng(0).normal(0.3, 1.0, 24)
-    a, b = sign_flip_p_value(deltas, seed=3), sign_flip_p_value(deltas, seed=3)
-    assert a == b and 0.0 < a <= 1.0
+def test_the_same_deltas_and_seed_give_the_same_p_value():
+    for n in (24, EXACT_MAX_SEEDS + 4):  # the exact path and the Monte-Carlo path
+        deltas = np.random.default_rng(0).normal(0.3, 1.0, n)
+        a, b = sign_flip_p_value(deltas, seed=3), sign_flip_p_value(deltas, seed=3)
+        assert a == b and 0.0 < a <= 1.0
+
+
+def test_the_exact_path_reaches_up_to_its_limit():
+    # EXACT_MAX_SEEDS all-positive seeds: exactly the 2 all-same-sign patterns of 2^n, which no
+    # Monte-Carlo estimate (>= 1 / (n_resamples + 1)) could give.
+    n = EXACT_MAX_SEEDS
+    assert sign_flip_p_value(np.linspace(0.5, 1.5, n)) == 2 / 2.0 ** n
+
+
+def test_the_monte_carlo_path_is_two_sided():
+    # Beyond the exact limit: flipping every sign gives the same p, and it is about twice the
+    # one-sided p of the same permutation test (not the one-sided value itself).
+    import scipy.stats
+
+    deltas = np.random.default_rng(1).normal(0.15, 1.0, EXACT_MAX_SEEDS + 5)  # one-sided p ~0.27
+    two = sign_flip_p_value(deltas, n_resamples=40_000, seed=1)
+    assert two == pytest.approx(sign_flip_p_value(-deltas, n_resamples=40_000, seed=1), abs=0.01)
+    greater = scipy.stats.permutation_test((deltas, np.zeros_like(deltas)), lambda a, b, axis: np.mean(a - b, axis=axis),
+                                           permutation_type="samples", alternative="greater", n_resamples=40_000,
+                                           vectorized=True, rng=np.random.default_rng(2)).pvalue
+    assert 0.05 < greater < 0.45  # a moderate effect, so one- and two-sided differ clearly
+    assert two == pytest.approx(2 * greater, rel=0.1)
+
+
+def test_a_zero_delta_is_not_a_favourable_seed():
+    effect = paired_effect(np.array([1.0, 2.0, 3.0]), np.array([1.0, 1.0, 4.0]), n_resamples=200)
+    assert effect.n_favourable == 1  # deltas 0, +1, -1
 
 
 def test_percentile_bootstrap_matches_a_direct_percentile_computation():

@@ -49,6 +49,16 @@ def test_presets_rates():
         RunConfig.from_dict({"robots": 4, "bogus": 1})
 
 
+def test_jitter_is_drawn_independently_of_loss():
+    # Among the messages the combined preset delivers, half still get the extra step: were jitter
+    # read from the loss draw, a delivered message (draw >= 0.2) would be jittered with 0.375.
+    fm = FaultModel(FaultConfig.preset("combined"), 0, 0, 4000, 4)
+    delivered = [s for s in range(4000) if fm.delivered(0, 1, s)]
+    extra = np.array([fm.release(0, 1, s) - s for s in delivered])  # delay + jitter + the link's phase order
+    assert len(set(extra.tolist())) == 2
+    assert 0.46 < np.mean(extra == extra.max()) < 0.54
+
+
 def test_async_phase_orders_release():
     cfg = FaultConfig(async_updates=True)
     fm = FaultModel(cfg, 1, 0, 10, 4)

@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 import torch
 
@@ -152,3 +153,20 @@ def test_a_sharded_run_resumes_bitwise_and_stops_promptly_on_sigterm(data_dir):
             os.killpg(child.pid, signal.SIGKILL)
             child.wait()
     assert (out / "last.pt").exists() and len(_log(out / "log.jsonl")) >= 1
+
+
+def test_restoring_a_resume_state_puts_every_global_generator_back():
+    # Training draws nothing from the global generators today (batch order is seeded from
+    # (seed, epoch)), so the bitwise resume tests cannot see whether they are restored: this does.
+    import random
+
+    from training.checkpointing import capture_rng_state, restore_training_state
+
+    model = torch.nn.Linear(2, 2)
+    optimizer = torch.optim.Adam(model.parameters())
+    resume = {"state": {"model": model.state_dict(), "optimizer": optimizer.state_dict()}, "rng": capture_rng_state()}
+    expected = (torch.rand(3), np.random.rand(3), random.random())
+    torch.rand(5), np.random.rand(5), random.random()  # the generators move on
+    restore_training_state(model, optimizer, resume, "resume.pt")
+    again = (torch.rand(3), np.random.rand(3), random.random())
+    assert torch.equal(again[0], expected[0]) and np.array_equal(again[1], expected[1]) and again[2] == expected[2]
