@@ -189,6 +189,31 @@ def test_a_folder_where_a_report_goes_is_refused_before_the_scoring(cohort, tmp_
     assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
 
 
+def test_a_report_write_that_fails_leaves_the_previous_evaluation_whole(cohort, tmp_path, capsys, monkeypatch):
+    # A full disk after results.json was replaced left a new results.json next to old reports.
+    from training.eval import reports
+
+    data, runs, scored = cohort
+    out = tmp_path / "out"
+    shutil.copytree(scored, out)
+    (out / "results.json").write_text('{"previous": true}')
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    real_plot = reports.plot_auc_reduction
+
+    def full_disk(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(reports, "plot_auc_reduction", full_disk)  # table.md and one figure are written first
+    with pytest.raises(OSError):
+        cli_eval.run(["--data", str(data), "--runs", *(str(runs / n) for n in PAIR), "--out", str(out), *FAST])
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
+    assert not (out / cli_eval.STAGING_DIR).exists()
+    monkeypatch.setattr(reports, "plot_auc_reduction", real_plot)
+    assert _eval(data, runs, out) == 0  # the next run publishes everything
+    assert json.loads((out / "results.json").read_text()) != {"previous": True}
+    assert not (out / cli_eval.STAGING_DIR).exists()
+
+
 # Defect 4: non-finite or out-of-range numbers are refused when the config is built.
 @pytest.mark.parametrize("field, value", [("ridge_alpha", float("nan")), ("ridge_alpha", float("inf")),
                                           ("confidence", float("nan")), ("auc_weights", (float("nan"), 0.5, 0.5)),

@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import shutil
 import sys
 import time
 import typing
@@ -34,6 +36,9 @@ from training.eval.endpoints import label_variance_weights
 from training.eval.reports import REPORT_FILES, write_reports
 from training.eval.runs import check_runs, load_agent, read_run, training_deviations
 from training.cli_common import OneLineParser, UsageError, run_cli
+
+STAGING_DIR = ".staging"  # OUT/.staging: the new results.json and reports before they replace the old
+
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``swarm-eval`` argument parser."""
@@ -167,10 +172,10 @@ def _label_spread(labels: LabelSource, families: Sequence[str], scales: np.ndarr
 def _check_out(out: Path) -> None:
     """Refuse an ``--out`` (or its ``cache`` folder) that exists and is not a folder, or sits under a
     file, before any work is done."""
-    for path in (out, out / "cache"):
+    for path in (out, out / "cache", out / STAGING_DIR):
         if path.exists() and not path.is_dir():
             raise UsageError(f"swarm-eval: error: --out {out}: {path} exists and is not a folder")
-    for name in ("results.json", "results.json.tmp", *REPORT_FILES):  # they are written after the scoring
+    for name in ("results.json", *REPORT_FILES):  # they are written after the scoring
         if (out / name).exists() and not (out / name).is_file():
             raise UsageError(f"swarm-eval: error: --out {out}: {out / name} exists and is not a file")
     for parent in out.absolute().parents:
@@ -290,13 +295,28 @@ def run(argv: Sequence[str] | None) -> int:
         **({"selected_ridge_alpha": {run.run_id: {kind: a.tolist() for kind, a in run.scores.alphas.items()}
                                      for run in scored}} if cfg.ridge_alpha_grid else {}),
     }
-    out.mkdir(parents=True, exist_ok=True)
-    tmp = out / "results.json.tmp"
-    tmp.write_text(json.dumps(_finite_or_null(results), indent=1, allow_nan=False))
-    tmp.replace(out / "results.json")
-    written = write_reports(results, out)
-    say(f"wrote {out / 'results.json'} and {', '.join(p.name for p in written)}")
+    written = _publish(results, out)
+    say(f"wrote {out / 'results.json'} and {', '.join(p.name for p in written[1:])}")
     return 0
+
+
+def _publish(results: dict, out: Path) -> list[Path]:
+    """Write results.json and the reports into ``OUT/.staging`` and only then rename each into
+    ``OUT`` (results.json last), so a failed write (a full disk) leaves the previous evaluation's
+    files as they were instead of a new results.json next to old reports."""
+    staging = out / STAGING_DIR
+    shutil.rmtree(staging, ignore_errors=True)  # a killed earlier run's leftovers
+    staging.mkdir(parents=True)
+    try:
+        (staging / "results.json").write_text(json.dumps(_finite_or_null(results), indent=1, allow_nan=False))
+        reports = write_reports(results, staging)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    for path in [*reports, staging / "results.json"]:
+        os.replace(path, out / path.name)
+    staging.rmdir()
+    return [out / "results.json", *(out / p.name for p in reports)]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
