@@ -1,0 +1,51 @@
+"""The benchmark scripts that have no other test run end to end on tiny sizes (figures not checked:
+they are machine-dependent), print their summary lines and leave no process behind."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import psutil
+
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def _processes_running(script: Path) -> list[int]:
+    found = []
+    for proc in psutil.process_iter(["pid", "cmdline"]):
+        if any(str(script) in part for part in proc.info["cmdline"] or ()):
+            found.append(proc.info["pid"])
+    return found
+
+
+def test_bus_floor_runs_bare_and_real_and_cleans_up():
+    script = BENCHMARKS / "bench_bus_floor.py"
+    out = subprocess.run([sys.executable, str(script), "--robots", "4", "--degree", "2", "--steps", "10",
+                          "--repeats", "1"], capture_output=True, text=True, timeout=240)
+    assert out.returncode == 0, out.stderr[-2000:]
+    for work in ("bare", "real"):
+        line = re.search(rf"median +{work}: ([0-9.]+)x real time, ([0-9]+) ms of CPU", out.stdout)
+        assert line is not None, out.stdout
+        assert float(line.group(1)) > 0
+    deadline = time.monotonic() + 10  # the forked robots exit right after the run's last line
+    while _processes_running(script) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert _processes_running(script) == []
+
+
+def test_bus_floor_refuses_bad_flags():
+    script = BENCHMARKS / "bench_bus_floor.py"
+    out = subprocess.run([sys.executable, str(script), "--degree", "3"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "even --degree" in out.stderr
+
+
+def test_cold_agent_step_prints_every_workload():
+    out = subprocess.run([sys.executable, str(BENCHMARKS / "bench_cold_agent_step.py"), "--calls", "10"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    for name in ("agent step + prediction", "one torch op", "numpy sum of 4 MB", "pure-Python loop"):
+        assert re.search(rf"{re.escape(name)}[^:]*: 0 ms [0-9]+ us \(1\.0x\)", out.stdout), out.stdout
