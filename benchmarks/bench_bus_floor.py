@@ -79,8 +79,9 @@ class BareWork:
     def step_of(self, kind: str, payload: bytes) -> int:
         return STEP.unpack_from(payload)[0]
 
-    def command(self, state: bytes) -> bytes:
-        return self._payload("cmd", self.step_of("state", state))
+    def command(self, state: bytes) -> tuple[int, bytes]:
+        step = self.step_of("state", state)
+        return step, self._payload("cmd", step)
 
     def think(self, step: int, memories: dict) -> tuple[bytes, bytes]:
         return self._payload("mem", step), self._payload("pred", step)
@@ -134,10 +135,11 @@ class RealWork:
         return codec.encode_state(RUN_HASH, self.me, 0, step, self.obs, self.neighbours, offsets[0], offsets[1],
                                   offsets[2, :2], self.neighbours, False)
 
-    def command(self, state: bytes) -> bytes:
+    def command(self, state: bytes) -> tuple[int, bytes]:
+        """The state's step and the command for it (the state is kept for ``think``)."""
         self.st = st = codec.decode_state(state, RUN_HASH, self.n)
         acc = self.controller.command(st)
-        return codec.encode_command(RUN_HASH, self.me, st.episode, st.step, acc, True)
+        return st.step, codec.encode_command(RUN_HASH, self.me, st.episode, st.step, acc, True)
 
     def think(self, step: int, memories: dict) -> tuple[bytes, bytes]:
         torch, st = self.torch, self.st
@@ -192,8 +194,8 @@ def robot_body(me: int, n: int, degree: int, port: int, run_id: str, work_kind: 
                     continue
                 if payload == b"stop":
                     break
-                cmd.put(work.command(payload))
-                step = work.step_of("state", payload)
+                step, command = work.command(payload)
+                cmd.put(command)
                 memories = {}
                 if step > 0:
                     with lock:
