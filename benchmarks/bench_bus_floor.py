@@ -306,8 +306,11 @@ def _drive(keys: Keys, port: int, n: int, steps: int, router_pid: int, robot_pid
                 marks[step] = (time.monotonic(), {r: sum(_proc_cpu(p) for p in ps) for r, ps in pids.items()})
             for pub, work in zip(states, works):
                 pub.put(work.state(step))
-            for _ in range(n):
-                got = commands.get(timeout=30)
+            for answered in range(n):
+                try:
+                    got = commands.get(timeout=30)
+                except queue.Empty:
+                    raise RuntimeError(f"step {step}: only {answered} of {n} robots sent a command within 30 s") from None
                 if got != step:
                     raise RuntimeError(f"command of step {got} while waiting for step {step}")
         for pub in states:
