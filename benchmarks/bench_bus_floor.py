@@ -397,9 +397,10 @@ def main(argv: list[str] | None = None) -> int:
         speed = float(np.median([r["speed"] for r in results]))
         total = float(np.median([sum(r["cpu_ms_per_step"].values()) for r in results]))
         robot = float(np.median([r["cpu_ms_per_step"]["robots"] for r in results])) / args.robots
+        # /proc counts CPU in clock ticks (10 ms): a tiny run may read as none at all.
+        bound = f"{cores * 1e3 * MODEL_STEP_S / total:.2f}x" if total > 0 else "n/a (below /proc's resolution)"
         print(f"median {label:>8}: {speed:.2f}x real time, {total:.0f} ms of CPU per {1e3 * MODEL_STEP_S:.0f} ms "
-              f"model step ({robot:.3f} ms per robot) -> {cores} cores cannot exceed "
-              f"{cores * 1e3 * MODEL_STEP_S / total:.2f}x")
+              f"model step ({robot:.3f} ms per robot) -> {cores} cores cannot exceed {bound}")
     print(f"load average at end {os.getloadavg()[0]:.1f}")
     return 0
 
