@@ -124,8 +124,7 @@ class RealWork:
                                                 neighbours, neighbours, np.zeros(64, dtype=np.float32))}
 
     def step_of(self, kind: str, payload: bytes) -> int:
-        decode = {"mem": codec.decode_memory, "cmd": codec.decode_command, "state": codec.decode_state,
-                  "pred": codec.decode_prediction}[kind]
+        decode = {"mem": codec.decode_memory, "cmd": codec.decode_command, "state": codec.decode_state}[kind]
         return decode(payload, RUN_HASH, self.n).step
 
     def state(self, step: int) -> bytes:
