@@ -105,8 +105,9 @@ def record(model: Stage1Model, windows, n_robots: int, ids: np.ndarray, train: b
 
 
 class Replay:
-    """The recorded calls on buffers of the same shapes and strides, one buffer per distinct
-    (call, argument) spec, allocated once (training reuses its buffers too)."""
+    """The recorded calls on buffers of the same shapes and strides, allocated once: every call
+    gets its own operands, so they are colder than in training, which reuses its buffers (the
+    ``warm`` timing of ``run`` brackets this from the other side)."""
 
     def __init__(self, calls: list[tuple], seed: int) -> None:
         gen = torch.Generator().manual_seed(seed)
@@ -126,7 +127,6 @@ class Replay:
                        {k: materialise(v, (i, k)) for k, v in kwargs.items()})
                       for i, (func, args, kwargs) in enumerate(calls)]
         self.flops = sum(_gemm_flops(func, args) for func, args, _ in calls)
-
         self.bytes = sum(t.untyped_storage().nbytes() for t in buffers.values())
 
     def run(self, warm: bool = False) -> float:
