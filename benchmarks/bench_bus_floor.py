@@ -46,6 +46,8 @@ import numpy as np
 import zenoh
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_runtime import cpu_seconds, proc_stat_fields, run_swarm  # noqa: E402  (a sibling script)
 from swarm_runtime import codec  # noqa: E402
 from swarm_runtime.bus import Keys, closing, declare_data_publisher, free_port, open_client  # noqa: E402
 from swarm_runtime.controllers import NominalFlocking  # noqa: E402
@@ -219,13 +221,6 @@ def robot_body(me: int, n: int, degree: int, port: int, run_id: str, work_kind: 
                 sub.undeclare()
 
 
-def _proc_cpu(pid: int) -> float:
-    """User + system CPU seconds of a process, all threads."""
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
 def run_floor(n: int, degree: int, steps: int, work_kind: str) -> dict:
     """One run of the pattern; returns speed and CPU per model step by role."""
     if work_kind == "real":  # built once before the fork, as swarm-run's launcher does
@@ -291,7 +286,8 @@ def _drive(keys: Keys, port: int, n: int, steps: int, router_pid: int, robot_pid
 
     server, recorder = open_client(port), open_client(port)
     with closing(server), closing(recorder):
-        subs = [server.declare_subscriber(f"{keys.root}/cmd/*", lambda s: commands.put(works[0].step_of("cmd", s.payload.to_bytes()))),
+        on_cmd = lambda s: commands.put(works[0].step_of("cmd", s.payload.to_bytes()))  # noqa: E731
+        subs = [server.declare_subscriber(f"{keys.root}/cmd/*", on_cmd),
                 server.liveliness().declare_subscriber(keys.all_robots_alive(), on_alive, history=True),
                 recorder.declare_subscriber(f"{keys.root}/pred/*", on_pred)]
         if not all_alive.wait(60):
@@ -302,14 +298,16 @@ def _drive(keys: Keys, port: int, n: int, steps: int, router_pid: int, robot_pid
         marks = {}
         for step in range(steps + 2 * WARMUP_STEPS):
             if step in (WARMUP_STEPS, steps + WARMUP_STEPS):
-                marks[step] = (time.monotonic(), {r: sum(_proc_cpu(p) for p in ps) for r, ps in pids.items()})
+                cpu = {role: sum(cpu_seconds(proc_stat_fields(p)) for p in ps) for role, ps in pids.items()}
+                marks[step] = (time.monotonic(), cpu)
             for pub, work in zip(states, works):
                 pub.put(work.state(step))
             for answered in range(n):
                 try:
                     got = commands.get(timeout=30)
                 except queue.Empty:
-                    raise RuntimeError(f"step {step}: only {answered} of {n} robots sent a command within 30 s") from None
+                    raise RuntimeError(f"step {step}: only {answered} of {n} robots sent a command "
+                                       "within 30 s") from None
                 if got != step:
                     raise RuntimeError(f"command of step {got} while waiting for step {step}")
         for pub in states:
@@ -337,9 +335,6 @@ def _one_run_in_child(robots: int, degree: int, steps: int, work: str) -> dict:
 
 def _runtime_run(robots: int, steps: int) -> dict:
     """One lockstep `swarm-run` (combined faults), in the shape of a floor run's result."""
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from bench_runtime import run_swarm  # a sibling script, not a package
-
     with tempfile.TemporaryDirectory() as tmp:
         res = run_swarm(Path(tmp) / "run", robots, "lockstep", steps, cpu=True)
     cpu = {role: 1e3 * sec for role, sec in (res.get("cpu_per_step") or {}).items()}

@@ -40,19 +40,30 @@ from swarm_runtime.stats import memory_wire_bytes
 _CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
 
 
+def proc_stat_fields(pid: int | str) -> list[str] | None:
+    """The fields of ``/proc/<pid>/stat`` after the command name (field 3 of proc(5) first), or
+    None if the process is gone."""
+    try:
+        with open(f"/proc/{pid}/stat") as handle:
+            return handle.read().rsplit(")", 1)[1].split()
+    except OSError:  # exited meanwhile
+        return None
+
+
+def cpu_seconds(fields: list[str]) -> float:
+    """User + system CPU seconds (all threads) from ``proc_stat_fields``."""
+    return (int(fields[11]) + int(fields[12])) / _CLOCK_TICKS
+
+
 def _session_cpu(session: int) -> dict[int, float]:
     """CPU seconds (user + system, all threads) of every live process in ``session``, by pid."""
     out = {}
     for entry in os.listdir("/proc"):
         if not entry.isdigit():
             continue
-        try:
-            with open(f"/proc/{entry}/stat") as handle:
-                fields = handle.read().rsplit(")", 1)[1].split()
-        except OSError:  # exited meanwhile
-            continue
-        if int(fields[3]) == session:  # fields[3] is the session id (field 6 of proc(5))
-            out[int(entry)] = (int(fields[11]) + int(fields[12])) / _CLOCK_TICKS
+        fields = proc_stat_fields(entry)
+        if fields is not None and int(fields[3]) == session:  # fields[3]: the session id (field 6 of proc(5))
+            out[int(entry)] = cpu_seconds(fields)
     return out
 
 
