@@ -141,12 +141,48 @@ def time_steps(model: Stage1Model, windows: WindowSet, n_robots: int, repeats: i
     return {w: {key: statistics.median(values) for key, values in t.items()} for w, t in times.items()}
 
 
+GEMM_OPS = frozenset({"aten::mm", "aten::addmm", "aten::addmm_", "aten::bmm", "aten::baddbmm", "aten::baddbmm_"})
+
+
+def profile_steps(model: Stage1Model, windows: WindowSet, n_robots: int, workers: int, steps: int = 2) -> float:
+    """Profile ``steps`` warm training steps (gradients only; no matmul probe, no optimizer) of one
+    shard as each of training's ``workers`` shard threads runs it: BATCH / workers windows on one
+    intra-op thread (torch's profiler records only the thread that started it). Print the top ops
+    and the GEMMs' share of the operators' self time, and return that share. The share bounds what
+    any cut of the non-GEMM work can give: with every other op free, a step takes share x its time."""
+    from torch.profiler import ProfilerActivity, profile
+
+    objective = ObjectiveConfig()
+    ids = np.arange(BATCH // workers) % windows.groups[n_robots].n_windows
+    runner = ShardedBatches(1)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        batch_gradients(model, windows, n_robots, ids, objective, runner)  # warm-up: buffers, caches
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            for _ in range(steps):
+                batch_gradients(model, windows, n_robots, ids, objective, runner)
+    finally:
+        torch.set_num_threads(threads)
+        runner.close()
+        model.zero_grad(set_to_none=True)
+    averages = prof.key_averages()
+    print(averages.table(sort_by="self_cpu_time_total", row_limit=15))
+    total = sum(a.self_cpu_time_total for a in averages)
+    gemm = sum(a.self_cpu_time_total for a in averages if a.key in GEMM_OPS)
+    share = gemm / total if total > 0 else float("nan")
+    print(f"N={n_robots}, one {len(ids)}-window shard on one thread: GEMM-family ops are {share:.1%} of the "
+          f"operators' self time ({gemm / steps / 1e3:.1f} of {total / steps / 1e3:.1f} ms per step); with every "
+          f"other op free a step would take {share:.2f}x its time")
+    return share
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--method", choices=("cs-jepa", "future-recon"), default="cs-jepa")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--profile", action="store_true", help="print the top ops of one N = 18 step")
+    parser.add_argument("--profile", action="store_true", help="profile two N = 18 steps: top ops and the GEMMs' share of the time")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     load = os.getloadavg()[0]
@@ -194,11 +230,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"(fwd-only {plain['eval'] * 1e3:6.1f} ms) -> ratio {flops / plain['step'] / 1e9 / plain['peak']:.2f}; "
                   f"{args.threads} shards are {plain['step'] / step_s:.2f}x faster")
         if args.profile and n == max(SIZES):
-            from torch.profiler import ProfilerActivity, profile
-
-            with profile(activities=[ProfilerActivity.CPU]) as prof:
-                time_steps(model, windows, n, 1, workers[:1])
-            print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=15))
+            profile_steps(model, windows, n, workers[0])
     achieved = total_flops / total_time / 1e9
     peak_alongside = statistics.median(peaks)
     print(f"stage-1 {args.method} step, both sizes: {achieved:.1f} GFLOP/s achieved; "

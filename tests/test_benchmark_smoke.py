@@ -3,6 +3,7 @@ they are machine-dependent), print their summary lines and leave no process behi
 
 from __future__ import annotations
 
+import importlib.util
 import re
 import subprocess
 import sys
@@ -49,3 +50,21 @@ def test_cold_agent_step_prints_every_workload():
     assert out.returncode == 0, out.stderr[-2000:]
     for name in ("agent step + prediction", "one torch op", "numpy sum of 4 MB", "pure-Python loop"):
         assert re.search(rf"{re.escape(name)}[^:]*: 0 ms [0-9]+ us \(1\.0x\)", out.stdout), out.stdout
+
+
+def test_train_profile_sees_the_shard_gemms(capsys):
+    # The share must come from ops the profiler really saw: profiling the shard threads' work from
+    # the main thread once recorded nothing (a 0 % share that reads like a finding).
+    spec = importlib.util.spec_from_file_location("bench_train", BENCHMARKS / "bench_train.py")
+    bench_train = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench_train)
+    from agents import AgentConfig
+    from training.stage1 import Stage1Model
+
+    model = Stage1Model(AgentConfig(), "future-recon", seed=0)
+    windows = bench_train.synthetic_windows(4, 2, (17, 7), seed=0)
+    share = bench_train.profile_steps(model, windows, 4, workers=2, steps=1)
+    assert 0.05 < share < 0.95
+    line = re.search(r"one 128-window shard on one thread: GEMM-family ops are ([0-9.]+)%", capsys.readouterr().out)
+    assert line is not None and abs(float(line.group(1)) / 100 - share) < 1e-3
+    assert all(p.grad is None for p in model.parameters())  # leaves the model as it found it
