@@ -182,7 +182,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--method", choices=("cs-jepa", "future-recon"), default="cs-jepa")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--profile", action="store_true", help="profile two N = 18 steps: top ops and the GEMMs' share of the time")
+    parser.add_argument("--profile", action="store_true",
+                        help="profile two N = 18 shard steps: top ops and the GEMMs' share of the time")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     load = os.getloadavg()[0]
