@@ -3,14 +3,15 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import zipfile
 from pathlib import Path
-from typing import IO, Any, Callable
+from typing import Any
 
 import torch
 
 from agents.config import AgentConfig
+from swarm_common.atomic import atomic_write
+from swarm_common.one_line import one_line
 
 DEPLOY_KIND = "deploy"
 DEPLOY_FORMAT_VERSION = 1
@@ -27,10 +28,6 @@ DEPLOY_DTYPE = torch.float32
 
 class CheckpointError(Exception):
     """A deployment checkpoint is missing, unreadable, corrupt or does not match the agent."""
-
-
-def _one_line(text: str) -> str:
-    return " ".join(str(text).split())
 
 
 def save_deploy(path: str | os.PathLike, agent_config: dict, state_dict: dict[str, torch.Tensor], meta: dict) -> None:
@@ -55,25 +52,6 @@ def save_deploy(path: str | os.PathLike, agent_config: dict, state_dict: dict[st
     atomic_write(path, lambda handle: torch.save(payload, handle))
 
 
-def atomic_write(path: str | os.PathLike, write: Callable[[IO[Any]], None], *, binary: bool = True) -> None:
-    """Write a file atomically: ``write(handle)`` into a same-folder temp file, fsync, rename.
-
-    A crash at any point leaves either the old file or the new one, never a torn file."""
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    try:
-        with os.fdopen(fd, "wb" if binary else "w", **({} if binary else {"encoding": "utf-8"})) as handle:
-            write(handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp_name, target)
-    except BaseException:
-        if os.path.exists(tmp_name):
-            os.unlink(tmp_name)
-        raise
-
-
 def load_deploy(path: str | os.PathLike) -> dict[str, Any]:
     """Read and validate a deployment checkpoint; any problem -> CheckpointError (one line).
 
@@ -88,7 +66,7 @@ def load_deploy(path: str | os.PathLike) -> dict[str, Any]:
     try:
         payload = torch.load(source, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises several types for truncated / foreign files
-        raise CheckpointError(f"cannot read deployment checkpoint {source}: {_one_line(exc)[:200]}") from None
+        raise CheckpointError(f"cannot read deployment checkpoint {source}: {one_line(str(exc), limit=200)}") from None
     if not isinstance(payload, dict):
         raise CheckpointError(f"{source} is not a deployment checkpoint (top level is {type(payload).__name__})")
     if payload.get("kind") != DEPLOY_KIND:
@@ -135,7 +113,7 @@ def agent_config_from_dict(data: Any, source: str) -> AgentConfig:
     try:
         cfg = AgentConfig.from_dict(data)
     except (TypeError, ValueError) as exc:
-        raise CheckpointError(f"{source} has an invalid agent_config: {_one_line(exc)[:200]}") from None
+        raise CheckpointError(f"{source} has an invalid agent_config: {one_line(str(exc), limit=200)}") from None
     for name in ("obs_dim", "hidden", "latent", "memory", "n_tokens", "token_dim"):
         value = getattr(cfg, name)
         if value > MAX_WIDTH:

@@ -21,34 +21,22 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 
-from agents.checkpoint import CheckpointError, atomic_write  # one error type for every checkpoint
+from agents.checkpoint import CheckpointError  # one error type for every checkpoint
+from swarm_common.atomic import atomic_write
+from swarm_common.atomic import atomic_write_text as swarm_atomic_write_text
+from swarm_common.one_line import one_line as swarm_one_line
 
 KILL_ENV = "SWARM_TRAIN_KILL_AT"  # "EPOCH:BATCH" -> the process SIGKILLs itself (resume tests)
 
 
 def atomic_save(obj: Any, path: str | os.PathLike) -> None:
-    """``torch.save`` to ``path`` atomically (same-folder temp file, fsync, rename)."""
-    atomic_write(path, lambda handle: torch.save(obj, handle))
-    _fsync_dir(Path(path).parent)
+    """``torch.save`` to ``path`` atomically, the folder synced too (the rename survives a power cut)."""
+    atomic_write(path, lambda handle: torch.save(obj, handle), sync_folder=True)
 
 
 def atomic_write_text(text: str, path: str | os.PathLike) -> None:
-    """Write a text file atomically (used for RUN/config.json and RUN/log.jsonl)."""
-    atomic_write(path, lambda handle: handle.write(text), binary=False)
-    _fsync_dir(Path(path).parent)
-
-
-def _fsync_dir(folder: Path) -> None:
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
+    """Write a text file atomically, the folder synced too (RUN/config.json and RUN/log.jsonl)."""
+    swarm_atomic_write_text(path, text, sync_folder=True)
 
 
 def load_checkpoint(path: str | os.PathLike, expected_kind: str | tuple[str, ...]) -> dict[str, Any]:
@@ -68,8 +56,8 @@ def load_checkpoint(path: str | os.PathLike, expected_kind: str | tuple[str, ...
 
 
 def one_line(exc: BaseException) -> str:
-    """An exception's message on one line (at most 160 characters), for one-line errors."""
-    return " ".join(str(exc).split())[:160] or type(exc).__name__
+    """An exception's message on one line, at most 160 characters (training's one-line errors)."""
+    return swarm_one_line(exc, limit=160)
 
 
 class TrainingDiverged(RuntimeError):
