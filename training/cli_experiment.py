@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from training.config import METHODS
+from swarm_common.atomic import atomic_write_text
 from training.cli_common import OneLineParser, UsageError, run_cli
 
 PROG = "swarm-experiment"
@@ -173,10 +174,7 @@ def _check_settings(root: Path, settings: dict, seeds: Sequence[int]) -> None:
         return  # unchanged: a plain rerun rewrites nothing
     record = {**{k: settings[k] for k in LOCKED_SETTINGS}, **{k: settings[k] for k in OVERRIDE_SETTINGS},
               "seeds": merged}
-    root.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(record, indent=1) + "\n")
-    tmp.replace(path)
+    atomic_write_text(path, json.dumps(record, indent=1) + "\n")
 
 
 def _read_config(path: Path) -> dict | None:

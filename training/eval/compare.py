@@ -22,6 +22,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from swarm_common.atomic import atomic_write_text
 from training.cli_common import OneLineParser, UsageError, run_cli
 from training.eval.cohort import CANDIDATE_METHOD, METRICS, REFERENCE_METHOD
 from training.eval.pipeline import FEATURE_KINDS
@@ -160,11 +161,8 @@ def run(argv: Sequence[str] | None) -> int:
         out = Path(args.out).with_suffix(".md")
         record = {"base": str(base_path), "other": str(other_path), **comparison}  # as given: relative stays relative
         try:
-            out.parent.mkdir(parents=True, exist_ok=True)
             for path, content in ((out, text + "\n"), (out.with_suffix(".json"), json.dumps(record, indent=1) + "\n")):
-                tmp = path.with_name(path.name + ".tmp")
-                tmp.write_text(content)
-                tmp.replace(path)
+                atomic_write_text(path, content)
         except OSError as exc:
             raise UsageError(f"{PROG}: error: cannot write {out}: {exc.strerror or exc}") from None
     print(text)

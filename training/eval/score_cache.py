@@ -14,6 +14,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from swarm_common.atomic import atomic_write
 from training.eval.pipeline import FEATURE_KINDS, EvalConfig, RunScores
 
 CACHE_FORMAT = 1
@@ -37,10 +38,7 @@ def save_scores(path: Path, key: str, scores: RunScores) -> None:
         arrays[f"tasks/{family}"] = np.array(scores.tasks[family])
     for kind, alphas in (scores.alphas or {}).items():
         arrays[f"alphas/{kind}"] = alphas
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez_compressed(tmp, **arrays)
-    tmp.replace(path)
+    atomic_write(path, lambda handle: np.savez_compressed(handle, **arrays))
 
 
 def load_scores(path: Path, key: str, families: Sequence[str],
