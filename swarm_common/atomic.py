@@ -29,7 +29,7 @@ def atomic_write(path: str | os.PathLike, write: Callable[[IO[Any]], None], *, b
             os.unlink(tmp_name)
         raise
     if sync_folder:
-        _fsync_folder(target.parent)
+        fsync_folder(target.parent)
 
 
 def atomic_write_text(path: str | os.PathLike, text: str, *, sync_folder: bool = False) -> None:
@@ -43,7 +43,8 @@ def atomic_write_json(path: str | os.PathLike, data: Any, *, indent: int | None 
     atomic_write_text(path, json.dumps(data, indent=indent), sync_folder=sync_folder)
 
 
-def _fsync_folder(folder: Path) -> None:
+def fsync_folder(folder: str | os.PathLike) -> None:
+    """Make a rename in ``folder`` durable: the folder entry itself must reach the disk."""
     try:
         fd = os.open(folder, os.O_RDONLY)
     except OSError:
@@ -56,4 +57,4 @@ def _fsync_folder(folder: Path) -> None:
         os.close(fd)
 
 
-__all__ = ["atomic_write", "atomic_write_json", "atomic_write_text"]
+__all__ = ["atomic_write", "atomic_write_json", "atomic_write_text", "fsync_folder"]

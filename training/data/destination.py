@@ -16,6 +16,7 @@ import socket
 import tempfile
 from pathlib import Path
 
+from swarm_common.atomic import fsync_folder
 from training.data.manifest import EPISODE_FIELDS, FORMAT_NAME, MANIFEST_NAME
 
 
@@ -145,21 +146,12 @@ def remove_stale_temporaries(out: str | os.PathLike) -> list[Path]:
     return removed
 
 
-def _fsync_dir(path: Path) -> None:
-    # Make a rename durable: the directory entry itself must reach the disk.
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def publish(tmp: Path, out: Path, force: bool) -> None:
     """Publish the complete folder `tmp` as `out`, replacing an old `out` only when forced."""
     check_destination(out, force)  # it may have appeared while we were generating
     if not out.exists():
         os.rename(tmp, out)  # fails (instead of merging) if someone created `out` meanwhile
-        _fsync_dir(out.parent)
+        fsync_folder(out.parent)
         return
     holder = Path(tempfile.mkdtemp(prefix=f"{out.name}.old-", dir=out.parent))
     old = holder / out.name
@@ -170,5 +162,5 @@ def publish(tmp: Path, out: Path, force: bool) -> None:
         os.rename(old, out)  # put the previous dataset back
         shutil.rmtree(holder, ignore_errors=True)
         raise
-    _fsync_dir(out.parent)
+    fsync_folder(out.parent)
     shutil.rmtree(holder, ignore_errors=True)
