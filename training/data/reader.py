@@ -16,6 +16,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from swarm_common.one_line import one_line
 from training.data.manifest import (
     EPISODE_FIELDS,
     FORMAT_NAME,
@@ -160,7 +161,7 @@ class Dataset:
             cfg = DataConfig.from_dict(self.manifest["config"])
             plan = plan_splits(cfg)
         except (ValueError, TypeError, KeyError, AttributeError) as exc:  # DataConfig's ConfigError is a ValueError
-            raise DatasetError(f"{where}: invalid config ({_one_line(exc)}); the manifest is corrupt") from None
+            raise DatasetError(f"{where}: invalid config ({one_line(exc, limit=160)}); the manifest is corrupt") from None
         expected_files: dict[str, tuple[str, list[int]]] = {}
         expected_splits = []
         for spec in cfg.splits:  # the same records, in the same order, as the writer's manifest
@@ -319,10 +320,5 @@ def _check_structure(root: Path, manifest: dict[str, Any]) -> None:
 
 def _short(value: Any) -> str:
     """repr of a manifest value, cut to 60 characters so the error stays one readable line."""
-    text = " ".join(repr(value).split())
+    text = one_line(repr(value))
     return text if len(text) <= 60 else text[:57] + "..."
-
-
-def _one_line(exc: BaseException) -> str:
-    """An exception's message on one line (at most 160 characters)."""
-    return " ".join(str(exc).split())[:160] or type(exc).__name__
