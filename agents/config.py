@@ -5,6 +5,8 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
+from swarm_common.strict_keys import checked_fields
+
 # Observation layout (docs/contracts.md): channels 0..5 are position, velocity and task vector,
 # channel 6 is the active bit, channel 7 the (always zero) episode clock, 8..9 the action channels.
 ACTIVE_CHANNEL = 6
@@ -65,13 +67,7 @@ class AgentConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "AgentConfig":
         """Build from a dict; unknown keys are an error."""
-        if not isinstance(data, dict):
-            raise ValueError(f"AgentConfig must be a dict, got {type(data).__name__}")
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"unknown AgentConfig keys: {', '.join(map(str, unknown))}")
-        kwargs = dict(data)
+        kwargs = checked_fields(cls, data)
         if "horizons" in kwargs:
             kwargs["horizons"] = tuple(kwargs["horizons"])
         return cls(**kwargs)

@@ -15,6 +15,7 @@ from physics_server import graphs
 from physics_server.crazyflie import params as cf
 from physics_server.tasks import get_task
 from physics_server.units import ARENA_SIDE_M, DT, V_MAX, V_REF
+from swarm_common.strict_keys import checked_fields
 
 _RATE_TOL = 1e-9
 _FIELD_TYPES = {"int": numbers.Integral, "float": numbers.Real, "bool": bool, "str": str}
@@ -71,11 +72,7 @@ class EngineConfig:
     @classmethod
     def from_dict(cls, values: Mapping) -> "EngineConfig":
         """Build a config from a mapping; unknown keys are an error."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"unknown engine config key(s) {unknown}; known: {sorted(known)}")
-        return cls(**values)
+        return cls(**checked_fields(cls, values, what="engine config"))
 
     @property
     def physics_steps_per_tick(self) -> int:

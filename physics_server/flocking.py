@@ -32,9 +32,11 @@ inside L_ARRIVE of the target).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
+
+from swarm_common.strict_keys import checked_fields
 
 L_COH: float = 0.1
 """Cohesion length, arena units: a neighbour centre this far away gives |a_coh| = k_co."""
@@ -73,11 +75,7 @@ class FlockingGains:
     @classmethod
     def from_dict(cls, values: dict) -> "FlockingGains":
         """Build gains from a mapping; unknown keys are an error."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"unknown flocking gain(s) {unknown}; known: {sorted(known)}")
-        return cls(**values)
+        return cls(**checked_fields(cls, values, what="flocking gains"))
 
     def as_array(self) -> np.ndarray:
         """The four law gains (alignment, cohesion, separation, cruise) as float32 [..., 4]."""

@@ -6,9 +6,10 @@ multipliers paired with each; both are used by ``physics_server.pointmass_draws`
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 
 from physics_server.units import DT, EPISODE_STEPS
+from swarm_common.strict_keys import checked_fields
 
 LAYOUTS: tuple[str, ...] = ("flock", "mill", "split", "scatter")
 LAYOUT_GAIN_SCALES: dict[str, tuple[float, float, float, float, float]] = {
@@ -67,10 +68,7 @@ class PointMassConfig:
     @classmethod
     def from_dict(cls, values: dict) -> "PointMassConfig":
         """Build from a mapping (lists become tuples); unknown keys are an error."""
-        known = {f.name: f for f in fields(cls)}
-        unknown = sorted(set(values) - set(known))
-        if unknown:
-            raise ValueError(f"unknown PointMassConfig key(s) {unknown}; known: {sorted(known)}")
+        values = checked_fields(cls, values)
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
 
     def to_dict(self) -> dict:

@@ -26,7 +26,7 @@ def test_config_defaults_and_strictness():
     assert (cfg.hidden, cfg.latent, cfg.memory, cfg.n_tokens, cfg.token_dim, cfg.horizons) == (128, 64, 64, 17, 65, (2, 4))
     assert cfg.target_dim == 1105
     assert AgentConfig.from_dict(cfg.to_dict()) == cfg
-    with pytest.raises(ValueError, match="unknown AgentConfig keys: bogus"):
+    with pytest.raises(ValueError, match=r"unknown AgentConfig key\(s\): bogus "):
         AgentConfig.from_dict({"bogus": 1})
     with pytest.raises(ValueError):
         AgentConfig(horizons=(4, 2))

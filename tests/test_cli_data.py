@@ -57,7 +57,7 @@ def test_bad_flags_exit_2_with_one_line(capsys, args, fragment):
 @pytest.mark.parametrize("args, fragment", [
     (["--tasks", "dancing"], "unknown task 'dancing'"),
     (["--ring-graph", "hypercube"], "unknown graph 'hypercube'"),
-    (["--pointmass", "warp=9"], "unknown PointMassConfig field 'warp'"),
+    (["--pointmass", "warp=9"], "unknown PointMassConfig key(s): warp ("),
     (["--pointmass", "rejoin_prob=3"], "invalid PointMassConfig override"),
     (["--size-ood-sizes", "3", "--size-ood-episodes", "3"], "simulator rejects task=flocking, N=3"),
 ])

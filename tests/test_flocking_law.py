@@ -106,7 +106,7 @@ def test_terms_point_the_right_way():
 
 def test_gains_dict_rejects_unknown_keys_and_nominal_values():
     assert FlockingGains.from_dict({"cohesion": 0.2}).cohesion == 0.2
-    with pytest.raises(ValueError, match="unknown flocking gain"):
+    with pytest.raises(ValueError, match=r"unknown flocking gains key\(s\): coherence "):
         FlockingGains.from_dict({"cohesion": 0.2, "coherence": 1.0})
     np.testing.assert_allclose(NOMINAL_GAINS.as_array(), [0.9, 0.12, 1.8, 0.55], rtol=1e-6)
 

@@ -89,7 +89,7 @@ def test_stage1_loss_combines_with_lambda_two_and_zero_agreement():
     with pytest.raises(ValueError):
         stage1_loss("future-recon", z_hat=z_hat, target=r_target, e_hat=e_hat, e_future=e_future,
                     active_t=active_t, active_future=active_future)
-    with pytest.raises(ValueError, match="unknown ObjectiveConfig keys"):
+    with pytest.raises(ValueError, match=r"unknown ObjectiveConfig key\(s\): lambda "):
         ObjectiveConfig.from_dict({"lambda": 2})
     with_agreement = stage1_loss("cs-jepa", z_hat=z_hat, target=z_target, e_hat=e_hat, e_future=e_future,
                                  active_t=active_t, active_future=active_future,

@@ -13,6 +13,8 @@ import math
 from dataclasses import dataclass, fields
 from typing import Any, ClassVar, Union, get_args, get_origin, get_type_hints
 
+from swarm_common.strict_keys import checked_fields
+
 METHODS = ("cs-jepa", "future-recon")
 PRESETS = ("paper", "smoke")
 # How stage-1 training steps run float32 matmuls (training.precision): exactly, or on bfloat16
@@ -47,15 +49,7 @@ class _Base:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "_Base":
         """Build from a dict; unknown keys or wrongly typed values raise ``ConfigError``."""
-        if not isinstance(data, dict):
-            raise ConfigError(f"{cls.stage} config must be a mapping, got {type(data).__name__}")
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ConfigError(
-                f"unknown {cls.stage} config key(s): {', '.join(unknown)} "
-                f"(known: {', '.join(sorted(known))})"
-            )
+        data = checked_fields(cls, data, what=f"{cls.stage} config", error=ConfigError)
         hints = get_type_hints(cls)
         values = {name: _coerce(cls.stage, name, hints[name], value) for name, value in data.items()}
         cfg = cls(**values)

@@ -10,11 +10,12 @@ the shards' losses sum to the batch loss.
 """
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
 import torch
+
+from swarm_common.strict_keys import checked_fields
 
 METHODS = ("cs-jepa", "future-recon")
 
@@ -35,10 +36,7 @@ class ObjectiveConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "ObjectiveConfig":
         """Build from a dict; unknown keys are an error."""
-        unknown = sorted(set(data) - {f.name for f in dataclasses.fields(cls)})
-        if unknown:
-            raise ValueError(f"unknown ObjectiveConfig keys: {', '.join(unknown)}")
-        return cls(**data)
+        return cls(**checked_fields(cls, data))
 
 
 @dataclass(frozen=True)

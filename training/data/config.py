@@ -13,6 +13,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
+from swarm_common.strict_keys import checked_fields
+
 # Fixed split names of the label-efficiency family (docs/contracts.md).
 SPLIT_NAMES: tuple[str, ...] = ("train", "model_selection", "id_test", "ring", "mutual_knn", "size_ood")
 
@@ -149,13 +151,7 @@ class DataConfig:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "DataConfig":
         """Build and validate a config from a dict; unknown keys are a ConfigError."""
-        if not isinstance(data, Mapping):
-            raise ConfigError(f"config must be a mapping, got {type(data).__name__}")
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ConfigError(f"unknown DataConfig key(s): {', '.join(unknown)}")
-        kwargs: dict[str, Any] = dict(data)
+        kwargs: dict[str, Any] = checked_fields(cls, data, error=ConfigError)
         for key in ("tasks", "splits"):
             if key in kwargs and not isinstance(kwargs[key], (list, tuple)):
                 raise ConfigError(f"{key} must be a list, got {type(kwargs[key]).__name__}")
@@ -175,13 +171,8 @@ class DataConfig:
 def _split_from_dict(data: Any) -> SplitSpec:
     if isinstance(data, SplitSpec):
         return data
-    if not isinstance(data, Mapping):
-        raise ConfigError(f"each split must be a mapping, got {type(data).__name__}")
-    known = {f.name for f in dataclasses.fields(SplitSpec)}
-    unknown = sorted(set(data) - known)
-    if unknown:
-        raise ConfigError(f"unknown SplitSpec key(s): {', '.join(unknown)}")
-    missing = sorted(known - set(data))
+    data = checked_fields(SplitSpec, data, what="split", error=ConfigError)
+    missing = sorted({f.name for f in dataclasses.fields(SplitSpec)} - set(data))
     if missing:
         raise ConfigError(f"split is missing key(s): {', '.join(missing)}")
     if not isinstance(data["sizes"], (list, tuple)):

@@ -23,6 +23,7 @@ from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 
+from swarm_common.strict_keys import checked_fields
 from training.eval.alpha_selection import fit_ridge_per_quantity, fold_of, select_alphas
 from training.eval.budgets import LabelDraw, draw_label_subsets, union_of_draws
 from training.eval.endpoints import episode_endpoints, log_budget_weights
@@ -177,10 +178,7 @@ class EvalConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "EvalConfig":
         """Strict constructor: unknown keys are an ``EvalConfigError``."""
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise EvalConfigError(f"unknown eval config key(s): {', '.join(unknown)}")
+        data = checked_fields(cls, data, what="eval config", error=EvalConfigError)
         values = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
         return cls(**values)
 
