@@ -103,7 +103,7 @@ def test_config_dict_roundtrip_and_unknown_keys():
         DataConfig.from_dict({**cfg.to_dict(), "episode_lenght": 3})
     bad_split = {**cfg.to_dict(), "splits": [{"name": "train", "graph": "ring", "sizes": [6], "episodes": 3,
                                                "n": 1}]}
-    with pytest.raises(ConfigError, match="unknown SplitSpec key"):
+    with pytest.raises(ConfigError, match=r"unknown split key\(s\): n "):
         DataConfig.from_dict(bad_split)
 
 
@@ -111,7 +111,7 @@ def test_pointmass_overrides_are_checked():
     cfg = dataclasses.replace(smoke(), pointmass={"kick_episode_prob": 0, "layout_weights": [1, 0, 0, 0]})
     pm = resolve_pointmass_config(cfg)
     assert pm.kick_episode_prob == 0.0 and pm.layout_weights == (1, 0, 0, 0) and pm.steps == 40
-    with pytest.raises(ConfigError, match="unknown PointMassConfig field"):
+    with pytest.raises(ConfigError, match=r"unknown PointMassConfig key\(s\): warp "):
         resolve_pointmass_config(dataclasses.replace(smoke(), pointmass={"warp": 1}))
     with pytest.raises(ConfigError, match="wants a number"):
         resolve_pointmass_config(dataclasses.replace(smoke(), pointmass={"dt": "fast"}))

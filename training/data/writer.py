@@ -27,6 +27,7 @@ from typing import Any, Callable
 import numpy as np
 from tqdm import tqdm
 
+from swarm_common.strict_keys import checked_fields
 from training.data.config import ConfigError, DataConfig
 from training.data.destination import (  # noqa: F401  (DestinationError, check_destination: public here too)
     DestinationError,
@@ -62,9 +63,7 @@ def resolve_pointmass_config(cfg: DataConfig) -> Any:
     known = {f.name: f for f in dataclasses.fields(PointMassConfig)}
     default = PointMassConfig()
     overrides: dict[str, Any] = {"steps": cfg.steps, _noise_field(known): float(cfg.process_noise)}
-    for key, value in cfg.pointmass.items():
-        if key not in known:
-            raise ConfigError(f"unknown PointMassConfig field {key!r} (known: {', '.join(sorted(known))})")
+    for key, value in checked_fields(PointMassConfig, cfg.pointmass, error=ConfigError).items():
         overrides[key] = _coerce_like(key, value, getattr(default, key))
     try:
         return dataclasses.replace(default, **overrides)
