@@ -47,7 +47,7 @@ def test_change_and_improvements_are_per_seed_differences_of_the_two_results(coh
     assert e["change"]["deltas"] == pytest.approx((contrast["other"] - contrast["base"]).tolist(), abs=0)
     assert e["cs-jepa improvement"]["deltas"] == pytest.approx((auc(base, "cs-jepa") - auc(other, "cs-jepa")).tolist(),
                                                                abs=0)
-    # alpha = 10 lowers both methods' error in every seed (README, "Probe regularisation").
+    # alpha = 10 lowers both methods' error in every seed (results/REPORT.md, section 3).
     assert e["cs-jepa improvement"]["n_favourable"] == e["future-recon improvement"]["n_favourable"] == 4
     assert e["change"]["n_seeds"] == 4 and e["change"]["p_value"] >= 2 / 2**4  # the exact test's floor
     assert result["notes"] == []
