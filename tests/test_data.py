@@ -151,8 +151,7 @@ def test_different_seed_gives_different_data(smoke_dir, tmp_path):
 
 def test_manifest_records_config_seeds_and_file_hashes(smoke_dir):
     ds = open_dataset(smoke_dir)
-    raw = (smoke_dir / "manifest.json").read_bytes()
-    assert ds.manifest_sha256 == hashlib.sha256(raw).hexdigest()
+    assert ds.manifest_sha256 == ds.manifest["content_sha256"]  # identity: the data's content hash
     assert DataConfig.from_dict(ds.manifest["config"]) == smoke()
     assert ds.manifest["pointmass_config"]["steps"] == 40
     listed = set(ds.manifest["files"])

@@ -25,6 +25,7 @@ from training.data.manifest import (
     EpisodeMeta,
     file_path,
 )
+from training.data.identity import CONTENT_KEY, content_sha256, dataset_identity
 
 
 class DatasetError(Exception):
@@ -124,7 +125,7 @@ class Dataset:
     def __init__(self, root: Path, manifest: dict[str, Any], manifest_sha256: str):
         self.root = root
         self.manifest = manifest
-        self.manifest_sha256 = manifest_sha256
+        self.manifest_sha256 = manifest_sha256  # the dataset's identity (training/data/identity.py)
         self._entries = {s["name"]: s for s in manifest["splits"]}
         self._splits: dict[str, Split] = {}
 
@@ -147,9 +148,9 @@ class Dataset:
     def check_manifest(self) -> None:
         """Check the manifest against its own ``config``; DatasetError (one line) on a mismatch.
 
-        File hashes (``verify``) cannot catch an edited manifest, whose sha256 is the dataset's
-        identity: the splits, groups, episode seeds and file shapes it lists must be exactly what
-        ``plan_splits(config)`` derives, so an edited config (seed, steps, sizes, ...) or episode
+        File hashes (``verify``) cannot catch an edited manifest, whose content hash is the
+        dataset's identity: the splits, groups, episode seeds and file shapes it lists must be
+        exactly what ``plan_splits(config)`` derives, so an edited config (seed, steps, sizes, ...) or episode
         entry is refused. Fields not derived from the config (pointmass_config, provenance) are
         not covered. Cheap: no data file is read.
         """
@@ -223,7 +224,10 @@ def open_dataset(path: str | os.PathLike) -> Dataset:
     if version != FORMAT_VERSION:
         raise DatasetError(f"{manifest_path}: format version {version!r} is not supported (this reader reads {FORMAT_VERSION})")
     _check_structure(root, manifest)
-    return Dataset(root, manifest, hashlib.sha256(raw).hexdigest())
+    if CONTENT_KEY in manifest and manifest[CONTENT_KEY] != content_sha256(manifest):
+        raise DatasetError(f"{manifest_path}: {CONTENT_KEY} does not match the files and splits it lists; "
+                           "the manifest was edited")
+    return Dataset(root, manifest, dataset_identity(manifest, raw))
 
 
 # What the reader indexes in each manifest record, and the type it needs there. A manifest of the

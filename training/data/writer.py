@@ -19,6 +19,7 @@ import hashlib
 import json
 import os
 import shutil
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -36,6 +37,7 @@ from training.data.destination import (  # noqa: F401  (DestinationError, check_
     remove_stale_temporaries,
     temporary_prefix,
 )
+from training.data.identity import CONTENT_KEY, content_sha256
 from training.data.manifest import (
     EPISODE_FIELDS,
     FORMAT_NAME,
@@ -215,11 +217,13 @@ def _generate_into(tmp: Path, cfg: DataConfig, pm_cfg: Any, plan: dict[str, list
         "pointmass_config": _jsonable(dataclasses.asdict(pm_cfg)),
         "quantity_names": _quantity_names(),
         "provenance": _provenance(),
+        CONTENT_KEY: None,  # filled in below, once the splits and files are known
         "fields": {name: {"dtype": dt, "shape": ["E", *shape]} for name, (dt, shape) in EPISODE_FIELDS.items()},
         "seed_derivation": SEED_DERIVATION,
         "splits": splits_meta,
         "files": files,
     }
+    manifest[CONTENT_KEY] = content_sha256(manifest)
     text = json.dumps(manifest, indent=1, allow_nan=False) + "\n"
     _write_bytes(tmp / MANIFEST_NAME, text.encode("utf-8"))
     # Everything must be on disk before the rename publishes it. One sync() instead of an fsync
@@ -287,24 +291,36 @@ def sha256_file(path: Path) -> str:
 
 
 def _provenance() -> dict[str, str]:
-    """What produced the data besides the config: versions and a hash of the simulator source.
+    """Which code wrote the data: package and numpy versions, and the git commit of a checkout.
 
-    Deterministic for a given checkout, so it keeps same-seed runs byte-identical, yet a changed
-    simulator shows up as a changed manifest (and manifest sha256).
+    Informational only: the dataset's identity is its content hash (training/data/identity.py),
+    so editing the code without changing the data changes nothing that runs compare.
     """
     from importlib import metadata
 
-    import physics_server
-
-    digest = hashlib.sha256()
-    package_root = Path(physics_server.__file__).parent
-    for source in sorted(package_root.rglob("*.py")):
-        digest.update(source.relative_to(package_root).as_posix().encode() + b"\0" + source.read_bytes() + b"\0")
     try:
         version = metadata.version("csjepa-swarm")
     except metadata.PackageNotFoundError:
         version = "unknown"
-    return {"csjepa_swarm": version, "numpy": np.__version__, "physics_server_sha256": digest.hexdigest()}
+    provenance = {"csjepa_swarm": version, "numpy": np.__version__}
+    commit = _git_commit()
+    if commit is not None:
+        provenance["git_commit"] = commit
+    return provenance
+
+
+def _git_commit() -> str | None:
+    """HEAD's commit of the checkout this package runs from (None if installed elsewhere, or no git)."""
+    checkout = Path(__file__).resolve().parents[2]
+    if not (checkout / ".git").exists() or not (checkout / "pyproject.toml").is_file():
+        return None
+    try:
+        done = subprocess.run(["git", "-C", str(checkout), "rev-parse", "HEAD"], capture_output=True,
+                              text=True, timeout=10, check=False)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    commit = done.stdout.strip()
+    return commit if done.returncode == 0 and len(commit) == 40 else None
 
 
 def _quantity_names() -> list[str]:
