@@ -1,17 +1,32 @@
-"""The committed replication cohort stays reproducible: its data regenerates from this checkout."""
+"""The committed replication cohort stays reproducible: its data regenerates from this checkout.
+
+What is compared is the data (its content hash), never the simulator's source bytes: a comment
+edit in physics_server passes here, a change in what it simulates fails."""
+import hashlib
 import json
 from pathlib import Path
 
-from training.data.writer import _provenance
+from training.data import open_dataset, paper
+from training.data.identity import CONTENT_KEY, LEGACY_IDENTITIES, content_sha256
+from training.data.writer import write_dataset
 
 MANIFEST = Path(__file__).resolve().parents[1] / "results" / "replication" / "data_manifest.json"
 
 
-def test_simulator_source_matches_the_committed_cohort():
-    # The dataset manifest hashes every physics_server/*.py file; a different hash means
-    # `swarm-data --preset paper --seed 0` no longer regenerates the cohort's data, and evaluation
-    # would refuse the committed runs. Change the simulator only together with a new cohort.
-    committed = json.loads(MANIFEST.read_text())["provenance"]["physics_server_sha256"]
-    assert _provenance()["physics_server_sha256"] == committed, (
-        "physics_server/ changed: the replication cohort in results/replication can no longer be "
-        "continued or re-evaluated from regenerated data (see results/replication/COMMANDS.md)")
+def test_the_committed_manifest_is_the_legacy_identity_of_its_content():
+    # Its sha256 is what every committed run and evaluation records as dataset_manifest_sha256.
+    committed = MANIFEST.read_bytes()
+    assert LEGACY_IDENTITIES[content_sha256(json.loads(committed))] == hashlib.sha256(committed).hexdigest()
+
+
+def test_the_paper_dataset_regenerates_the_committed_cohorts_data(tmp_path):
+    manifest = write_dataset(paper(), tmp_path / "data", progress=False)
+    committed = MANIFEST.read_bytes()
+    assert manifest[CONTENT_KEY] == content_sha256(json.loads(committed)), (
+        "`swarm-data --preset paper --seed 0` no longer regenerates the data of the replication cohort in "
+        "results/replication: its runs can no longer be continued or re-evaluated (see COMMANDS.md)")
+    assert open_dataset(tmp_path / "data").manifest_sha256 == hashlib.sha256(committed).hexdigest()
+    # Byte for byte the committed manifest, but for the informational provenance and the content hash.
+    legacy = {key: value for key, value in manifest.items() if key != CONTENT_KEY}
+    legacy["provenance"] = json.loads(committed)["provenance"]
+    assert (json.dumps(legacy, indent=1, allow_nan=False) + "\n").encode() == committed
