@@ -20,7 +20,6 @@ Files: ``RUN/stage0.pt`` (kind "stage0": context + target encoder, from the last
 from __future__ import annotations
 
 import copy
-import json
 import math
 import time
 from dataclasses import dataclass
@@ -32,29 +31,14 @@ import torch
 from torch import nn
 
 from agents import Agent, AgentConfig, unroll_window_embedded
-from training.checkpointing import (
-    atomic_save,
-    atomic_write_text,
-    capture_rng_state,
-    seed_global_rngs,
-    warn_on_thread_change,
-    check_finite_loss,
-    check_resume_compatible,
-    guard_run_outputs,
-    kill_point,
-    load_resume_state,
-    prepare_run_dir,
-    restore_training_state,
-    train_pass,
-    write_log,
-)
+from training.checkpointing import atomic_save, check_finite_loss
 from training.collapse import collapse_metrics, ema_update, variance_hinge
-from training.config import ConfigError, Stage0Config, Stage1Config, config_to_dict
+from training.config import Stage0Config, config_to_dict
 from training.heads import MeanTargetHead
 from training.objectives import mean_target_loss
-from training.selection import evaluate_split_loss
-from training.vector_math import warm_up_vector_math
-from training.windows import WindowSet, build_window_set, split_episodes, window_end_frames
+from training.resumable_trainer import ResumableTrainer, RunFiles
+from training.selection import SelectionState, evaluate_split_loss
+from training.windows import WindowSet, build_window_set, split_episodes
 
 STAGE0_FILE, RESUME_FILE, LOG_FILE, CONFIG_FILE = "stage0.pt", "stage0_last.pt", "stage0_log.jsonl", "stage0_config.json"
 _COLLAPSE_ROWS = 20_000  # active robot-frames of the selection split used for the collapse metric
@@ -146,121 +130,101 @@ def _collapse_record(model: Stage0Model, windows: WindowSet) -> dict[str, float]
             "target_std": target["std_mean"], "target_effective_rank": target["effective_rank"]}
 
 
-def check_split_windows(dataset, cfg: Stage0Config | Stage1Config) -> None:
-    """Refuse up front a dataset / config that leaves ``train`` or ``model_selection`` without windows.
+class Stage0Trainer(ResumableTrainer):
+    """Stage 0 in the shared run skeleton: EMA target update per step, collapse metrics per epoch,
+    the last epoch exported (no model selection)."""
 
-    Both splits must exist (DatasetError otherwise) and hold at least one window of
-    ``cfg.context`` frames + ``max(cfg.horizons)``; zero windows would only fail after the run
-    folder is written. Cheap: episodes are memory-mapped, nothing is computed."""
-    horizon = max(cfg.horizons)
-    for name, limit in (("train", cfg.max_train_episodes), ("model_selection", cfg.max_selection_episodes)):
-        frames = [episode.n_steps for episode in split_episodes(dataset.split(name), limit)]
-        if not frames:
-            raise ConfigError(f"split {name} of {dataset.root} has no episodes; nothing to train on")
-        if sum(len(window_end_frames(t, cfg.context, horizon)) for t in frames) == 0:
-            raise ConfigError(
-                f"no {name} windows: context {cfg.context} + horizon {horizon} needs episodes of at least "
-                f"{cfg.context + horizon} frames, but the {name} episodes of {dataset.root} have {max(frames)}"
-            )
+    files = RunFiles(resume=RESUME_FILE, log=LOG_FILE, config=CONFIG_FILE, deployed=STAGE0_FILE,
+                     outputs=(STAGE0_FILE, LOG_FILE, CONFIG_FILE))
+    resume_kind = "stage0-epoch"
+    progress_label = "stage0"
+
+    def __init__(self, cfg: Stage0Config, dataset, out_dir: str | Path, *, progress: bool,
+                 agent_cfg: AgentConfig) -> None:
+        super().__init__(cfg, dataset, out_dir, progress=progress)
+        self.agent_cfg = agent_cfg
+
+    def run_identity(self) -> dict[str, Any]:
+        return {"config": config_to_dict(self.cfg), "dataset_manifest_sha256": self.manifest_sha256,
+                "agent_config": self.agent_cfg.to_dict()}
+
+    def identity(self) -> dict[str, Any]:
+        return {**config_to_dict(self.cfg), "agent_config": self.agent_cfg.to_dict()}
+
+    def config_record(self) -> dict[str, Any]:
+        return self.run_identity()
+
+    def build(self) -> tuple[Stage0Model, torch.optim.Optimizer]:
+        model = Stage0Model(self.agent_cfg, self.cfg.seed)
+        return model, torch.optim.Adam(model.online_parameters(), lr=self.cfg.lr, weight_decay=self.cfg.weight_decay)
+
+    def build_windows(self) -> tuple[WindowSet, WindowSet]:
+        cfg = self.cfg
+        train = build_window_set(split_episodes(self.dataset.split("train"), cfg.max_train_episodes),
+                                 _observations, cfg.context, cfg.horizons)
+        select = build_window_set(split_episodes(self.dataset.split("model_selection"), cfg.max_selection_episodes),
+                                  _observations, cfg.context, cfg.horizons)
+        self.steps_per_epoch = len(train.batches(cfg.batch_size, cfg.seed, 0))  # the EMA schedule's step count
+        return train, select
+
+    def train_step(self, epoch: int, index: int, n_robots: int, ids: np.ndarray) -> dict[str, float]:
+        cfg, model, optimizer = self.cfg, self.model, self.optimizer
+        losses = batch_losses(model, self.train_windows, n_robots, ids, cfg)
+        check_finite_loss(float(losses["total"].detach()), epoch, f"train batch {index}")
+        optimizer.zero_grad(set_to_none=True)
+        losses["total"].backward()
+        nn.utils.clip_grad_norm_(model.online_parameters(), cfg.grad_clip)
+        optimizer.step()
+        ema_update(model.target_encoder, model.agent.encoder,
+                   ema_decay_at(cfg, epoch * self.steps_per_epoch + index + 1, self.steps_per_epoch * cfg.epochs))
+        return {name: float(value.detach()) for name, value in losses.items()}
+
+    def selection_pass(self) -> dict[str, float]:
+        select = self.select_windows
+        return evaluate_split_loss(lambda n, ids: batch_losses(self.model, select, n, ids, self.cfg),
+                                   select.ordered_batches(self.cfg.batch_size))
+
+    def epoch_record(self, epoch: int, train_means: dict[str, float],
+                     selection: dict[str, float]) -> dict[str, Any]:
+        return {
+            "train_loss": train_means["total"],
+            "train_mean_target": train_means["mean_target"],
+            "train_variance_hinge": train_means["variance"],
+            "train_covariance": train_means["covariance"],
+            "selection_loss": selection["total"],
+            "selection_mean_target": selection["mean_target"],
+            **_collapse_record(self.model, self.select_windows),
+        }
+
+    def export(self, records: list[dict[str, Any]], selection: SelectionState | None) -> None:
+        atomic_save({
+            "kind": "stage0",
+            "config": config_to_dict(self.cfg),
+            "dataset_manifest_sha256": self.manifest_sha256,
+            "agent_config": self.agent_cfg.to_dict(),
+            "epoch": self.cfg.epochs - 1,
+            "collapse": {k: v for k, v in records[-1].items() if "std" in k or "rank" in k},
+            "state": {"context_encoder": self.model.agent.encoder.state_dict(),
+                      "target_encoder": self.model.target_encoder.state_dict()},
+        }, self.path(STAGE0_FILE))
 
 
 def train_stage0(cfg: Stage0Config, dataset, out_dir: str | Path, *, progress: bool = True,
                  agent_cfg: AgentConfig | None = None) -> Stage0Result:
     """Train (or resume, or confirm finished) stage 0 into ``out_dir``/stage0.pt."""
-    run = Path(out_dir)
     agent_cfg = agent_cfg or AgentConfig(horizons=tuple(cfg.horizons))
-    sha = dataset.manifest_sha256
-    identity = {**config_to_dict(cfg), "agent_config": agent_cfg.to_dict()}
-    final_path, last_path = run / STAGE0_FILE, run / RESUME_FILE
-    guard_run_outputs(run, (STAGE0_FILE, LOG_FILE, CONFIG_FILE), RESUME_FILE, CONFIG_FILE,
-                      {"config": config_to_dict(cfg), "dataset_manifest_sha256": sha,
-                       "agent_config": agent_cfg.to_dict()})
-    resume = load_resume_state(last_path, "stage0-epoch") if last_path.exists() else None
-    if resume is not None:
-        check_resume_compatible(resume, identity, sha, last_path)
-        if resume["epoch"] + 1 >= cfg.epochs and final_path.exists():
-            return Stage0Result(run, final_path, 0, f"{run}: stage 0 already finished ({cfg.epochs} epochs); "
-                                                     f"nothing to do -> {final_path}")
-    check_split_windows(dataset, cfg)
-    warm_up_vector_math()  # before any multi-threaded op: bitwise-repeatable runs
-    seed_global_rngs(cfg.seed)
-    model = Stage0Model(agent_cfg, cfg.seed)
-    optimizer = torch.optim.Adam(model.online_parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    records: list[dict[str, Any]] = []
-    start_epoch = 0
-    if resume is not None:
-        restore_training_state(model, optimizer, resume, last_path)
-        records, start_epoch = list(resume["log"]), int(resume["epoch"]) + 1
-        warn_on_thread_change(resume, last_path)
-    prepare_run_dir(run)
-    atomic_write_text(json.dumps({"config": config_to_dict(cfg), "dataset_manifest_sha256": sha,
-                                  "agent_config": agent_cfg.to_dict()}, indent=2) + "\n", run / CONFIG_FILE)
-    write_log(run / LOG_FILE, records)
-
-    started = time.perf_counter()
-    train = build_window_set(split_episodes(dataset.split("train"), cfg.max_train_episodes), _observations,
-                             cfg.context, cfg.horizons)
-    select = build_window_set(split_episodes(dataset.split("model_selection"), cfg.max_selection_episodes),
-                              _observations, cfg.context, cfg.horizons)
-    steps_per_epoch = len(train.batches(cfg.batch_size, cfg.seed, 0))
-    total_steps = steps_per_epoch * cfg.epochs
-    kill_at = kill_point()
-    for epoch in range(start_epoch, cfg.epochs):
-        t0 = time.perf_counter()
-        model.train()
-
-        def train_step(index: int, n_robots: int, ids: np.ndarray) -> dict[str, float]:
-            losses = batch_losses(model, train, n_robots, ids, cfg)
-            check_finite_loss(float(losses["total"].detach()), epoch, f"train batch {index}")
-            optimizer.zero_grad(set_to_none=True)
-            losses["total"].backward()
-            nn.utils.clip_grad_norm_(model.online_parameters(), cfg.grad_clip)
-            optimizer.step()
-            ema_update(model.target_encoder, model.agent.encoder,
-                       ema_decay_at(cfg, epoch * steps_per_epoch + index + 1, total_steps))
-            return {name: float(value.detach()) for name, value in losses.items()}
-
-        sums = train_pass(train.batches(cfg.batch_size, cfg.seed, epoch), train_step, epoch=epoch, kill_at=kill_at,
-                          description=f"stage0 epoch {epoch + 1}/{cfg.epochs}", progress=progress)
-        model.eval()
-        sel = evaluate_split_loss(lambda n, ids: batch_losses(model, select, n, ids, cfg),
-                                  select.ordered_batches(cfg.batch_size))
-        check_finite_loss(sel["total"], epoch, "model-selection loss")
-        records.append({
-            "epoch": epoch,
-            "train_loss": sums["total"] / train.n_windows,
-            "train_mean_target": sums["mean_target"] / train.n_windows,
-            "train_variance_hinge": sums["variance"] / train.n_windows,
-            "train_covariance": sums["covariance"] / train.n_windows,
-            "selection_loss": sel["total"],
-            "selection_mean_target": sel["mean_target"],
-            **_collapse_record(model, select),
-            "windows": train.n_windows,
-            "threads": torch.get_num_threads(),
-            "seconds": round(time.perf_counter() - t0, 3),
-        })
-        atomic_save({"kind": "stage0-epoch", "config": identity, "dataset_manifest_sha256": sha, "epoch": epoch,
-                     "state": {"model": model.state_dict(), "optimizer": optimizer.state_dict()},
-                     "log": records, "rng": capture_rng_state(), "threads": torch.get_num_threads()}, last_path)
-        write_log(run / LOG_FILE, records)
-
-    atomic_save({
-        "kind": "stage0",
-        "config": config_to_dict(cfg),
-        "dataset_manifest_sha256": sha,
-        "agent_config": agent_cfg.to_dict(),
-        "epoch": cfg.epochs - 1,
-        "collapse": {k: v for k, v in records[-1].items() if "std" in k or "rank" in k},
-        "state": {"context_encoder": model.agent.encoder.state_dict(),
-                  "target_encoder": model.target_encoder.state_dict()},
-    }, final_path)
-    last = records[-1]
-    summary = (f"{run}: stage0 seed {cfg.seed}: {cfg.epochs - start_epoch} epoch(s) run, final train loss "
+    outcome = Stage0Trainer(cfg, dataset, out_dir, progress=progress, agent_cfg=agent_cfg).run()
+    run, final_path = outcome.run_dir, outcome.run_dir / STAGE0_FILE
+    if outcome.already_finished:
+        return Stage0Result(run, final_path, 0, f"{run}: stage 0 already finished ({cfg.epochs} epochs); "
+                                                 f"nothing to do -> {final_path}")
+    last = outcome.records[-1]
+    summary = (f"{run}: stage0 seed {cfg.seed}: {outcome.epochs_run} epoch(s) run, final train loss "
                f"{last['train_loss']:.5f}, selection loss {last['selection_loss']:.5f}, online std "
                f"{last['online_std']:.3f}, effective rank {last['online_effective_rank']:.1f}/"
-               f"{agent_cfg.latent}, {time.perf_counter() - started:.1f}s -> {final_path}")
-    return Stage0Result(run, final_path, cfg.epochs - start_epoch, summary)
+               f"{agent_cfg.latent}, {time.perf_counter() - outcome.started:.1f}s -> {final_path}")
+    return Stage0Result(run, final_path, outcome.epochs_run, summary)
 
 
-__all__ = ["Stage0Model", "Stage0Result", "train_stage0", "check_split_windows", "ema_decay_at", "batch_losses",
+__all__ = ["Stage0Model", "Stage0Result", "Stage0Trainer", "train_stage0", "ema_decay_at", "batch_losses",
            "covariance_penalty", "STAGE0_FILE", "RESUME_FILE", "LOG_FILE", "CONFIG_FILE"]

@@ -16,12 +16,12 @@ Run layout (docs/contracts.md): ``RUN/last.pt`` (resume state after every comple
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ContextManager, Iterator
 
 import numpy as np
 import torch
@@ -33,22 +33,10 @@ from agents.encoder import LocalEncoder
 from training.checkpointing import (
     CheckpointError,
     atomic_save,
-    atomic_write_text,
-    capture_rng_state,
-    seed_global_rngs,
-    warn_on_thread_change,
     check_finite_loss,
-    check_resume_compatible,
-    guard_run_outputs,
     file_sha256,
-    kill_point,
     load_checkpoint,
-    load_resume_state,
     one_line,
-    prepare_run_dir,
-    restore_training_state,
-    train_pass,
-    write_log,
 )
 from training.config import ConfigError, Stage1Config, config_to_dict
 from training.heads import AnchorHead, RawDecoder
@@ -56,10 +44,9 @@ from training.fused_target_loss import fused_target_loss
 from training.data_parallel import ShardedBatches
 from training.precision import check_matmul_precision, matmul_precision
 from training.objectives import LossNormalisers, ObjectiveConfig, anchor_loss, loss_normalisers, stage1_loss
+from training.resumable_trainer import ResumableTrainer, RunFiles
 from training.selection import SelectionState, evaluate_split_loss
-from training.stage0 import check_split_windows
 from training.tokenizer import raw_field, tokenize
-from training.vector_math import warm_up_vector_math
 from training.windows import WindowSet, build_window_set, split_episodes
 
 
@@ -206,166 +193,152 @@ def batch_gradients(model: Stage1Model, windows: WindowSet, n_robots: int, ids: 
         ids, model.trainable_parameters())
 
 
-def _identity(cfg: Stage1Config, stage0_sha: str) -> dict[str, Any]:
-    """What must match to resume: the resolved config and the stage-0 checkpoint bytes."""
-    return {**config_to_dict(cfg), "stage0_sha256": stage0_sha}
+class Stage1Trainer(ResumableTrainer):
+    """Stage 1 in the shared run skeleton: frozen stage-0 encoders, data-parallel batches, the
+    epoch of the lowest model-selection loss kept in best.pt and exported to deploy.pt."""
 
+    files = RunFiles(resume="last.pt", log="log.jsonl", config="config.json", deployed="deploy.pt",
+                     outputs=("config.json", "log.jsonl", "best.pt", "deploy.pt"))
+    resume_kind = "stage1-epoch"
+    keeps_best = True
+    later_fields = {"matmul_precision": "float32"}  # added after runs were already written
 
-# Config fields added after runs were already written, with the value those runs had implicitly.
-_LATER_FIELDS = {"matmul_precision": "float32"}
+    def __init__(self, cfg: Stage1Config, dataset, stage0_path: str | Path, out_dir: str | Path, *,
+                 progress: bool, workers: int | None) -> None:
+        super().__init__(cfg, dataset, out_dir, progress=progress)
+        check_matmul_precision(cfg.matmul_precision)  # before anything is read or written
+        self.stage0_path, self.workers = stage0_path, workers
+        self.stage0 = load_stage0(stage0_path)
+        self.stage0_sha256 = file_sha256(stage0_path)
+        # The frozen encoder and the targets come from stage 0, trained on this dataset's train split;
+        # a stage 0 of other data would silently pair its encoder with another dataset's windows.
+        if self.stage0.get("dataset_manifest_sha256") != self.manifest_sha256:
+            raise CheckpointError(
+                f"{stage0_path} was trained on dataset {str(self.stage0.get('dataset_manifest_sha256'))[:12]}..., "
+                f"not {self.manifest_sha256[:12]}... (--data {dataset.root}); train stage 0 on this dataset"
+            )
+        self.objective = ObjectiveConfig(anchor_weight=cfg.anchor_weight, agreement_weight=cfg.agreement_weight)
 
+    @property
+    def progress_label(self) -> str:
+        return f"stage1 {self.cfg.method} s{self.cfg.seed}"
 
-def _with_later_defaults(resume: dict[str, Any]) -> dict[str, Any]:
-    """``resume`` whose saved identity lacks a later field reads as that field's old value, so a
-    run from before the field existed resumes (or is confirmed finished) as before."""
-    saved = resume.get("config")
-    if not isinstance(saved, dict):
-        return resume
-    return {**resume, "config": {**_LATER_FIELDS, **saved}}
+    def identity(self) -> dict[str, Any]:
+        """What must match to resume: the resolved config and the stage-0 checkpoint bytes."""
+        return {**config_to_dict(self.cfg), "stage0_sha256": self.stage0_sha256}
+
+    def run_identity(self) -> dict[str, Any]:
+        return {"config": config_to_dict(self.cfg), "dataset_manifest_sha256": self.manifest_sha256,
+                "stage0_sha256": self.stage0_sha256}
+
+    def check_inputs(self) -> None:
+        self.agent_cfg = _stage0_agent_config(self.stage0, self.stage0_path)
+        if tuple(self.cfg.horizons) != tuple(self.agent_cfg.horizons):
+            raise ConfigError(f"horizons {list(self.cfg.horizons)} differ from the stage-0 agent's "
+                              f"{list(self.agent_cfg.horizons)}")
+
+    def build(self) -> tuple[Stage1Model, torch.optim.Optimizer]:
+        cfg = self.cfg
+        model = Stage1Model(self.agent_cfg, cfg.method, cfg.seed)
+        self.target_encoder = LocalEncoder(self.agent_cfg)
+        _load_stage0_encoders(model, self.target_encoder, self.stage0, self.stage0_path)
+        self.target_encoder.requires_grad_(False)
+        self.initial_sha = shared_state_sha256(model)  # before a resume overwrites the weights
+        return model, torch.optim.Adam(model.trainable_parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay_at(0))
+
+    def config_record(self) -> dict[str, Any]:
+        return {"config": config_to_dict(self.cfg), "dataset_manifest_sha256": self.manifest_sha256,
+                "stage0": str(self.stage0_path), "stage0_sha256": self.stage0_sha256,
+                "agent_config": self.agent_cfg.to_dict(), "initial_shared_state_sha256": self.initial_sha}
+
+    def build_windows(self) -> tuple[WindowSet, WindowSet]:
+        cfg = self.cfg
+        compute = _episode_arrays(self.model.agent.encoder, self.target_encoder, cfg.method)
+        train = build_window_set(split_episodes(self.dataset.split("train"), cfg.max_train_episodes), compute,
+                                 cfg.context, cfg.horizons)
+        select = build_window_set(split_episodes(self.dataset.split("model_selection"), cfg.max_selection_episodes),
+                                  compute, cfg.context, cfg.horizons)
+        return train, select
+
+    @contextlib.contextmanager
+    def epoch_loop(self) -> Iterator[None]:
+        # Training batches run as data-parallel shards, one per torch thread (training.data_parallel).
+        with ShardedBatches(self.workers or torch.get_num_threads()) as self.shards:
+            yield
+
+    def training_context(self) -> ContextManager[Any]:
+        return matmul_precision(self.cfg.matmul_precision)  # training steps only; selection stays float32
+
+    def begin_epoch(self, epoch: int) -> None:
+        for group in self.optimizer.param_groups:
+            group["weight_decay"] = self.cfg.weight_decay_at(epoch)
+
+    def train_step(self, epoch: int, index: int, n_robots: int, ids: np.ndarray) -> dict[str, float]:
+        losses = batch_gradients(self.model, self.train_windows, n_robots, ids, self.objective, self.shards)
+        check_finite_loss(losses["total"], epoch, f"train batch {index}")
+        nn.utils.clip_grad_norm_(self.model.trainable_parameters(), self.cfg.grad_clip)
+        self.optimizer.step()
+        return losses
+
+    def selection_pass(self) -> dict[str, float]:
+        select = self.select_windows
+        return evaluate_split_loss(lambda n, ids: batch_losses(self.model, select, n, ids, self.objective),
+                                   select.ordered_batches(self.cfg.batch_size))
+
+    def epoch_record(self, epoch: int, train_means: dict[str, float],
+                     selection: dict[str, float]) -> dict[str, Any]:
+        """Train losses (window-weighted epoch means), model-selection losses, the schedule's values."""
+        cfg, group = self.cfg, self.optimizer.param_groups[0]
+        component = "L_CS" if cfg.method == "cs-jepa" else "L_FR"
+        return {
+            "method": cfg.method,
+            "seed": cfg.seed,
+            "train_loss": train_means["total"],
+            f"train_{component}": train_means["target"],
+            "train_L_anchor": train_means["anchor"],
+            "selection_loss": selection["total"],
+            f"selection_{component}": selection["target"],
+            "selection_L_anchor": selection["anchor"],
+            "weight_decay": group["weight_decay"],
+            "lr": group["lr"],
+        }
+
+    def save_best(self, epoch: int, record: dict[str, Any]) -> None:
+        atomic_save({"kind": "stage1", "config": config_to_dict(self.cfg), "dataset_manifest_sha256": self.manifest_sha256,
+                     "stage0_sha256": self.stage0_sha256, "agent_config": self.agent_cfg.to_dict(),
+                     "epoch": epoch, "selection_loss": record["selection_loss"],
+                     "state": {"model": self.model.state_dict()}}, self.path("best.pt"))
+
+    def export(self, records: list[dict[str, Any]], selection: SelectionState | None) -> None:
+        """Write RUN/deploy.pt: the deployed parameters of the selected epoch."""
+        cfg = self.cfg
+        best = load_checkpoint(self.path("best.pt"), "stage1")
+        model = Stage1Model(self.agent_cfg, cfg.method, cfg.seed)
+        model.load_state_dict(best["state"]["model"])
+        model.agent.export(self.path("deploy.pt"), {
+            "method": cfg.method, "seed": cfg.seed, "epoch": int(best["epoch"]),
+            "selection_loss": float(best["selection_loss"]), "dataset_manifest_sha256": self.manifest_sha256,
+            "stage0_sha256": self.stage0_sha256,
+            "training_config": config_to_dict(cfg)})  # the resolved config, as in every checkpoint
 
 
 def train_stage1(cfg: Stage1Config, dataset, stage0_path: str | Path, out_dir: str | Path,
                  *, progress: bool = True, workers: int | None = None) -> Stage1Result:
     """Train (or resume, or confirm finished) one stage-1 run into ``out_dir``. Every batch runs as
     ``workers`` data-parallel shards (``training.data_parallel``; default: torch's thread count)."""
-    run = Path(out_dir)
-    check_matmul_precision(cfg.matmul_precision)  # before anything is read or written
-    stage0 = load_stage0(stage0_path)
-    identity = _identity(cfg, file_sha256(stage0_path))
-    sha = dataset.manifest_sha256
-    # The frozen encoder and the targets come from stage 0, trained on this dataset's train split;
-    # a stage 0 of other data would silently pair its encoder with another dataset's windows.
-    if stage0.get("dataset_manifest_sha256") != sha:
-        raise CheckpointError(
-            f"{stage0_path} was trained on dataset {str(stage0.get('dataset_manifest_sha256'))[:12]}..., not "
-            f"{sha[:12]}... (--data {dataset.root}); train stage 0 on this dataset"
-        )
-    last_path, best_path, deploy_path = run / "last.pt", run / "best.pt", run / "deploy.pt"
-    guard_run_outputs(run, ("config.json", "log.jsonl", "best.pt", "deploy.pt"), "last.pt", "config.json",
-                      {"config": config_to_dict(cfg), "dataset_manifest_sha256": sha,
-                       "stage0_sha256": identity["stage0_sha256"]})
-    resume = load_resume_state(last_path, "stage1-epoch") if last_path.exists() else None
-    selection = SelectionState()
-    if resume is not None:
-        check_resume_compatible(_with_later_defaults(resume), identity, sha, last_path)
-        try:
-            selection = sel = SelectionState.from_dict(resume["selection"])
-        except (KeyError, TypeError, ValueError):
-            raise CheckpointError(f"{last_path} is a damaged stage1-epoch checkpoint (no selection state); "
-                                  f"use a new --out") from None
-        if resume["epoch"] + 1 >= cfg.epochs and deploy_path.is_file():
-            return Stage1Result(run, sel.best_epoch, sel.best_loss, 0,
-                                f"{run}: already finished ({cfg.epochs} epochs, selected epoch "
-                                f"{sel.best_epoch}); nothing to do")
-
-    agent_cfg = _stage0_agent_config(stage0, stage0_path)
-    if tuple(cfg.horizons) != tuple(agent_cfg.horizons):
-        raise ConfigError(f"horizons {list(cfg.horizons)} differ from the stage-0 agent's {list(agent_cfg.horizons)}")
-    check_split_windows(dataset, cfg)
-    warm_up_vector_math()  # before any multi-threaded op: bitwise-repeatable runs
-    seed_global_rngs(cfg.seed)
-    model = Stage1Model(agent_cfg, cfg.method, cfg.seed)
-    target_encoder = LocalEncoder(agent_cfg)
-    _load_stage0_encoders(model, target_encoder, stage0, stage0_path)
-    target_encoder.requires_grad_(False)
-    initial_sha = shared_state_sha256(model)  # before a resume overwrites the weights
-    optimizer = torch.optim.Adam(model.trainable_parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay_at(0))
-    objective = ObjectiveConfig(anchor_weight=cfg.anchor_weight, agreement_weight=cfg.agreement_weight)
-    records, start_epoch = [], 0
-    if resume is not None:
-        restore_training_state(model, optimizer, resume, last_path)
-        records, start_epoch = list(resume["log"]), int(resume["epoch"]) + 1
-        warn_on_thread_change(resume, last_path)
-
-    prepare_run_dir(run)
-    atomic_write_text(json.dumps({"config": config_to_dict(cfg), "dataset_manifest_sha256": sha,
-                                  "stage0": str(stage0_path), "stage0_sha256": identity["stage0_sha256"],
-                                  "agent_config": agent_cfg.to_dict(),
-                                  "initial_shared_state_sha256": initial_sha}, indent=2) + "\n", run / "config.json")
-    write_log(run / "log.jsonl", records)
-
-    started = time.perf_counter()
-    compute = _episode_arrays(model.agent.encoder, target_encoder, cfg.method)
-    train = build_window_set(split_episodes(dataset.split("train"), cfg.max_train_episodes), compute,
-                             cfg.context, cfg.horizons)
-    select = build_window_set(split_episodes(dataset.split("model_selection"), cfg.max_selection_episodes),
-                              compute, cfg.context, cfg.horizons)
-    precompute_s = time.perf_counter() - started
-    kill_at = kill_point()
-
-    # Training batches run as data-parallel shards, one per torch thread (training.data_parallel).
-    with ShardedBatches(workers or torch.get_num_threads()) as shards:
-        for epoch in range(start_epoch, cfg.epochs):
-            t0 = time.perf_counter()
-            with matmul_precision(cfg.matmul_precision):  # training steps only; selection stays float32
-                sums = _train_epoch(model, train, cfg, epoch, objective, optimizer, shards, kill_at, progress)
-            model.eval()
-            sel_losses = evaluate_split_loss(
-                lambda n, ids: batch_losses(model, select, n, ids, objective), select.ordered_batches(cfg.batch_size)
-            )
-            check_finite_loss(sel_losses["total"], epoch, "model-selection loss")
-            record = _epoch_record(cfg, epoch, sums, train.n_windows, sel_losses, optimizer, time.perf_counter() - t0)
-            records.append(record)
-            if selection.update(epoch, record["selection_loss"]):
-                atomic_save({"kind": "stage1", "config": config_to_dict(cfg), "dataset_manifest_sha256": sha,
-                             "stage0_sha256": identity["stage0_sha256"], "agent_config": agent_cfg.to_dict(),
-                             "epoch": epoch, "selection_loss": record["selection_loss"],
-                             "state": {"model": model.state_dict()}}, best_path)
-            atomic_save({"kind": "stage1-epoch", "config": identity, "dataset_manifest_sha256": sha,
-                         "epoch": epoch, "state": {"model": model.state_dict(), "optimizer": optimizer.state_dict()},
-                         "selection": selection.to_dict(), "log": records, "rng": capture_rng_state(),
-                         "threads": torch.get_num_threads()}, last_path)
-            write_log(run / "log.jsonl", records)
-
-    _export_selected(best_path, deploy_path, agent_cfg, cfg, sha, identity["stage0_sha256"])
-    epochs_run = cfg.epochs - start_epoch
-    summary = (f"{run}: stage1 {cfg.method} seed {cfg.seed}: {epochs_run} epoch(s) run"
+    outcome = Stage1Trainer(cfg, dataset, stage0_path, out_dir, progress=progress, workers=workers).run()
+    run, selection = outcome.run_dir, outcome.selection
+    if outcome.already_finished:
+        return Stage1Result(run, selection.best_epoch, selection.best_loss, 0,
+                            f"{run}: already finished ({cfg.epochs} epochs, selected epoch "
+                            f"{selection.best_epoch}); nothing to do")
+    start_epoch = outcome.start_epoch
+    summary = (f"{run}: stage1 {cfg.method} seed {cfg.seed}: {outcome.epochs_run} epoch(s) run"
                f"{' (resumed at epoch ' + str(start_epoch) + ')' if start_epoch else ''}, selected epoch "
                f"{selection.best_epoch} (model-selection loss {selection.best_loss:.5f}), precompute "
-               f"{precompute_s:.1f}s, total {time.perf_counter() - started:.1f}s -> {deploy_path}")
-    return Stage1Result(run, selection.best_epoch, selection.best_loss, epochs_run, summary)
-
-
-def _train_epoch(model: Stage1Model, train: WindowSet, cfg: Stage1Config, epoch: int, objective: ObjectiveConfig,
-                 optimizer: torch.optim.Optimizer, shards: ShardedBatches, kill_at: tuple[int, int] | None,
-                 progress: bool) -> dict[str, float]:
-    """One pass over every train window (weight decay set for ``epoch``); returns the window-weighted
-    sums of every loss component."""
-    for group in optimizer.param_groups:
-        group["weight_decay"] = cfg.weight_decay_at(epoch)
-    model.train()
-
-    def train_step(index: int, n_robots: int, ids: np.ndarray) -> dict[str, float]:
-        losses = batch_gradients(model, train, n_robots, ids, objective, shards)
-        check_finite_loss(losses["total"], epoch, f"train batch {index}")
-        nn.utils.clip_grad_norm_(model.trainable_parameters(), cfg.grad_clip)
-        optimizer.step()
-        return losses
-
-    return train_pass(train.batches(cfg.batch_size, cfg.seed, epoch), train_step, epoch=epoch, kill_at=kill_at,
-                      description=f"stage1 {cfg.method} s{cfg.seed} epoch {epoch + 1}/{cfg.epochs}", progress=progress)
-
-
-def _epoch_record(cfg: Stage1Config, epoch: int, sums: dict[str, float], n_windows: int,
-                  sel_losses: dict[str, float], optimizer: torch.optim.Optimizer, seconds: float) -> dict[str, Any]:
-    """One JSONL record: train losses (window-weighted epoch means) and model-selection losses."""
-    component = "L_CS" if cfg.method == "cs-jepa" else "L_FR"
-    return {
-        "epoch": epoch,
-        "method": cfg.method,
-        "seed": cfg.seed,
-        "train_loss": sums["total"] / n_windows,
-        f"train_{component}": sums["target"] / n_windows,
-        "train_L_anchor": sums["anchor"] / n_windows,
-        "selection_loss": sel_losses["total"],
-        f"selection_{component}": sel_losses["target"],
-        "selection_L_anchor": sel_losses["anchor"],
-        "weight_decay": optimizer.param_groups[0]["weight_decay"],
-        "lr": optimizer.param_groups[0]["lr"],
-        "windows": n_windows,
-        "threads": torch.get_num_threads(),  # float32 reductions, hence bitwise results, depend on it
-        "seconds": round(seconds, 3),
-    }
+               f"{outcome.windows_seconds:.1f}s, total {time.perf_counter() - outcome.started:.1f}s -> "
+               f"{run / 'deploy.pt'}")
+    return Stage1Result(run, selection.best_epoch, selection.best_loss, outcome.epochs_run, summary)
 
 
 def shared_state_sha256(model: "Stage1Model") -> str:
@@ -380,17 +353,5 @@ def shared_state_sha256(model: "Stage1Model") -> str:
     return digest.hexdigest()
 
 
-def _export_selected(best_path: Path, deploy_path: Path, agent_cfg: AgentConfig, cfg: Stage1Config,
-                     sha: str, stage0_sha: str) -> None:
-    """Write RUN/deploy.pt: the deployed parameters of the selected epoch."""
-    best = load_checkpoint(best_path, "stage1")
-    model = Stage1Model(agent_cfg, cfg.method, cfg.seed)
-    model.load_state_dict(best["state"]["model"])
-    model.agent.export(deploy_path, {"method": cfg.method, "seed": cfg.seed, "epoch": int(best["epoch"]),
-                                     "selection_loss": float(best["selection_loss"]),
-                                     "dataset_manifest_sha256": sha, "stage0_sha256": stage0_sha,
-                                     "training_config": config_to_dict(cfg)})  # the resolved config, as in every checkpoint
-
-
-__all__ = ["Stage1Model", "Stage1Result", "train_stage1", "batch_losses", "batch_gradients", "batch_normalisers",
+__all__ = ["Stage1Model", "Stage1Result", "Stage1Trainer", "train_stage1", "batch_losses", "batch_gradients", "batch_normalisers",
            "load_stage0"]
