@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from training import cli_data, cli_eval, cli_experiment
+from training.eval import evaluate_runs
 from training.data.config import ConfigError, DataConfig
 from training.eval.pipeline import EvalConfig, EvalConfigError
 
@@ -207,11 +208,11 @@ def test_a_report_write_that_fails_leaves_the_previous_evaluation_whole(cohort, 
     with pytest.raises(OSError):
         cli_eval.run(["--data", str(data), "--runs", *(str(runs / n) for n in PAIR), "--out", str(out), *FAST])
     assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
-    assert not (out / cli_eval.STAGING_DIR).exists()
+    assert not (out / evaluate_runs.STAGING_DIR).exists()
     monkeypatch.setattr(reports, "plot_auc_reduction", real_plot)
     assert _eval(data, runs, out) == 0  # the next run publishes everything
     assert json.loads((out / "results.json").read_text()) != {"previous": True}
-    assert not (out / cli_eval.STAGING_DIR).exists()
+    assert not (out / evaluate_runs.STAGING_DIR).exists()
 
 
 # Defect 4: non-finite or out-of-range numbers are refused when the config is built.
@@ -287,7 +288,7 @@ def test_label_variance_uses_only_the_scored_target_frames():
     active = np.ones((n_frames, 3), dtype=bool)
     active[19] = False  # no robot active at t = 19: that window is skipped by the endpoints
     dataset = _Dataset({"id_test": _Split([_Episode(labels, active)])})
-    spread = cli_eval._label_spread(cli_eval.LabelSource(dataset, 4, 4), ["id_test"], np.ones(10), list(range(10)))
+    spread = evaluate_runs.label_spread(evaluate_runs.LabelSource(dataset, 4, 4), ["id_test"], np.ones(10), list(range(10)))
     # windows end at t = 15, 19, ..., 35 (stride 4, last t = T-1-4); t = 19 has no active robot;
     # the targets are frames t + 4
     scored = np.array([15, 23, 27, 31, 35]) + 4
