@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from training.cli_common import OneLineParser, UsageError, run_cli
+from swarm_common.cli import OneLineParser, UsageError, run_cli
 
 
 class _Boom(Exception):
@@ -69,7 +69,7 @@ def test_parser_error_names_the_subcommand():
 
 def test_a_closed_stdout_ends_the_command_with_141_and_no_traceback():
     # 1 MB of output, far more than a pipe buffers (64 KiB), so the writer meets the closed pipe.
-    code = ("import sys; from training.cli_common import run_cli; "
+    code = ("import sys; from swarm_common.cli import run_cli; "
             "sys.exit(run_cli('prog', lambda argv: print('x' * 1_000_000) or 0, []))")
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             cwd=Path(__file__).resolve().parents[1], start_new_session=True)

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from training.cli_common import UsageError
+from swarm_common.cli import UsageError
 from training.eval.compare import compare, load_results, main
 
 RESULTS = Path(__file__).resolve().parents[1] / "results" / "replication"

@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 
 from agents import Agent
+from swarm_common.cli import UsageError
 from training import cli_data, cli_eval
-from training.cli_common import UsageError
 from training.eval.runs import check_runs, read_run
 
 REPO = Path(__file__).resolve().parents[1]

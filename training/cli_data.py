@@ -19,10 +19,10 @@ import sys
 import time
 from typing import Any, Sequence
 
+from swarm_common.termination import terminate_as_interrupt
 from training.data.config import SPLIT_NAMES, ConfigError, DataConfig, PRESETS, preset
 from training.data.manifest import plan_splits
 from training.data.writer import DestinationError, check_plan, write_dataset
-from training.termination import terminate_as_interrupt
 
 PROG = "swarm-data"
 

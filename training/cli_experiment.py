@@ -28,9 +28,9 @@ import time
 from pathlib import Path
 from typing import Callable, Sequence
 
-from training.config import METHODS
 from swarm_common.atomic import atomic_write_text
-from training.cli_common import OneLineParser, UsageError, run_cli
+from swarm_common.cli import OneLineParser, UsageError, run_cli
+from training.config import METHODS
 
 PROG = "swarm-experiment"
 SETTINGS_FILE = "experiment.json"

@@ -23,8 +23,8 @@ import os
 import sys
 from typing import Sequence
 
+from swarm_common.cli import OneLineParser, UsageError, run_cli
 from training.config import METHODS, PRESETS, ConfigError, preset
-from training.cli_common import OneLineParser, UsageError, run_cli
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
-from training.termination import terminate_as_interrupt
+from swarm_common.termination import terminate_as_interrupt
 
 _POLL_S = 0.5
 _GRACE_S = 5.0
@@ -88,7 +88,7 @@ def run_child_steps(steps: Sequence[ChildStep], jobs: int, say: Callable[[str], 
     """Run ``steps`` with at most ``jobs`` at once; returns {name: exit code}. ``finished(name,
     seconds)`` is called as each step succeeds. The first failure stops launching new steps
     (running ones finish); KeyboardInterrupt, SIGTERM or SIGHUP stops every child and is re-raised
-    (SIGTERM/SIGHUP as training.termination.Terminated)."""
+    (SIGTERM/SIGHUP as swarm_common.termination.Terminated)."""
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {jobs}")
     with terminate_as_interrupt():

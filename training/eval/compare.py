@@ -23,7 +23,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from swarm_common.atomic import atomic_write_text
-from training.cli_common import OneLineParser, UsageError, run_cli
+from swarm_common.cli import OneLineParser, UsageError, run_cli
 from training.eval.cohort import CANDIDATE_METHOD, METRICS, REFERENCE_METHOD
 from training.eval.pipeline import FEATURE_KINDS
 from training.eval.reports import FAMILY_LABELS, KIND_LABELS, METHOD_LABELS, effect_cell, p_text

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
-from training.cli_common import UsageError
+from swarm_common.cli import UsageError
 from training.config import stage1_deviations
 from training.eval.cohort import ScoredRun, pair_runs
 from training.eval.pipeline import EvalConfigError

@@ -1,4 +1,4 @@
-"""What the training CLIs share: one-line user errors, an argparse that raises them, and the
+"""What the console commands share: one-line user errors, an argparse that raises them, and the
 entry-point wrapper (SIGTERM handled like Ctrl-C, exit codes 2 / 130)."""
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import os
 import sys
 from typing import Callable, NoReturn, Sequence
 
-from training.termination import terminate_as_interrupt
+from swarm_common.termination import terminate_as_interrupt
 
 
 class UsageError(Exception):
