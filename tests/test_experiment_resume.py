@@ -9,7 +9,7 @@ import json
 def test_evaluation_is_redone_when_a_run_or_the_config_changed(tmp_path):
     """A retrained run (new deploy.pt) or another eval config makes the evaluation out of date."""
     from training.checkpointing import file_sha256
-    from training.cli_experiment import _eval_up_to_date
+    from training.label_efficiency import _eval_up_to_date
     from training.eval.pipeline import preset
 
     run = tmp_path / "runs" / "cs-jepa-seed0"
@@ -65,7 +65,7 @@ def test_a_rerun_with_only_another_stage0_seed_is_refused(tmp_path, monkeypatch,
 def test_a_run_folder_without_config_json_is_not_finished(tmp_path):
     """A run folder holding only
     deploy.pt (config.json lost) must be re-run, not skipped, or swarm-eval refuses it later."""
-    from training.cli_experiment import _run_finished
+    from training.label_efficiency import _run_finished
 
     run = tmp_path / "cs-jepa-seed0"
     run.mkdir()
