@@ -12,9 +12,10 @@ A stage is a subclass of :class:`ResumableTrainer` that supplies only what diffe
    and the RNG states from the resume file;
 4. write ``RUN/<files.config>`` (:meth:`~ResumableTrainer.config_record`) and ``RUN/<files.log>``;
 5. :meth:`~ResumableTrainer.build_windows`, then per epoch inside
-   :meth:`~ResumableTrainer.epoch_loop`: :meth:`~ResumableTrainer.begin_epoch`, one pass of
-   :meth:`~ResumableTrainer.train_step` over the seeded batches (progress bar, the
-   ``SWARM_TRAIN_KILL_AT`` test hook), :meth:`~ResumableTrainer.selection_pass`, one log record
+   :meth:`~ResumableTrainer.epoch_loop_context`: inside
+   :meth:`~ResumableTrainer.training_pass_context`, :meth:`~ResumableTrainer.begin_epoch` and one
+   pass of :meth:`~ResumableTrainer.train_step` over the seeded batches (progress bar, the
+   ``SWARM_TRAIN_KILL_AT`` test hook); then :meth:`~ResumableTrainer.selection_pass`, one log record
    (``epoch``, :meth:`~ResumableTrainer.epoch_record`, ``windows``, ``threads``, ``seconds``),
    :meth:`~ResumableTrainer.save_best` when the selection loss is a new best (``keeps_best``),
    the resume file, the log;
@@ -24,7 +25,9 @@ A stage is a subclass of :class:`ResumableTrainer` that supplies only what diffe
 A later stage (e.g. a planner) plugs in the same way: set ``files``, ``resume_kind``,
 ``keeps_best`` and ``progress_label``, implement the abstract hooks (``identity``,
 ``run_identity``, ``build``, ``config_record``, ``build_windows``, ``train_step``,
-``selection_pass``, ``epoch_record``, ``export``) and override the optional ones it needs.
+``selection_pass``, ``epoch_record``, ``export``) and override the optional ones it needs
+(``check_inputs``, ``epoch_loop_context``, ``training_pass_context``, ``begin_epoch``,
+``save_best``, ``later_fields``).
 Its config needs ``epochs``, ``seed``, ``batch_size``, ``context``, ``horizons``,
 ``max_train_episodes`` and ``max_selection_episodes``.
 """
@@ -158,11 +161,11 @@ class ResumableTrainer(ABC):
     def check_inputs(self) -> None:
         """Refusals that need more than the resume decision (before the split-window check)."""
 
-    def epoch_loop(self) -> ContextManager[Any]:
+    def epoch_loop_context(self) -> ContextManager[Any]:
         """Held around the whole epoch loop (e.g. worker threads)."""
         return contextlib.nullcontext()
 
-    def training_context(self) -> ContextManager[Any]:
+    def training_pass_context(self) -> ContextManager[Any]:
         """Held around each epoch's training pass only, not the selection pass."""
         return contextlib.nullcontext()
 
@@ -208,7 +211,7 @@ class ResumableTrainer(ABC):
         self.train_windows, self.select_windows = self.build_windows()
         windows_seconds = time.perf_counter() - started
         kill_at = kill_point()
-        with self.epoch_loop():
+        with self.epoch_loop_context():
             for epoch in range(start_epoch, cfg.epochs):
                 records.append(self._run_epoch(epoch, kill_at))
                 if selection is not None and selection.update(epoch, records[-1]["selection_loss"]):
@@ -222,7 +225,7 @@ class ResumableTrainer(ABC):
     def _run_epoch(self, epoch: int, kill_at: tuple[int, int] | None) -> dict[str, Any]:
         """Train one epoch, score the selection split; the epoch's log record."""
         cfg, train, started = self.cfg, self.train_windows, time.perf_counter()
-        with self.training_context():
+        with self.training_pass_context():
             self.begin_epoch(epoch)
             self.model.train()
             sums = train_pass(train.batches(cfg.batch_size, cfg.seed, epoch),

@@ -180,12 +180,14 @@ class Stage0Trainer(ResumableTrainer):
         return {name: float(value.detach()) for name, value in losses.items()}
 
     def selection_pass(self) -> dict[str, float]:
-        select = self.select_windows
-        return evaluate_split_loss(lambda n, ids: batch_losses(self.model, select, n, ids, self.cfg),
-                                   select.ordered_batches(self.cfg.batch_size))
+        def selection_batch(n_robots: int, ids: np.ndarray) -> dict[str, torch.Tensor]:
+            return batch_losses(self.model, self.select_windows, n_robots, ids, self.cfg)
+
+        return evaluate_split_loss(selection_batch, self.select_windows.ordered_batches(self.cfg.batch_size))
 
     def epoch_record(self, epoch: int, train_means: dict[str, float],
                      selection: dict[str, float]) -> dict[str, Any]:
+        """Train and selection losses, then the collapse metrics of the selection split."""
         return {
             "train_loss": train_means["total"],
             "train_mean_target": train_means["mean_target"],

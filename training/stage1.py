@@ -30,13 +30,13 @@ from torch import nn
 from agents import Agent, AgentConfig, init_shared_state, unroll_window_embedded
 from agents.unroll import unroll_window_embedded_reference
 from agents.encoder import LocalEncoder
+from swarm_common.one_line import one_line
 from training.checkpointing import (
     CheckpointError,
     atomic_save,
     check_finite_loss,
     file_sha256,
     load_checkpoint,
-    one_line,
 )
 from training.config import ConfigError, Stage1Config, config_to_dict
 from training.heads import AnchorHead, RawDecoder
@@ -98,7 +98,7 @@ def _stage0_agent_config(stage0: dict[str, Any], path: str | Path) -> AgentConfi
     try:
         return AgentConfig.from_dict(stage0["agent_config"])
     except (KeyError, TypeError, ValueError) as exc:
-        raise CheckpointError(f"{path}: bad agent_config in the stage-0 checkpoint ({one_line(exc)})") from None
+        raise CheckpointError(f"{path}: bad agent_config in the stage-0 checkpoint ({one_line(exc, limit=160)})") from None
 
 
 def _load_stage0_encoders(model: "Stage1Model", target_encoder: LocalEncoder, stage0: dict[str, Any],
@@ -115,7 +115,7 @@ def _load_stage0_encoders(model: "Stage1Model", target_encoder: LocalEncoder, st
         model.freeze_encoder(stage0["state"]["context_encoder"])
         target_encoder.load_state_dict(stage0["state"]["target_encoder"])
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
-        raise CheckpointError(f"{path}: the stage-0 encoders do not match its agent config ({one_line(exc)})") from None
+        raise CheckpointError(f"{path}: the stage-0 encoders do not match its agent config ({one_line(exc, limit=160)})") from None
 
 
 def _episode_arrays(encoder: LocalEncoder, target_encoder: LocalEncoder, method: str):
@@ -261,12 +261,12 @@ class Stage1Trainer(ResumableTrainer):
         return train, select
 
     @contextlib.contextmanager
-    def epoch_loop(self) -> Iterator[None]:
+    def epoch_loop_context(self) -> Iterator[None]:
         # Training batches run as data-parallel shards, one per torch thread (training.data_parallel).
         with ShardedBatches(self.workers or torch.get_num_threads()) as self.shards:
             yield
 
-    def training_context(self) -> ContextManager[Any]:
+    def training_pass_context(self) -> ContextManager[Any]:
         return matmul_precision(self.cfg.matmul_precision)  # training steps only; selection stays float32
 
     def begin_epoch(self, epoch: int) -> None:
