@@ -48,15 +48,18 @@ import zenoh
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_runtime import cpu_seconds, proc_stat_fields, run_swarm  # noqa: E402  (a sibling script)
+from physics_server.observation import ACTIVE_CHANNEL  # noqa: E402
 from swarm_runtime import codec  # noqa: E402
 from swarm_runtime.bus import Keys, closing, declare_data_publisher, free_port, open_client  # noqa: E402
 from swarm_runtime.controllers import NominalFlocking  # noqa: E402
 from swarm_runtime.robot import ZENOH_ROBOT_RUNTIME  # noqa: E402
+from swarm_runtime.wire_spec import WireSpec  # noqa: E402
 
 MODEL_STEP_S = 0.1
 WARMUP_STEPS = 10
 STEP = struct.Struct("<i")
 RUN_HASH = codec.run_hash("bus-floor")
+WIRE = WireSpec.default()  # the widths of swarm-run's messages
 
 
 def ring_neighbours(me: int, n: int, degree: int) -> list[int]:
@@ -103,14 +106,15 @@ class RealWork:
         self.torch, self.me, self.n, self.neighbours = torch, me, n, neighbours
         self.controller = NominalFlocking()
         self.obs = self.sample_obs()
-        self.obs_t, self.nbar_t, self.h = torch.zeros(1, 1, codec.OBS_DIM), torch.zeros(1, 1, 64), torch.zeros(1, 1, 64)
+        self.obs_t = torch.zeros(1, 1, WIRE.obs_width)
+        self.nbar_t, self.h = torch.zeros(1, 1, WIRE.memory_width), torch.zeros(1, 1, WIRE.memory_width)
         self.obs_t.view(-1).numpy()[:] = self.obs
         self.state_rng = np.random.default_rng(me)
 
     @staticmethod
     def sample_obs() -> np.ndarray:
-        obs = np.full(codec.OBS_DIM, 0.1, dtype=np.float32)
-        obs[6] = 1.0  # active
+        obs = np.full(WIRE.obs_width, 0.1, dtype=np.float32)
+        obs[ACTIVE_CHANNEL] = 1.0  # active
         return obs
 
     @staticmethod
@@ -119,26 +123,30 @@ class RealWork:
         k, obs = len(neighbours), RealWork.sample_obs()
         offsets = np.full((k, 2), 0.05, dtype=np.float32)
         return {"state": codec.encode_state(RUN_HASH, me, 0, 0, obs, neighbours, offsets, offsets, offsets[:2],
-                                            neighbours, False),
+                                            neighbours, False, spec=WIRE),
                 "cmd": codec.encode_command(RUN_HASH, me, 0, 0, np.zeros(2, dtype=np.float32), True),
-                "mem": codec.encode_memory(RUN_HASH, me, 0, 0, time.time_ns(), np.zeros(64, dtype=np.float32)),
-                "pred": codec.encode_prediction(RUN_HASH, me, 0, 0, np.zeros(codec.Z_SHAPE, dtype=np.float32), obs,
-                                                neighbours, neighbours, np.zeros(64, dtype=np.float32))}
+                "mem": codec.encode_memory(RUN_HASH, me, 0, 0, time.time_ns(),
+                                           np.zeros(WIRE.memory_width, dtype=np.float32), spec=WIRE),
+                "pred": codec.encode_prediction(RUN_HASH, me, 0, 0, np.zeros(WIRE.z_shape, dtype=np.float32), obs,
+                                                neighbours, neighbours, np.zeros(WIRE.memory_width, dtype=np.float32),
+                                                spec=WIRE)}
 
     def step_of(self, kind: str, payload: bytes) -> int:
-        decode = {"mem": codec.decode_memory, "cmd": codec.decode_command, "state": codec.decode_state}[kind]
-        return decode(payload, RUN_HASH, self.n).step
+        if kind == "cmd":
+            return codec.decode_command(payload, RUN_HASH, self.n).step
+        decode = {"mem": codec.decode_memory, "state": codec.decode_state}[kind]
+        return decode(payload, RUN_HASH, self.n, spec=WIRE).step
 
     def state(self, step: int) -> bytes:
         """(Server side) the state of robot ``self.me`` at ``step``: small random offsets."""
         k = len(self.neighbours)
         offsets = self.state_rng.uniform(-0.1, 0.1, (3, k, 2)).astype(np.float32)
         return codec.encode_state(RUN_HASH, self.me, 0, step, self.obs, self.neighbours, offsets[0], offsets[1],
-                                  offsets[2, :2], self.neighbours, False)
+                                  offsets[2, :2], self.neighbours, False, spec=WIRE)
 
     def command(self, state: bytes) -> tuple[int, bytes]:
         """The state's step and the command for it (the state is kept for ``think``)."""
-        self.st = st = codec.decode_state(state, RUN_HASH, self.n)
+        self.st = st = codec.decode_state(state, RUN_HASH, self.n, spec=WIRE)
         acc = self.controller.command(st)
         return st.step, codec.encode_command(RUN_HASH, self.me, st.episode, st.step, acc, True)
 
@@ -150,9 +158,9 @@ class RealWork:
             self.h = self.agent.step(self.obs_t, self.nbar_t, self.h)  # [1, 1, 64]
             z_hat = self.agent.predict_collective(self.h)  # [1, 1, 2, 17, 65]
         h_np = self.h.view(-1).numpy()
-        return (codec.encode_memory(RUN_HASH, self.me, 0, step, time.time_ns(), h_np),
+        return (codec.encode_memory(RUN_HASH, self.me, 0, step, time.time_ns(), h_np, spec=WIRE),
                 codec.encode_prediction(RUN_HASH, self.me, 0, step, z_hat.numpy(), st.obs, st.neighbors,
-                                        st.neighbors, h_np))
+                                        st.neighbors, h_np, spec=WIRE))
 
 
 WORK = {"bare": BareWork, "real": RealWork}
@@ -170,7 +178,7 @@ def robot_body(me: int, n: int, degree: int, port: int, run_id: str, work_kind: 
     def on_mem(sender: int, sample) -> None:
         payload = sample.payload.to_bytes()
         if work_kind == "real":
-            memory = codec.decode_memory(payload, RUN_HASH, n)
+            memory = codec.decode_memory(payload, RUN_HASH, n, spec=WIRE)
             step, value = memory.step, memory.h
         else:
             step, value = work.step_of("mem", payload), None

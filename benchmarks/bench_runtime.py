@@ -35,6 +35,9 @@ import numpy as np
 from swarm_runtime import codec
 from swarm_runtime.server_node import SAVE_EVERY as _SAVE_EVERY  # the record is rewritten this often
 from swarm_runtime.stats import memory_wire_bytes
+from swarm_runtime.wire_spec import WireSpec
+
+WIRE = WireSpec.default()  # the widths of swarm-run's messages
 
 
 _CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
@@ -142,7 +145,7 @@ def _pattern_worker(kind: str, me: int, n: int, steps: int, port: int, base_port
     """One process of the latency pattern: send a memory to 4 ring neighbours every 0.1 s."""
     nbrs = [(me + d) % n for d in (-2, -1, 1, 2)]
     inbox: queue.Queue = queue.Queue()
-    h = np.zeros(codec.MEMORY_DIM, dtype=np.float32)
+    h = np.zeros(WIRE.memory_width, dtype=np.float32)
     lat = []
     if kind == "udp":
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -181,14 +184,14 @@ def _pattern_worker(kind: str, me: int, n: int, steps: int, port: int, base_port
     time.sleep(1.0)  # everyone up
     t0 = time.monotonic()
     for step in range(steps):
-        send(codec.encode_memory(1, me, 0, step, time.time_ns(), h))
+        send(codec.encode_memory(1, me, 0, step, time.time_ns(), h, spec=WIRE))
         next_t = t0 + (step + 1) * 0.1
         while (remaining := next_t - time.monotonic()) > 0:
             try:
                 raw = inbox.get(timeout=remaining)
             except queue.Empty:
                 break
-            msg = codec.decode_memory(raw, 1, n)
+            msg = codec.decode_memory(raw, 1, n, spec=WIRE)
             lat.append((time.time_ns() - msg.sent_ns) / 1e6)
     close()
     out_q.put(lat)
@@ -230,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
     repeats = 1 if args.quick else 3
     rt_steps, ls16_steps, ls108_steps = (50, 50, 30) if args.quick else (200, 200, 100)
     print(f"machine: {os.cpu_count()} CPU cores, load average {os.getloadavg()[0]:.1f} at start")
-    print(f"wire bytes per memory message: {memory_wire_bytes()} (target <= 300)")
+    print(f"wire bytes per memory message: {memory_wire_bytes(WIRE)} (target <= 300)")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         rt = [run_swarm(tmp / f"rt{r}", 16, "realtime", rt_steps) for r in range(repeats)]

@@ -113,7 +113,7 @@ def closing(session: zenoh.Session):
 
 
 class Keys:
-    """Key expressions of one run (DESIGN.md "Bus contract")."""
+    """Key expressions of one run (docs/runtime.md, "Bus")."""
 
     def __init__(self, run_id: str):
         self.run_id = run_id

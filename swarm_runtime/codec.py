@@ -1,9 +1,11 @@
 """msgpack wire codec of the runtime: one encoder and one validating decoder per message kind.
 
 Every message is a msgpack array ``[SCHEMA_VERSION, kind, run_hash, sender, episode, step, ...]``.
-Float vectors travel as raw little-endian float32 bytes (the memory message carries 64 float32 =
-256 B plus a ~25 B header). ``decode_*`` never raises anything but ``MessageRejected`` whose
-``reason`` names the failed check; receivers count rejections by reason and carry on.
+Float vectors travel as raw little-endian float32 bytes (the memory message carries
+``WireSpec.memory_width`` float32, 64 = 256 B, plus a ~25 B header). The widths of the memory,
+observation and prediction vectors come from the run's ``WireSpec`` (``spec=``), never from here.
+``decode_*`` never raises anything but ``MessageRejected`` whose ``reason`` names the failed check;
+receivers count rejections by reason and carry on.
 """
 
 from __future__ import annotations
@@ -14,12 +16,12 @@ from dataclasses import dataclass
 import msgpack
 import numpy as np
 
+from swarm_runtime.wire_spec import WireSpec
+
 SCHEMA_VERSION = 2
 """2: state and command carry the model step (one round trip per 0.1 s step), not a control tick."""
-MEMORY_DIM = 64
-OBS_DIM = 10
-Z_SHAPE = (2, 17, 65)
-Z_SIZE = 2 * 17 * 65
+PLANAR = 2
+"""Floats of a planar vector: an acceleration command, a neighbour offset."""
 
 # Largest accepted payload per kind, bytes (a 1 MB message is rejected before unpacking).
 MAX_BYTES = {"mem": 400, "cmd": 200, "state": 8192, "pred": 16384}
@@ -107,7 +109,7 @@ def _unpack(payload: bytes, kind: str, expect_hash: int, n_robots: int) -> list:
 
 @dataclass(frozen=True)
 class Memory:
-    """Memory message: robot ``sender``'s h after its model step ``step`` (h: [64] float32)."""
+    """Memory message: robot ``sender``'s h after its model step ``step`` (h: [memory_width] float32)."""
 
     sender: int
     episode: int
@@ -116,18 +118,19 @@ class Memory:
     h: np.ndarray
 
 
-def encode_memory(rh: int, sender: int, episode: int, step: int, sent_ns: int, h: np.ndarray) -> bytes:
-    """Encode a memory message (~285 bytes on the wire)."""
+def encode_memory(rh: int, sender: int, episode: int, step: int, sent_ns: int, h: np.ndarray, *,
+                  spec: WireSpec) -> bytes:
+    """Encode a memory message (~285 bytes on the wire at memory width 64)."""
     return msgpack.packb([SCHEMA_VERSION, "mem", rh, sender, episode, step, sent_ns,
-                          _f32(h, MEMORY_DIM)], use_bin_type=True)
+                          _f32(h, spec.memory_width)], use_bin_type=True)
 
 
-def decode_memory(payload: bytes, rh: int, n_robots: int) -> Memory:
+def decode_memory(payload: bytes, rh: int, n_robots: int, *, spec: WireSpec) -> Memory:
     """Validate and decode a memory message; raises ``MessageRejected``."""
     msg = _unpack(payload, "mem", rh, n_robots)
     if len(msg) != 8 or not isinstance(msg[6], int):
         raise MessageRejected("bad_field")
-    return Memory(msg[3], msg[4], msg[5], msg[6], _floats(msg[7], MEMORY_DIM, "h"))
+    return Memory(msg[3], msg[4], msg[5], msg[6], _floats(msg[7], spec.memory_width, "h"))
 
 
 @dataclass(frozen=True)
@@ -145,7 +148,7 @@ class Command:
 def encode_command(rh: int, sender: int, episode: int, step: int, acc: np.ndarray,
                    model_step_fired: bool) -> bytes:
     """Encode a command message."""
-    return msgpack.packb([SCHEMA_VERSION, "cmd", rh, sender, episode, step, _f32(acc, 2),
+    return msgpack.packb([SCHEMA_VERSION, "cmd", rh, sender, episode, step, _f32(acc, PLANAR),
                           bool(model_step_fired)], use_bin_type=True)
 
 
@@ -154,7 +157,7 @@ def decode_command(payload: bytes, rh: int, n_robots: int) -> Command:
     msg = _unpack(payload, "cmd", rh, n_robots)
     if len(msg) != 8 or not isinstance(msg[7], bool):
         raise MessageRejected("bad_field")
-    return Command(msg[3], msg[4], msg[5], _floats(msg[6], 2, "acc"), msg[7])
+    return Command(msg[3], msg[4], msg[5], _floats(msg[6], PLANAR, "acc"), msg[7])
 
 
 @dataclass(frozen=True)
@@ -162,7 +165,7 @@ class State:
     """Server -> robot ``sender`` (the addressee): what it senses at the boundary of model step ``step``
     (-1: the pre-episode subscription round).
 
-    obs: [10] own observation; neighbors: ids of current communication neighbours; rel_pos /
+    obs: [obs_width] own observation; neighbors: ids of current communication neighbours; rel_pos /
     rel_vel: [K, 2] their locally sensed offsets; avoid_rel_pos: [M, 2] physically sensed nearby
     robots (separation); listen: ids whose memories the robot should subscribe to (neighbours and
     likely future neighbours); final: the episode (or run) ends after this step.
@@ -182,11 +185,11 @@ class State:
 
 def encode_state(rh: int, robot: int, episode: int, step: int, obs: np.ndarray, neighbors,
                  rel_pos: np.ndarray, rel_vel: np.ndarray, avoid_rel_pos: np.ndarray, listen,
-                 final: bool) -> bytes:
+                 final: bool, *, spec: WireSpec) -> bytes:
     """Encode a state message."""
     k = len(neighbors)
-    return msgpack.packb([SCHEMA_VERSION, "state", rh, robot, episode, step, _f32(obs, OBS_DIM),
-                          [int(j) for j in neighbors], _f32(rel_pos, 2 * k), _f32(rel_vel, 2 * k),
+    return msgpack.packb([SCHEMA_VERSION, "state", rh, robot, episode, step, _f32(obs, spec.obs_width),
+                          [int(j) for j in neighbors], _f32(rel_pos, PLANAR * k), _f32(rel_vel, PLANAR * k),
                           _f32(avoid_rel_pos, np.size(avoid_rel_pos)), [int(j) for j in listen],
                           bool(final)], use_bin_type=True)
 
@@ -197,25 +200,27 @@ def _ids(value, n_robots: int) -> tuple[int, ...]:
     return tuple(value)
 
 
-def decode_state(payload: bytes, rh: int, n_robots: int) -> State:
+def decode_state(payload: bytes, rh: int, n_robots: int, *, spec: WireSpec) -> State:
     """Validate and decode a state message; raises ``MessageRejected``."""
     msg = _unpack(payload, "state", rh, n_robots)
     if len(msg) != 13 or not isinstance(msg[12], bool):
         raise MessageRejected("bad_field")
     nbrs = _ids(msg[7], n_robots)
     k = len(nbrs)
-    obs, rel_pos, rel_vel, avoid = _float_fields([msg[6], msg[8], msg[9], msg[10]], [OBS_DIM, 2 * k, 2 * k, None],
+    obs, rel_pos, rel_vel, avoid = _float_fields([msg[6], msg[8], msg[9], msg[10]],
+                                                 [spec.obs_width, PLANAR * k, PLANAR * k, None],
                                                  [False, True, True, True])
-    return State(msg[3], msg[4], msg[5], obs, nbrs, rel_pos.reshape(k, 2), rel_vel.reshape(k, 2),
-                 avoid.reshape(-1, 2), _ids(msg[11], n_robots), msg[12])
+    return State(msg[3], msg[4], msg[5], obs, nbrs, rel_pos.reshape(k, PLANAR), rel_vel.reshape(k, PLANAR),
+                 avoid.reshape(-1, PLANAR), _ids(msg[11], n_robots), msg[12])
 
 
 @dataclass(frozen=True)
 class Prediction:
-    """Robot -> recorder: Z_hat [2, 17, 65] after model step ``step``, with the inputs it used.
+    """Robot -> recorder: Z_hat [horizons, tokens, token_width] after model step ``step``, with the
+    inputs it used.
 
-    obs: [10] the observation stepped; used: ids whose memories entered the neighbour mean;
-    adjacency: ids of the neighbours the server reported at this step; h: [64] new memory.
+    obs: [obs_width] the observation stepped; used: ids whose memories entered the neighbour mean;
+    adjacency: ids of the neighbours the server reported at this step; h: [memory_width] new memory.
     """
 
     sender: int
@@ -229,18 +234,18 @@ class Prediction:
 
 
 def encode_prediction(rh: int, sender: int, episode: int, step: int, z_hat: np.ndarray,
-                      obs: np.ndarray, neighbors, used, h: np.ndarray) -> bytes:
-    """Encode a prediction message (~9 kB)."""
-    return msgpack.packb([SCHEMA_VERSION, "pred", rh, sender, episode, step, _f32(z_hat, Z_SIZE),
-                          _f32(obs, OBS_DIM), [int(j) for j in neighbors], [int(j) for j in used],
-                          _f32(h, MEMORY_DIM)], use_bin_type=True)
+                      obs: np.ndarray, neighbors, used, h: np.ndarray, *, spec: WireSpec) -> bytes:
+    """Encode a prediction message (~9 kB at the default widths)."""
+    return msgpack.packb([SCHEMA_VERSION, "pred", rh, sender, episode, step, _f32(z_hat, spec.z_size),
+                          _f32(obs, spec.obs_width), [int(j) for j in neighbors], [int(j) for j in used],
+                          _f32(h, spec.memory_width)], use_bin_type=True)
 
 
-def decode_prediction(payload: bytes, rh: int, n_robots: int) -> Prediction:
+def decode_prediction(payload: bytes, rh: int, n_robots: int, *, spec: WireSpec) -> Prediction:
     """Validate and decode a prediction message; raises ``MessageRejected``."""
     msg = _unpack(payload, "pred", rh, n_robots)
     if len(msg) != 11:
         raise MessageRejected("bad_field")
-    return Prediction(msg[3], msg[4], msg[5], _floats(msg[6], Z_SIZE, "z").reshape(Z_SHAPE),
-                      _floats(msg[7], OBS_DIM, "obs"), _ids(msg[8], n_robots), _ids(msg[9], n_robots),
-                      _floats(msg[10], MEMORY_DIM, "h"))
+    return Prediction(msg[3], msg[4], msg[5], _floats(msg[6], spec.z_size, "z").reshape(spec.z_shape),
+                      _floats(msg[7], spec.obs_width, "obs"), _ids(msg[8], n_robots), _ids(msg[9], n_robots),
+                      _floats(msg[10], spec.memory_width, "h"))

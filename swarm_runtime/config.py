@@ -1,17 +1,19 @@
 """Typed configuration of the distributed runtime (`swarm-run`).
 
 Two dataclasses: ``FaultConfig`` (the message fault model, presets ``clean | loss | delay |
-combined``, every parameter overridable) and ``RunConfig`` (everything a run needs). Both are
-frozen, round-trip through plain dicts (the resolved config is written into the run record) and
-reject unknown keys.
+combined``, every parameter overridable) and ``RunConfig`` (everything a run needs, with the
+``WireSpec`` of its messages). Both are frozen, round-trip through plain dicts (the resolved config
+is written into the run record) and reject unknown keys.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, replace
 
+from swarm_common.strict_keys import checked_fields
 from swarm_runtime.controllers import CONTROLLERS
+from swarm_runtime.wire_spec import WireSpec
 
 FAULT_PRESET_PARAMETERS: dict[str, dict[str, object]] = {
     "clean": {},
@@ -31,7 +33,7 @@ MAX_RECORD_FLOATS = 2 * 2**30  # 8 GiB of float32 predictions when the record is
 
 @dataclass(frozen=True)
 class FaultConfig:
-    """Message faults applied at the receiver, per directed link (DESIGN.md "Clocks and faults").
+    """Message faults applied at the receiver, per directed link (docs/runtime.md, "Faults").
 
     loss_prob: Bernoulli drop probability per message (used when ``burst`` is False).
     burst: use Gilbert-Elliott bursty loss instead of Bernoulli loss.
@@ -83,7 +85,7 @@ class FaultConfig:
     @classmethod
     def from_dict(cls, values: dict) -> "FaultConfig":
         """Build from a mapping; unknown keys are an error."""
-        return cls(**_checked(cls, values))
+        return cls(**checked_fields(cls, values))
 
 
 PRE_EPISODE_MIN_WAIT_S = 5.0  # the pre-episode round waits at least this long for the robots
@@ -101,7 +103,8 @@ class RunConfig:
     boundary the robots' commands for that step are due (later ones are late, the previous command
     is kept; in (0, 0.1), half a model step by default); startup_timeout_s: how long the server waits for robots;
     absent: robot ids the launcher deliberately never starts (fault injection: a robot that never
-    comes up is reported, not waited for).
+    comes up is reported, not waited for); wire: the widths its messages carry (None: those of the
+    default agent, ``WireSpec.default()``).
     """
 
     robots: int = 16
@@ -123,6 +126,7 @@ class RunConfig:
     command_deadline_s: float = 0.05
     startup_timeout_s: float = 30.0
     absent: tuple[int, ...] = ()
+    wire: WireSpec | None = None
 
     def __post_init__(self) -> None:
         if self.faults not in FAULT_PRESETS:
@@ -142,12 +146,16 @@ class RunConfig:
 
         get_task(self.task)  # unknown names -> ValueError listing the known ones
         get_graph(self.graph)
-        # Upper bounds keep the run record loadable (load_record holds [E, T, N, 2, 17, 65] floats).
+        if self.wire is None:  # a record written before the spec was stored: the widths it was written with
+            object.__setattr__(self, "wire", WireSpec.default())
+        if not isinstance(self.wire, WireSpec):
+            raise ValueError(f"wire must be a wire-spec mapping, got {type(self.wire).__name__}")
+        # Upper bounds keep the run record loadable (load_record holds [E, T, N, *z_shape] floats).
         if not 1 <= self.episodes <= MAX_EPISODES:
             raise ValueError(f"--episodes {self.episodes} must lie in [1, {MAX_EPISODES}]")
         if not 1 <= self.steps <= MAX_STEPS:
             raise ValueError(f"--steps {self.steps} must lie in [1, {MAX_STEPS}] (0.1 s each)")
-        record_floats = self.episodes * self.steps * self.robots * 2 * 17 * 65
+        record_floats = self.episodes * self.steps * self.robots * self.wire.z_size
         if record_floats > MAX_RECORD_FLOATS:
             raise ValueError(f"--episodes x --steps x --robots = {self.episodes} x {self.steps} x {self.robots} "
                              f"predictions would need {record_floats * 4 / 2**30:.1f} GiB to load back; "
@@ -186,20 +194,14 @@ class RunConfig:
     @classmethod
     def from_dict(cls, values: dict) -> "RunConfig":
         """Inverse of ``to_dict``; unknown keys are an error."""
-        values = _checked(cls, values)
+        values = checked_fields(cls, values)
         if isinstance(values.get("fault"), dict):
             values["fault"] = FaultConfig.from_dict(values["fault"])
+        if isinstance(values.get("wire"), dict):
+            values["wire"] = WireSpec.from_dict(values["wire"])
         return cls(**values)
 
     def with_(self, **changes) -> "RunConfig":
         """A copy with some fields changed (validated again)."""
         return replace(self, **changes)
 
-
-def _checked(cls, values: dict) -> dict:
-    """Copy of ``values`` after checking that every key is a field of dataclass ``cls``."""
-    known = {f.name for f in fields(cls)}
-    unknown = sorted(set(values) - known)
-    if unknown:
-        raise ValueError(f"unknown {cls.__name__} key(s) {unknown}")
-    return dict(values)

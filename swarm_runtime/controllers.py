@@ -18,6 +18,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from physics_server.flocking import flocking_acceleration
+from physics_server.observation import ACTIVE_CHANNEL, TASK_CHANNELS, VELOCITY_CHANNELS
 
 
 class Controller(Protocol):
@@ -25,7 +26,8 @@ class Controller(Protocol):
 
     def command(self, state) -> np.ndarray:
         """Acceleration command float32 [2] (normalised units per second) for ``state``; finite,
-        norm at most ``physics_server.flocking.A_MAX``, zero for an inactive robot (obs[6] = 0).
+        norm at most ``physics_server.flocking.A_MAX``, zero for an inactive robot (active bit
+        ``obs[ACTIVE_CHANNEL]`` = 0).
         One instance serves a robot for the whole run (every episode) and is first called once on
         a synthetic warm-up state, so a stateful controller must reset on ``state.step == 0``."""
 
@@ -33,14 +35,15 @@ class Controller(Protocol):
 class NominalFlocking:
     """The nominal flocking law (``physics_server.flocking``) with the paper's gains on the locally
     sensed neighbour offsets; separation uses the physically sensed nearby robots. An inactive
-    robot (obs[6] = 0) commands zero."""
+    robot (active bit 0) commands zero."""
 
     def command(self, state) -> np.ndarray:
-        obs = state.obs  # [10]
-        if obs[6] < 0.5:
+        obs = state.obs  # [obs_width]
+        if obs[ACTIVE_CHANNEL] < 0.5:
             return np.zeros(2, dtype=np.float32)
         k, m = len(state.neighbors), len(state.avoid_rel_pos)
-        acc = flocking_acceleration(state.rel_pos, state.rel_vel, np.ones(k, dtype=bool), obs[2:4], obs[4:6],
+        acc = flocking_acceleration(state.rel_pos, state.rel_vel, np.ones(k, dtype=bool),
+                                    obs[VELOCITY_CHANNELS], obs[TASK_CHANNELS],
                                     avoid_rel_pos=state.avoid_rel_pos if m else None,
                                     avoid_mask=np.ones(m, dtype=bool) if m else None)
         return np.asarray(acc, dtype=np.float32)  # [2]

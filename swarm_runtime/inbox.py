@@ -32,15 +32,17 @@ class LinkStats:
 @dataclass
 class _Held:
     step: int
-    h: np.ndarray  # [64]
+    h: np.ndarray  # [memory_width]
 
 
 @dataclass
 class MemoryInbox:
-    """Fault-filtered buffer of neighbours' memories for receiver ``me`` in one episode."""
+    """Fault-filtered buffer of neighbours' memories for receiver ``me`` in one episode;
+    ``memory_width``: floats of one memory (``WireSpec.memory_width``)."""
 
     me: int
     faults: FaultModel
+    memory_width: int
     subscribed_after: dict[int, int] = field(default_factory=dict)
     stats: dict[int, LinkStats] = field(default_factory=lambda: defaultdict(LinkStats))
     latencies_us: list[int] = field(default_factory=list)
@@ -81,7 +83,7 @@ class MemoryInbox:
         return best
 
     def neighbor_mean(self, neighbors, alive, current_step: int) -> tuple[np.ndarray, list[int]]:
-        """Mean [64] of the newest usable memory of each live neighbour (zero if none), ids used."""
+        """Mean [memory_width] of the newest usable memory of each live neighbour (zero if none), ids used."""
         rows, used = [], []
         for j in neighbors:
             if j not in alive:
@@ -92,8 +94,8 @@ class MemoryInbox:
                 used.append(j)
                 self.stats[j].used += 1
         if not rows:
-            return np.zeros(64, dtype=np.float32), used
-        return np.mean(np.stack(rows), axis=0, dtype=np.float32), used  # [64]
+            return np.zeros(self.memory_width, dtype=np.float32), used
+        return np.mean(np.stack(rows), axis=0, dtype=np.float32), used  # [memory_width]
 
     def missing(self, neighbors, alive, current_step: int) -> list[tuple[int, int]]:
         """(sender, step) pairs the fault model says this receiver holds now but it does not yet."""

@@ -33,6 +33,7 @@ ROBOT_EXIT_S = 6.0  # after the server is done, how long the robots get to leave
 BROKEN_RUN_EXIT_S = 1.0
 PRED_QUIET_S = 0.3  # then record until no prediction arrived for this long (the last ones in flight)
 
+from swarm_common.atomic import atomic_write_json
 from swarm_runtime.config import RunConfig
 from swarm_runtime.lifeline import LAUNCHER_PID_ENV, stop_signals_held
 
@@ -81,10 +82,6 @@ class Launcher:
     def __init__(self, cfg: RunConfig, run_dir: Path, quiet: bool = False, auto_port: bool = True):
         self.cfg, self.run_dir, self.quiet, self.auto_port = cfg, run_dir, quiet, auto_port
         self.procs: list = []
-        self.pred_lock = threading.Lock()
-        self.progress_line = "starting"
-        self.rejected_progress = 0  # progress messages that were not the server's
-        self.rejected_predictions = 0  # oversized payloads on a prediction key
         self.t_launch = _T_IMPORT
         self.measure_memory = os.environ.get("SWARM_RUN_MEASURE_PSS") == "1"
         self.broken = False  # the server or the router died: stop the rest quickly
@@ -108,7 +105,6 @@ class Launcher:
 
     def run(self) -> int:
         """Start, run, stop; returns the exit code."""
-        from swarm_runtime.record import write_json_atomic
         from swarm_runtime.robot import run_robot
 
         run_dir = self.run_dir
@@ -123,7 +119,7 @@ class Launcher:
                 router, server, robots, t_fork = self._start_children(run_robot, agent, env)
         finally:
             os.environ.pop(LAUNCHER_PID_ENV, None)
-        write_json_atomic(run_dir / "pids.json", {"launcher": os.getpid(), "router": router.pid, "server": server.pid,
+        atomic_write_json(run_dir / "pids.json", {"launcher": os.getpid(), "router": router.pid, "server": server.pid,
                                                   "robots": {p.name.split("-")[1]: p.pid for p in robots}})
         fork_s = time.monotonic() - t_fork
         router_died = self._monitor(server, router, robots, t_fork, fork_s)
@@ -189,98 +185,10 @@ class Launcher:
                  fork_s: float) -> bool:
         """Record predictions and print progress until the server is done and the robots have left;
         returns whether the router died first."""
-        from swarm_runtime import codec
-        from swarm_runtime.bus import Keys, closing, key_index, open_client
-        from swarm_runtime.record import write_json_atomic
+        return _RunMonitor(self, server, router, robots, t_fork, fork_s).run()
 
-        keys = Keys(self.cfg.run_id)
-        stream = open(self.run_dir / "predictions.msgpack", "ab")
-
-        last_pred = [time.monotonic()]
-
-        def on_pred(sample) -> None:
-            raw = sample.payload.to_bytes()
-            # Decoding is left to load_record; only what could break the stream is refused here.
-            if len(raw) > codec.MAX_BYTES["pred"]:
-                self.rejected_predictions += 1
-                return
-            entry = msgpack.packb([key_index(sample.key_expr), raw], use_bin_type=True)
-            with self.pred_lock:
-                stream.write(entry)
-                last_pred[0] = time.monotonic()
-
-        def on_progress(sample) -> None:
-            try:
-                self.progress_line = progress_line(json.loads(sample.payload.to_bytes()), self.cfg)
-            except (ValueError, TypeError, KeyError, RecursionError):  # not our server's progress message
-                self.rejected_progress += 1
-
-        expected = self.cfg.robots - len(self.cfg.absent)
-        seen: set[str] = set()
-        launch = {"fork_s": fork_s, "all_alive_s": None, "since_launch_s": None}
-
-        def on_alive(sample) -> None:
-            seen.add(str(sample.key_expr))
-            if len(seen) == expected and launch["all_alive_s"] is None:
-                launch["all_alive_s"] = time.monotonic() - t_fork  # from the first fork
-                launch["since_launch_s"] = time.monotonic() - self.t_launch  # from swarm-run start
-
-        try:
-            session = open_client(self.cfg.port, give_up=lambda: router.poll() is not None)
-        except ConnectionError:
-            if router.poll() is None:
-                raise
-            stream.close()  # the router died before the recorder could connect
-            self.broken = True
-            write_json_atomic(self.run_dir / "launch.json", launch)
-            return True
-        with closing(session):
-            subs = [session.declare_subscriber(keys.pred("*"), on_pred),
-                    session.declare_subscriber(keys.progress(), on_progress),
-                    session.liveliness().declare_subscriber(keys.all_robots_alive(), on_alive, history=True)]
-            token = session.liveliness().declare_token(keys.recorder_alive())
-            last = 0.0
-            router_died = False
-            while server.poll() is None:
-                time.sleep(0.1)
-                if router.poll() is not None:  # the bus is gone: the server cannot finish
-                    router_died = True
-                    with contextlib.suppress(ProcessLookupError):
-                        os.kill(server.pid, signal.SIGINT)
-                    with contextlib.suppress(subprocess.TimeoutExpired):
-                        server.wait(5.0)
-                    break
-                if launch["all_alive_s"] is not None and "pss" not in launch and self.measure_memory:
-                    launch["pss"] = total_pss([p.pid for p in self.procs] + [os.getpid()])
-                if not self.quiet and time.monotonic() - last > 1.0:
-                    self._print_progress()
-                    last = time.monotonic()
-            write_json_atomic(self.run_dir / "launch.json", launch)
-            server_done = time.monotonic()
-            self.broken = router_died or server.returncode != 0
-            exit_s = BROKEN_RUN_EXIT_S if self.broken else ROBOT_EXIT_S
-            # The server stops right after the last commands; each robot still finishes the agent
-            # steps it began and publishes their predictions before it leaves. Keep recording until
-            # every robot has gone and the bus has been quiet for a moment.
-            for p in robots:
-                p.join(max(0.1, exit_s - (time.monotonic() - server_done)))
-            while (time.monotonic() - last_pred[0] < PRED_QUIET_S
-                   and time.monotonic() - server_done < exit_s + 2.0):
-                time.sleep(0.05)
-            token.undeclare()
-            for s in subs:
-                s.undeclare()
-        with self.pred_lock:
-            stream.close()
-        launch["recorder_rejected"] = {"progress": self.rejected_progress,
-                                       "oversized_prediction": self.rejected_predictions}
-        write_json_atomic(self.run_dir / "launch.json", launch)
-        if not self.quiet:
-            self._to_stderr("\n")
-        return router_died
-
-    def _print_progress(self) -> None:
-        self._to_stderr("\r" + self.progress_line.ljust(90))
+    def _print_progress(self, line: str) -> None:
+        self._to_stderr("\r" + line.ljust(90))
 
     def _to_stderr(self, text: str) -> None:
         """Progress goes to stderr; if nobody reads it any more (``2>&1 | head``), the run goes on
@@ -290,6 +198,131 @@ class Launcher:
         except OSError:
             self.quiet = True
             silence_stream(sys.stderr)
+
+
+class _RunMonitor:
+    """The launcher's watch over a started run: it records every prediction into
+    predictions.msgpack, redraws the progress line, times the robots' start-up (launch.json) and
+    stops the server when the router dies. ``run`` returns whether the router died first."""
+
+    def __init__(self, launcher: Launcher, server: subprocess.Popen, router: subprocess.Popen, robots: list,
+                 t_fork: float, fork_s: float):
+        from swarm_runtime.bus import Keys
+
+        self.launcher, self.cfg, self.run_dir = launcher, launcher.cfg, launcher.run_dir
+        self.server, self.router, self.robots, self.t_fork = server, router, robots, t_fork
+        self.keys = Keys(self.cfg.run_id)
+        self.stream = open(self.run_dir / "predictions.msgpack", "ab")
+        self.stream_lock = threading.Lock()
+        self.last_prediction_at = time.monotonic()
+        self.progress_line = "starting"
+        self.rejected_progress = 0  # progress messages that were not the server's
+        self.rejected_predictions = 0  # oversized payloads on a prediction key
+        self.expected_robots = self.cfg.robots - len(self.cfg.absent)
+        self.robot_tokens_seen: set[str] = set()
+        self.launch = {"fork_s": fork_s, "all_alive_s": None, "since_launch_s": None}
+
+    # ----- Zenoh callbacks -----
+    def record_prediction(self, sample) -> None:
+        from swarm_runtime import codec
+        from swarm_runtime.bus import key_index
+
+        raw = sample.payload.to_bytes()
+        # Decoding is left to load_record; only what could break the stream is refused here.
+        if len(raw) > codec.MAX_BYTES["pred"]:
+            self.rejected_predictions += 1
+            return
+        entry = msgpack.packb([key_index(sample.key_expr), raw], use_bin_type=True)
+        with self.stream_lock:
+            self.stream.write(entry)
+            self.last_prediction_at = time.monotonic()
+
+    def take_progress(self, sample) -> None:
+        try:
+            self.progress_line = progress_line(json.loads(sample.payload.to_bytes()), self.cfg)
+        except (ValueError, TypeError, KeyError, RecursionError):  # not our server's progress message
+            self.rejected_progress += 1
+
+    def time_robot_start_up(self, sample) -> None:
+        self.robot_tokens_seen.add(str(sample.key_expr))
+        if len(self.robot_tokens_seen) == self.expected_robots and self.launch["all_alive_s"] is None:
+            self.launch["all_alive_s"] = time.monotonic() - self.t_fork  # from the first fork
+            self.launch["since_launch_s"] = time.monotonic() - self.launcher.t_launch  # from swarm-run start
+
+    # ----- the watch -----
+    def router_died(self) -> bool:
+        return self.router.poll() is not None
+
+    def run(self) -> bool:
+        from swarm_runtime.bus import closing, open_client
+
+        try:
+            session = open_client(self.cfg.port, give_up=self.router_died)
+        except ConnectionError:
+            if not self.router_died():
+                raise
+            self.stream.close()  # the router died before the recorder could connect
+            self.launcher.broken = True
+            self._write_launch()
+            return True
+        with closing(session):
+            subs = [session.declare_subscriber(self.keys.pred("*"), self.record_prediction),
+                    session.declare_subscriber(self.keys.progress(), self.take_progress),
+                    session.liveliness().declare_subscriber(self.keys.all_robots_alive(), self.time_robot_start_up,
+                                                            history=True)]
+            token = session.liveliness().declare_token(self.keys.recorder_alive())
+            router_died = self._watch_until_the_server_is_done()
+            self._write_launch()
+            self.launcher.broken = router_died or self.server.returncode != 0
+            self._record_until_the_robots_have_left()
+            token.undeclare()
+            for s in subs:
+                s.undeclare()
+        with self.stream_lock:
+            self.stream.close()
+        self.launch["recorder_rejected"] = {"progress": self.rejected_progress,
+                                            "oversized_prediction": self.rejected_predictions}
+        self._write_launch()
+        if not self.launcher.quiet:
+            self.launcher._to_stderr("\n")
+        return router_died
+
+    def _watch_until_the_server_is_done(self) -> bool:
+        """Poll the server every 0.1 s, redrawing progress every 1 s; returns whether the router died
+        (the bus is gone, so the server cannot finish: it is stopped)."""
+        last_redraw = 0.0
+        while self.server.poll() is None:
+            time.sleep(0.1)
+            if self.router_died():
+                self._stop_the_server()
+                return True
+            if self.launch["all_alive_s"] is not None and "pss" not in self.launch and self.launcher.measure_memory:
+                self.launch["pss"] = total_pss([p.pid for p in self.launcher.procs] + [os.getpid()])
+            if not self.launcher.quiet and time.monotonic() - last_redraw > 1.0:
+                self.launcher._print_progress(self.progress_line)
+                last_redraw = time.monotonic()
+        return False
+
+    def _stop_the_server(self) -> None:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(self.server.pid, signal.SIGINT)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            self.server.wait(5.0)
+
+    def _record_until_the_robots_have_left(self) -> None:
+        """The server stops right after the last commands; each robot still finishes the agent steps
+        it began and publishes their predictions before it leaves. Keep recording until every robot
+        has gone and the bus has been quiet for a moment (briefly after a broken run)."""
+        server_done = time.monotonic()
+        exit_s = BROKEN_RUN_EXIT_S if self.launcher.broken else ROBOT_EXIT_S
+        for p in self.robots:
+            p.join(max(0.1, exit_s - (time.monotonic() - server_done)))
+        while (time.monotonic() - self.last_prediction_at < PRED_QUIET_S
+               and time.monotonic() - server_done < exit_s + 2.0):
+            time.sleep(0.05)
+
+    def _write_launch(self) -> None:
+        atomic_write_json(self.run_dir / "launch.json", self.launch)
 
 
 def say_error(line: str) -> None:

@@ -57,7 +57,7 @@ class MemoryIntake:
 
     def _file_locked(self, payload: bytes, key_sender: int) -> None:
         try:
-            msg = codec.decode_memory(payload, self.rh, self.cfg.robots)
+            msg = codec.decode_memory(payload, self.rh, self.cfg.robots, spec=self.cfg.wire)
         except codec.MessageRejected as exc:
             self._count(exc.reason)
             return
@@ -105,7 +105,7 @@ class MemoryIntake:
         with self.lock:
             self._close_episode_locked()
             self.episode = episode
-            self.inbox = MemoryInbox(self.me, faults)
+            self.inbox = MemoryInbox(self.me, faults, self.cfg.wire.memory_width)
             self.current_step = 0
             for j in subscribed:
                 self.inbox.subscribed_after[j] = -1
@@ -156,7 +156,7 @@ class MemoryIntake:
                 self.inbox.subscribed_after[j] = max(step, -1)
 
     def neighbor_mean(self, neighbors, alive, step: int) -> tuple[np.ndarray, list[int]]:
-        """Mean [64] of the newest usable memory of each live neighbour at ``step``, and the ids used."""
+        """Mean [memory_width] of the newest usable memory of each live neighbour at ``step``, and the ids used."""
         with self.lock:
             return self.inbox.neighbor_mean(neighbors, alive, step)
 

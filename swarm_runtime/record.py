@@ -2,7 +2,7 @@
 
 Layout of a run folder::
 
-    config.json                  resolved RunConfig
+    config.json                  resolved RunConfig, with the WireSpec its messages were written with
     agent.pt                     the deployed weights every robot used (random-init export or a copy)
     pids.json                    router / server / robot process ids (for tests and tooling)
     episodes/episode_EEE.npz     the server's EngineRecord (states, commands, graph, quantities)
@@ -21,7 +21,6 @@ missing or invalid config.json is an error (ValueError).
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,6 +28,7 @@ import msgpack
 import numpy as np
 
 from physics_server.engine_record import RECORD_FIELDS, EngineRecord
+from physics_server.observation import ACTIVE_CHANNEL
 from swarm_runtime import codec
 from swarm_runtime.config import RunConfig
 
@@ -38,8 +38,10 @@ class RunRecord:
     """Everything a run left behind, as numpy arrays (see module docstring).
 
     episodes: per episode a dict of the engine record arrays (positions [T+1, N, 2], ...).
-    z_hat: [E, T, N, 2, 17, 65] float32, NaN where a robot made no prediction at that step.
-    pred_obs: [E, T, N, 10] observation each robot stepped; pred_h: [E, T, N, 64] its new memory.
+    z_hat: [E, T, N, horizons, tokens, token_width] float32 (the widths of ``config.wire``), NaN
+        where a robot made no prediction at that step.
+    pred_obs: [E, T, N, obs_width] observation each robot stepped; pred_h: [E, T, N, memory_width]
+        its new memory.
     pred_adjacency: [E, T, N, N] bool, neighbours the server reported to robot i at step t.
     pred_used: [E, T, N, N] bool, neighbours whose memory entered robot i's mean at step t.
     skipped_files: files of the record that exist but could not be used, path relative to run_dir
@@ -67,7 +69,7 @@ class RunRecord:
     @property
     def predicted_active(self) -> np.ndarray:
         """[E, T, N] bool: robot n predicted at step t while active (its observation's active bit)."""
-        return self.predicted & (np.nan_to_num(self.pred_obs[..., 6]) > 0.5)
+        return self.predicted & (np.nan_to_num(self.pred_obs[..., ACTIVE_CHANNEL]) > 0.5)
 
 
 def read_json(path: Path) -> dict:
@@ -77,19 +79,6 @@ def read_json(path: Path) -> dict:
     except (OSError, ValueError, RecursionError):  # RecursionError: absurdly nested (tampered) JSON
         return {}
     return data if isinstance(data, dict) else {}
-
-
-def write_json_atomic(path: Path, data: dict, indent: int | None = None) -> None:
-    """Write ``data`` as JSON to ``path`` via a temporary file and a rename: a reader (or a run cut
-    short mid-write) sees the old file or the new one, never half of one."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    try:
-        tmp.write_text(json.dumps(data, indent=indent))
-        os.replace(tmp, path)
-    except BaseException:  # a full disk or a stop signal: no half-written temporary left behind
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def iter_stream(path: Path):
@@ -184,10 +173,10 @@ def load_record(run_dir: str | Path) -> RunRecord:
             # Episodes are saved in order, so nothing after an unreadable one counts as complete.
             skipped[str(path.relative_to(run_dir))] = str(exc)
             break
-    e_n, t_n, n = cfg.episodes, cfg.steps, cfg.robots
-    z_hat = np.full((e_n, t_n, n) + codec.Z_SHAPE, np.nan, dtype=np.float32)  # [E, T, N, 2, 17, 65]
-    pred_obs = np.full((e_n, t_n, n, codec.OBS_DIM), np.nan, dtype=np.float32)  # [E, T, N, 10]
-    pred_h = np.full((e_n, t_n, n, codec.MEMORY_DIM), np.nan, dtype=np.float32)  # [E, T, N, 64]
+    e_n, t_n, n, wire = cfg.episodes, cfg.steps, cfg.robots, cfg.wire
+    z_hat = np.full((e_n, t_n, n) + wire.z_shape, np.nan, dtype=np.float32)  # [E, T, N, *z_shape]
+    pred_obs = np.full((e_n, t_n, n, wire.obs_width), np.nan, dtype=np.float32)  # [E, T, N, obs_width]
+    pred_h = np.full((e_n, t_n, n, wire.memory_width), np.nan, dtype=np.float32)  # [E, T, N, memory_width]
     adjacency = np.zeros((e_n, t_n, n, n), dtype=bool)  # [E, T, N, N]
     used = np.zeros((e_n, t_n, n, n), dtype=bool)  # [E, T, N, N]
     rh = codec.run_hash(cfg.run_id)
@@ -201,7 +190,7 @@ def load_record(run_dir: str | Path) -> RunRecord:
         # [key sender, payload] (the recorder keeps the key's robot id); a bare payload in older records.
         key_sender, raw = entry if isinstance(entry, list) and len(entry) == 2 else (None, entry)
         try:
-            p = codec.decode_prediction(raw, rh, n) if isinstance(raw, bytes) else None
+            p = codec.decode_prediction(raw, rh, n, spec=wire) if isinstance(raw, bytes) else None
         except codec.MessageRejected:
             p = None
         if (p is None or not (0 <= p.episode < e_n and 0 <= p.step < t_n)

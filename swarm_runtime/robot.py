@@ -16,9 +16,10 @@ In lockstep the robot first waits (up to the step deadline) until it holds every
 model says is delivered by now, so runs are repeatable. It exits when the server says stop, when the
 server's liveliness token goes away, or when the server has been silent for longer than it ever
 waits (``RunConfig.server_silence_limit_s``). The
-main thread blocks on its event queue (no polling loop beyond a 0.5 s silence check); memories are
-filed by the Zenoh callback thread (``memory_intake.MemoryIntake``) and wake the main thread only
-while it waits for one.
+main thread blocks on its event queue of typed events (``robot_events``; no polling loop beyond a
+0.5 s silence check); memories are filed by the Zenoh callback thread (``memory_intake.MemoryIntake``)
+and wake the main thread only while it waits for one. Every vector is sized by the run's
+``WireSpec`` (``RunConfig.wire``), which the agent must match.
 """
 
 from __future__ import annotations
@@ -34,6 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
+from physics_server.observation import ACTIVE_CHANNEL
+from swarm_common.atomic import atomic_write_json
 from swarm_runtime import codec
 from swarm_runtime.bus import Keys, closing, declare_data_publisher, key_index, open_client
 from swarm_runtime.config import RunConfig
@@ -41,8 +44,10 @@ from swarm_runtime.controllers import CONTROLLERS
 from swarm_runtime.faults import FaultModel
 from swarm_runtime.lifeline import ignore_stop_signals, unblock_stop_signals, watch_launcher
 from swarm_runtime.memory_intake import MemoryIntake
-from swarm_runtime.record import write_json_atomic
+from swarm_runtime.robot_events import (MEMORY_FILED, ControlReceived, MemoryFiled, NewEpisodeState,
+                                        RobotEvent, RobotToken, ServerToken, StateReceived, ThinkLater)
 from swarm_runtime.stats import profiled
+from swarm_runtime.wire_spec import WireSpec
 
 ZENOH_ROBOT_RUNTIME = "(rx: (handover: app), acc: (handover: app), net: (handover: app), app: (worker_threads: 1))"
 """Zenoh runtime of a robot process (RON, the ZENOH_RUNTIME environment variable)."""
@@ -60,6 +65,10 @@ class RobotNode:
 
         self.torch = torch
         self.me, self.cfg, self.port, self.agent = me, cfg, port, agent
+        self.wire = cfg.wire
+        mismatches = self.wire.mismatches(WireSpec.from_agent_config(agent.cfg))
+        if mismatches:  # swarm-run refuses such an agent before any process starts
+            raise ValueError(f"robot {me}: the agent does not fit the run's wire spec ({', '.join(mismatches)})")
         self.out_dir = out_dir
         self.keys = Keys(cfg.run_id)
         self.controller = CONTROLLERS[cfg.controller]()  # a name RunConfig has validated
@@ -68,7 +77,7 @@ class RobotNode:
         self.events: queue.SimpleQueue = queue.SimpleQueue()
         # Events a lockstep wait set aside (see _wait_for_expected): older than anything still in
         # ``events``, so the main loop takes them first and a stop never overtakes a step.
-        self.backlog: collections.deque = collections.deque()
+        self.backlog: collections.deque[RobotEvent] = collections.deque()
         self.took_last_state = False  # the state of the run's last step has been acted on
         self.alive: set[int] = set(range(cfg.robots))
         self.subscribers: dict[int, object] = {}
@@ -77,12 +86,12 @@ class RobotNode:
         self.intake = MemoryIntake(me, cfg)
         self.episode = -1  # the episode the main thread is in
         self.faults: FaultModel | None = None
-        self.h = torch.zeros(1, 1, 64)  # [B=1, N=1, 64]
+        self.h = torch.zeros(1, 1, self.wire.memory_width)  # [B=1, N=1, memory_width]
         # Preallocated agent inputs, refilled in place every step (no per-step tensor allocation).
-        self.obs_t = torch.zeros(1, 1, codec.OBS_DIM)  # [1, 1, 10]
-        self.nbar_t = torch.zeros(1, 1, codec.MEMORY_DIM)  # [1, 1, 64]
-        self.obs_np = self.obs_t.view(-1).numpy()  # [10] view of obs_t
-        self.nbar_np = self.nbar_t.view(-1).numpy()  # [64] view of nbar_t
+        self.obs_t = torch.zeros(1, 1, self.wire.obs_width)  # [1, 1, obs_width]
+        self.nbar_t = torch.zeros(1, 1, self.wire.memory_width)  # [1, 1, memory_width]
+        self.obs_np = self.obs_t.view(-1).numpy()  # [obs_width] view of obs_t
+        self.nbar_np = self.nbar_t.view(-1).numpy()  # [memory_width] view of nbar_t
         self.sent = 0
         self.wait_timeouts = 0
         self.model_steps = 0
@@ -92,25 +101,29 @@ class RobotNode:
         self.last_server = time.monotonic()
         self.heard_server = False
         self.server_seen = False
+        self._handlers = {StateReceived: self._on_state_received, ThinkLater: self._on_think_later,
+                          NewEpisodeState: self._on_new_episode_state, MemoryFiled: self._on_memory_filed,
+                          ControlReceived: self._on_control_received, RobotToken: self._on_robot_token,
+                          ServerToken: self._on_server_token}
 
     # ----- callbacks (Zenoh threads): memories are filed here, the rest goes to the main thread -----
     def _on_state(self, sample) -> None:
-        self.events.put(("state", sample.payload.to_bytes(), 0))
+        self.events.put(StateReceived(sample.payload.to_bytes()))
 
     def _on_mem(self, sender: int, sample) -> None:
         """Memory callback of the subscription to ``mem/<sender>`` (bound per sender, so the key
         need not be parsed: a subscription to one exact key only ever delivers that key)."""
         if self.intake.file(sample.payload.to_bytes(), sender):
-            self.events.put(("mem_ready", None, 0))
+            self.events.put(MEMORY_FILED)
 
     def _on_control(self, sample) -> None:
-        self.events.put(("control", sample.payload.to_bytes(), 0))
+        self.events.put(ControlReceived(sample.payload.to_bytes()))
 
     def _on_robot_alive(self, sample) -> None:
-        self.events.put(("robot_alive", str(sample.kind), key_index(sample.key_expr)))
+        self.events.put(RobotToken(key_index(sample.key_expr), str(sample.kind).endswith("DELETE")))
 
     def _on_server_alive(self, sample) -> None:
-        self.events.put(("server_alive", str(sample.kind), 0))
+        self.events.put(ServerToken(str(sample.kind).endswith("DELETE")))
 
     # ----- main loop -----
     def run(self) -> None:
@@ -144,24 +157,24 @@ class RobotNode:
     def _warm_up(self) -> None:
         """One throw-away agent step and control call: first calls are slow (lazy init, page faults)."""
         with self.torch.inference_mode():
-            h = self.agent.step(self.obs_t, self.nbar_t, self.h)  # [1, 1, 64]
+            h = self.agent.step(self.obs_t, self.nbar_t, self.h)  # [1, 1, memory_width]
             self.agent.predict_collective(h)
-        empty = np.zeros((0, 2), dtype=np.float32)
-        self.controller.command(codec.State(self.me, 0, 0, np.ones(codec.OBS_DIM, dtype=np.float32), (), empty,
-                                            empty, empty, (), False))
+        empty = np.zeros((0, codec.PLANAR), dtype=np.float32)
+        self.controller.command(codec.State(self.me, 0, 0, np.ones(self.wire.obs_width, dtype=np.float32), (),
+                                            empty, empty, empty, (), False))
 
     def _loop(self) -> None:
         startup_deadline = time.monotonic() + self.cfg.startup_timeout_s + 10.0
         while True:
             if self.backlog:
-                kind, payload, extra = self.backlog.popleft()
+                event = self.backlog.popleft()
             else:
                 try:
-                    kind, payload, extra = self.events.get(timeout=0.5)
+                    event = self.events.get(timeout=0.5)
                 except queue.Empty:
-                    kind = None
-            if kind is not None:
-                self._handle(kind, payload, extra)
+                    event = None
+            if event is not None:
+                self._handle(event)
                 continue  # silence is judged on an empty queue: after a stall it may hold the next state
             now = time.monotonic()
             if self.heard_server and now - self.last_server > self.cfg.server_silence_limit_s:
@@ -169,46 +182,56 @@ class RobotNode:
             if not self.heard_server and now > startup_deadline:
                 raise _Stop
 
-    def _handle(self, kind: str, payload, extra) -> None:
-        if kind == "state":
-            self._on_state_msg(payload)
-        elif kind == "think":  # a state acted on early (see _wait_for_expected)
-            self._think(payload)
-        elif kind == "episode_state":  # a new episode's state, decoded while a step waited
-            self._take_state(payload)
-        elif kind == "mem_ready":  # a memory arrived while waiting (already filed)
-            pass
-        elif kind == "control":
-            self.last_server, self.heard_server = time.monotonic(), True
-            try:
-                ctl = json.loads(payload)
-            except ValueError:
-                self.intake.reject("not_msgpack")
-                return
-            if isinstance(ctl, dict) and ctl.get("run") == self.cfg.run_id and ctl.get("kind") == "stop":
+    def _handle(self, event: RobotEvent) -> None:
+        self._handlers[type(event)](event)
+
+    def _on_state_received(self, event: StateReceived) -> None:
+        st = self._decode_state(event.payload)
+        if st is not None:
+            self._take_state(st)
+
+    def _on_think_later(self, event: ThinkLater) -> None:  # a state acted on early (_wait_for_expected)
+        self._think(event.state)
+
+    def _on_new_episode_state(self, event: NewEpisodeState) -> None:  # decoded while a step waited
+        self._take_state(event.state)
+
+    def _on_memory_filed(self, event: MemoryFiled) -> None:  # arrived while waiting (already filed)
+        pass
+
+    def _on_control_received(self, event: ControlReceived) -> None:
+        self.last_server, self.heard_server = time.monotonic(), True
+        try:
+            ctl = json.loads(event.payload)
+        except ValueError:
+            self.intake.reject("not_msgpack")
+            return
+        if isinstance(ctl, dict) and ctl.get("run") == self.cfg.run_id and ctl.get("kind") == "stop":
+            raise _Stop
+
+    def _on_robot_token(self, event: RobotToken) -> None:
+        if event.robot is None or not 0 <= event.robot < self.cfg.robots:  # not a robot of this run
+            self.intake.reject("unknown_robot_token")
+        elif event.gone:
+            # After the run's last state a neighbour leaves because the server said stop (which
+            # follows this robot's own last command), having sent every memory it owed: it still
+            # counts for the last step, or whether it left first would be timing, not seed.
+            if not self.took_last_state:
+                self.alive.discard(event.robot)
+        else:
+            self.alive.add(event.robot)
+
+    def _on_server_token(self, event: ServerToken) -> None:
+        if event.gone:
+            if self.server_seen:
                 raise _Stop
-        elif kind == "robot_alive":
-            if extra is None or not 0 <= extra < self.cfg.robots:  # not a robot of this run
-                self.intake.reject("unknown_robot_token")
-            elif payload.endswith("DELETE"):
-                # After the run's last state a neighbour leaves because the server said stop (which
-                # follows this robot's own last command), having sent every memory it owed: it still
-                # counts for the last step, or whether it left first would be timing, not seed.
-                if not self.took_last_state:
-                    self.alive.discard(extra)
-            else:
-                self.alive.add(extra)
-        elif kind == "server_alive":
-            if payload.endswith("DELETE"):
-                if self.server_seen:
-                    raise _Stop
-            else:
-                self.server_seen = True
+        else:
+            self.server_seen = True
 
     def _start_episode(self, episode: int) -> None:
         self.episode = episode
         self.faults = FaultModel(self.cfg.fault, self.cfg.seed, episode, self.cfg.steps, self.cfg.ticks_per_step)
-        self.h = self.torch.zeros(1, 1, 64)  # [1, 1, 64]: GRU restarts from zero
+        self.h = self.torch.zeros(1, 1, self.wire.memory_width)  # [1, 1, memory_width]: GRU restarts from zero
         self.intake.start_episode(episode, self.faults, self.subscribers)  # subscribed before it started
 
     def _subscribe(self, listen, step: int) -> None:
@@ -229,11 +252,6 @@ class RobotNode:
         for j in new:
             self.subscribers[j] = self.session.declare_subscriber(self.keys.mem(j), functools.partial(self._on_mem, j))
 
-    def _on_state_msg(self, payload: bytes) -> None:
-        st = self._decode_state(payload)
-        if st is not None:
-            self._take_state(st)
-
     def _take_state(self, st: codec.State) -> None:
         if st.episode != self.episode:
             self._start_episode(st.episode)
@@ -243,7 +261,7 @@ class RobotNode:
     def _decode_state(self, payload: bytes) -> codec.State | None:
         """Validated state addressed to this robot, or None (rejected and counted)."""
         try:
-            st = codec.decode_state(payload, self.rh, self.cfg.robots)
+            st = codec.decode_state(payload, self.rh, self.cfg.robots, spec=self.wire)
         except codec.MessageRejected as exc:
             self.intake.reject(exc.reason)
             return None
@@ -271,7 +289,7 @@ class RobotNode:
             self.took_last_state = True
         if st.step < 0:
             self.pub_cmd.put(codec.encode_command(self.rh, self.me, st.episode, st.step,
-                                                  np.zeros(2, dtype=np.float32), False))
+                                                  np.zeros(codec.PLANAR, dtype=np.float32), False))
             return
         # A controller reads the state only, so the command goes out first and the server's physics
         # overlaps this robot's agent step (pipelining; results are unchanged).
@@ -293,19 +311,20 @@ class RobotNode:
         torch = self.torch
         if self.cfg.clock == "lockstep":
             self._wait_for_expected(st.neighbors, step)
-        nbar, used = self.intake.neighbor_mean(st.neighbors, self.alive, step)  # [64]
-        np.copyto(self.obs_np, st.obs)  # into obs_t [1, 1, 10]
-        np.copyto(self.nbar_np, nbar)  # into nbar_t [1, 1, 64]
+        nbar, used = self.intake.neighbor_mean(st.neighbors, self.alive, step)  # [memory_width]
+        np.copyto(self.obs_np, st.obs)  # into obs_t [1, 1, obs_width]
+        np.copyto(self.nbar_np, nbar)  # into nbar_t [1, 1, memory_width]
         with torch.inference_mode():
-            self.h = self.agent.step(self.obs_t, self.nbar_t, self.h)  # [1, 1, 64]
-            z_hat = self.agent.predict_collective(self.h)  # [1, 1, 2, 17, 65]
-        h_np = self.h.view(-1).numpy()  # [64]
+            self.h = self.agent.step(self.obs_t, self.nbar_t, self.h)  # [1, 1, memory_width]
+            z_hat = self.agent.predict_collective(self.h)  # [1, 1, horizons, tokens, token_width]
+        h_np = self.h.view(-1).numpy()  # [memory_width]
         self.model_steps += 1
-        if st.obs[6] > 0.5:  # an inactive robot neither sends nor keeps memory
-            self.pub_mem.put(codec.encode_memory(self.rh, self.me, st.episode, step, time.time_ns(), h_np))
+        if st.obs[ACTIVE_CHANNEL] > 0.5:  # an inactive robot neither sends nor keeps memory
+            self.pub_mem.put(codec.encode_memory(self.rh, self.me, st.episode, step, time.time_ns(), h_np,
+                                                 spec=self.wire))
             self.sent += 1
         self.pub_pred.put(codec.encode_prediction(self.rh, self.me, st.episode, step, z_hat.numpy(),
-                                                  st.obs, st.neighbors, used, h_np))
+                                                  st.obs, st.neighbors, used, h_np, spec=self.wire))
 
     def _wait_for_expected(self, neighbors, step: int) -> None:
         """Lockstep: process memories until every expected one is held or the deadline passes.
@@ -322,20 +341,20 @@ class RobotNode:
                 self.wait_timeouts += 1
                 break
             try:
-                kind, payload, extra = self.events.get(timeout=remaining)
+                event = self.events.get(timeout=remaining)
             except queue.Empty:
                 continue
-            if kind == "state":
-                st = self._decode_state(payload)
+            if isinstance(event, StateReceived):
+                st = self._decode_state(event.payload)
                 if st is not None and st.episode == self.episode and st.step >= 0:
                     self._act(st)
-                    self.backlog.append(("think", st, 0))
+                    self.backlog.append(ThinkLater(st))
                 elif st is not None:  # a new episode: everything of it waits for this step
-                    self.backlog.append(("episode_state", st, 0))
-            elif kind in ("control", "server_alive"):
-                self.backlog.append((kind, payload, extra))
+                    self.backlog.append(NewEpisodeState(st))
+            elif isinstance(event, (ControlReceived, ServerToken)):
+                self.backlog.append(event)
             else:
-                self._handle(kind, payload, extra)
+                self._handle(event)
         self.intake.stop_waiting()
 
     def _write_stats(self) -> None:
@@ -348,7 +367,7 @@ class RobotNode:
             "links": {str(j): v for j, v in sorted(link_totals.items())},
             "latency_us": lat.tolist()[-5000:],
         }
-        write_json_atomic(self.out_dir / "robots" / f"{self.me}.json", stats)
+        atomic_write_json(self.out_dir / "robots" / f"{self.me}.json", stats)
 
 
 def run_robot(me: int, cfg: RunConfig, port: int, agent, out_dir: str) -> None:
@@ -357,7 +376,7 @@ def run_robot(me: int, cfg: RunConfig, port: int, agent, out_dir: str) -> None:
 
     torch.set_num_threads(1)
     os.environ["OMP_NUM_THREADS"] = "1"
-    # Small Zenoh runtime per robot (read when this child opens its first session): one worker
+    # Small Zenoh runtime per robot (read when this child opens its first Zenoh session): one worker
     # thread, the other pools hand over to it; a robot moves a few hundred small messages a second.
     os.environ.setdefault("ZENOH_RUNTIME", ZENOH_ROBOT_RUNTIME)
     signal.signal(signal.SIGINT, signal.default_int_handler)

@@ -1,7 +1,8 @@
 """The `swarm-run` command line: flags -> a validated RunConfig and run folder, then ``Launcher``.
 
 Everything that can be refused is refused here, before a child process exists or a file is
-written: flags, the deploy checkpoint (``--agent``), the world settings, the run folder.
+written: flags, the deploy checkpoint (``--agent``, whose widths must match the run's
+``WireSpec``), the world settings, the run folder.
 """
 
 from __future__ import annotations
@@ -16,8 +17,10 @@ import time
 from dataclasses import fields
 from pathlib import Path
 
+from swarm_common.atomic import atomic_write_json
 from swarm_runtime.config import CLOCKS, CONTROLLERS, FAULT_PRESETS, FaultConfig, RunConfig
 from swarm_runtime.launcher import BROKEN_RUN_EXIT_S, Launcher, say_error, silence_stream, stop_processes
+from swarm_runtime.wire_spec import WireSpec
 
 
 class _Parser(argparse.ArgumentParser):
@@ -76,7 +79,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
                      task=args.task, graph=args.graph, gui=args.gui,
                      agent=str(args.agent) if args.agent else None, port=args.port, run_id=run_id,
                      step_deadline_s=args.deadline, command_deadline_s=args.command_deadline, startup_timeout_s=args.startup_timeout,
-                     absent=tuple(args.absent))
+                     absent=tuple(args.absent), wire=WireSpec.default())
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -98,8 +101,9 @@ def _main(argv: list[str] | None) -> int:
     try:
         cfg = config_from_args(args)
         if args.agent is not None:
-            _check_agent(args.agent)
+            _check_agent(args.agent, cfg.wire)
         _check_engine_config(cfg)
+        _check_world_observation(cfg.wire)
         _check_display(cfg.gui)
         run_dir = args.out if args.out is not None else Path("runs") / cfg.run_id
         _check_out_dir(run_dir)
@@ -144,13 +148,25 @@ def _port_taken(port: int) -> bool:
     return port_open(port)
 
 
-def _check_agent(path: Path) -> None:
-    """Load the deploy checkpoint once before anything is written (CheckpointError if it is bad)."""
+def _check_agent(path: Path, wire: WireSpec) -> None:
+    """Load the deploy checkpoint once before anything is written (CheckpointError if it is bad); its
+    widths must be the run's (ValueError naming each width that differs)."""
     from agents.agent import Agent
 
     if not path.is_file():
         raise ValueError(f"--agent {path}: no such file")
-    Agent.load(path)
+    mismatches = wire.mismatches(WireSpec.from_agent_config(Agent.load(path).cfg))
+    if mismatches:
+        raise ValueError(f"--agent {path}: the agent's widths do not match the run's messages "
+                         f"(agent != run): {', '.join(mismatches)}")
+
+
+def _check_world_observation(wire: WireSpec) -> None:
+    """The state message carries the world's observation: its width must be the run's."""
+    from physics_server.observation import OBS_DIM
+
+    if wire.obs_width != OBS_DIM:
+        raise ValueError(f"the run's observation width {wire.obs_width} is not the world's ({OBS_DIM} channels)")
 
 
 def _check_out_dir(run_dir: Path) -> None:
@@ -200,7 +216,7 @@ def _check_display(gui: bool, platform: str = sys.platform, environ=os.environ) 
 
 def _finish(run_dir: Path, code: int) -> int:
     """Summarize the record (also a partial one), print and write summary.json."""
-    from swarm_runtime.record import load_record, read_json, write_json_atomic
+    from swarm_runtime.record import load_record, read_json
     from swarm_runtime.stats import format_summary, summarize
 
     try:
@@ -214,7 +230,7 @@ def _finish(run_dir: Path, code: int) -> int:
             messages["rejected_by_reason"][reason] = messages["rejected_by_reason"].get(reason, 0) + count
             messages["rejected"] += count
     try:
-        write_json_atomic(run_dir / "summary.json", summary, indent=1)
+        atomic_write_json(run_dir / "summary.json", summary, indent=1)
     except OSError as exc:  # e.g. a full disk: the summary is still printed below
         say_error(f"swarm-run: error: cannot write {run_dir / 'summary.json'}: {exc}")
         code = code or 1

@@ -19,7 +19,6 @@ Run as ``python -m swarm_runtime.server_node RUN_DIR PORT`` (the launcher does i
 from __future__ import annotations
 
 import json
-import os
 import queue
 import signal
 import sys
@@ -28,11 +27,12 @@ from pathlib import Path
 
 import numpy as np
 
+from physics_server.observation import POSITION_CHANNELS
+from swarm_common.atomic import atomic_write, atomic_write_json
 from swarm_runtime import codec
 from swarm_runtime.bus import Keys, closing, declare_data_publisher, key_index, open_client
 from swarm_runtime.config import RunConfig
 from swarm_runtime.lifeline import ignore_stop_signals, unblock_stop_signals, watch_launcher
-from swarm_runtime.record import write_json_atomic
 from swarm_runtime.stats import profiled
 
 SAVE_EVERY = 10
@@ -273,7 +273,7 @@ class ServerNode:
 
     def _publish_states(self, view, episode: int, step: int, final: bool) -> None:
         """One state message per live robot for model step ``step`` (-1: pre-episode round)."""
-        pos = view.obs[:, 0:2]  # [N, 2]
+        pos = view.obs[:, POSITION_CHANNELS]  # [N, 2]
         active = view.active  # [N]
         adjacency = view.adjacency  # [N, N] bool
         listen = adjacency  # [N, N]
@@ -296,13 +296,11 @@ class ServerNode:
             start_listen = listen_end[i - 1] if i else 0
             payload = codec.encode_state(self.rh, i, episode, step, view.obs[i], view.neighbors[i].tolist(),
                                          view.rel_pos[i], view.rel_vel[i], avoid_all[start_avoid:avoid_end[i]],
-                                         listen_ids[start_listen:listen_end[i]], final)
+                                         listen_ids[start_listen:listen_end[i]], final, spec=self.cfg.wire)
             self.pub_state[i].put(payload)
 
     def _save(self, engine, path: Path) -> None:
-        tmp = path.with_name(path.stem + ".tmp.npz")
-        engine.record.save(tmp)
-        os.replace(tmp, path)
+        atomic_write(path, engine.record.save)  # np.savez writes to the handle as it would to the path
 
     def _write_stats(self, extra: dict) -> None:
         never = sorted(set(range(self.cfg.robots)) - self.ever_alive)
@@ -316,7 +314,7 @@ class ServerNode:
                      step_overruns=self.step_overruns,
                      rejected=self.rejected, deaths={str(k): v for k, v in self.deaths.items()},
                      never_started=never, late_starts={str(k): v for k, v in self.late_starts.items()})
-        write_json_atomic(self.run_dir / "server.json", stats, indent=1)
+        atomic_write_json(self.run_dir / "server.json", stats, indent=1)
 
 
 def main(argv: list[str] | None = None) -> int:

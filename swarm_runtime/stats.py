@@ -13,6 +13,7 @@ from physics_server.collective import QUANTITY_NAMES
 from swarm_runtime import codec
 from swarm_runtime.config import FaultConfig
 from swarm_runtime.record import RunRecord
+from swarm_runtime.wire_spec import WireSpec
 
 _Q = {name: i for i, name in enumerate(QUANTITY_NAMES)}
 
@@ -43,22 +44,23 @@ def profiled(path: Path, wanted: bool = True):
         prof.dump_stats(str(path))
 
 
-def memory_wire_bytes() -> int:
-    """Wire size of one memory message (header + 256 B of float32)."""
+def memory_wire_bytes(spec: WireSpec) -> int:
+    """Wire size of one memory message of widths ``spec`` (header + 4 B per memory float)."""
     return len(codec.encode_memory(0xFFFFFFFF, 107, 0, 199, 1_700_000_000_000_000_000,
-                                   np.zeros(codec.MEMORY_DIM, dtype=np.float32)))
+                                   np.zeros(spec.memory_width, dtype=np.float32), spec=spec))
 
 
 def prediction_dispersion(z_hat: np.ndarray, mask: np.ndarray) -> float:
     """Mean squared distance of the robots' Z_hat(t+4) to their centroid, per element.
 
-    z_hat: [T, N, 2, 17, 65] (NaN rows allowed where mask is False); mask: [T, N] bool.
+    z_hat: [T, N, horizons, tokens, token_width] (NaN rows allowed where mask is False); mask: [T, N]
+    bool.
     Averaged over the steps with at least two predicting robots; NaN if there are none.
     """
-    z = z_hat[:, :, -1].reshape(z_hat.shape[0], z_hat.shape[1], -1)  # [T, N, 1105]: t+4 horizon
+    z = z_hat[:, :, -1].reshape(z_hat.shape[0], z_hat.shape[1], -1)  # [T, N, tokens * token_width]: t+4
     values = []
     for t in range(z.shape[0]):
-        rows = z[t, mask[t]]  # [n_t, 1105]
+        rows = z[t, mask[t]]  # [n_t, tokens * token_width]
         if len(rows) >= 2:
             values.append(float(((rows - rows.mean(axis=0)) ** 2).mean()))
     return float(np.mean(values)) if values else float("nan")
@@ -99,7 +101,7 @@ def summarize(rec: RunRecord) -> dict:
         latencies.extend(st.get("latency_us", []))
     for reason, count in rec.server.get("rejected", {}).items():
         rejected[reason] = rejected.get(reason, 0) + count
-    wire = memory_wire_bytes()
+    wire = memory_wire_bytes(cfg.wire)
     lat = np.asarray(latencies, dtype=np.float64) / 1000.0  # ms
     srv = rec.server
     expected = srv.get("expected_commands", 0)

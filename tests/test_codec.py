@@ -5,30 +5,34 @@ import numpy as np
 import pytest
 
 from swarm_runtime import codec
+from swarm_runtime.wire_spec import WireSpec
 
 RH = codec.run_hash("run-a")
+WIRE = WireSpec.default()
 
 
 def test_memory_round_trip_and_size():
     h = np.random.default_rng(0).standard_normal(64).astype(np.float32)
-    raw = codec.encode_memory(RH, 3, 1, 199, 1_700_000_000_000_000_000, h)
+    raw = codec.encode_memory(RH, 3, 1, 199, 1_700_000_000_000_000_000, h, spec=WIRE)
     assert len(raw) <= 300
-    msg = codec.decode_memory(raw, RH, 16)
+    msg = codec.decode_memory(raw, RH, 16, spec=WIRE)
     assert (msg.sender, msg.episode, msg.step) == (3, 1, 199)
     np.testing.assert_array_equal(msg.h, h)
 
 
 def test_state_command_prediction_round_trip():
     rel = np.arange(4, dtype=np.float32).reshape(2, 2)
-    raw = codec.encode_state(RH, 2, 0, 7, np.ones(10), [1, 3], rel, -rel, np.zeros((1, 2)), [1, 3], False)
-    st = codec.decode_state(raw, RH, 4)
+    raw = codec.encode_state(RH, 2, 0, 7, np.ones(10), [1, 3], rel, -rel, np.zeros((1, 2)), [1, 3], False,
+                             spec=WIRE)
+    st = codec.decode_state(raw, RH, 4, spec=WIRE)
     assert st.neighbors == (1, 3) and st.step == 7 and st.rel_pos.shape == (2, 2)
     np.testing.assert_array_equal(st.rel_vel, -rel)
     cmd = codec.decode_command(codec.encode_command(RH, 1, 0, 7, np.array([0.5, -1.0]), True), RH, 4)
     assert cmd.model_step_fired and cmd.step == 7 and cmd.acc.tolist() == [0.5, -1.0]
-    z = np.random.default_rng(1).standard_normal(codec.Z_SIZE).astype(np.float32)
-    p = codec.decode_prediction(codec.encode_prediction(RH, 0, 0, 5, z, np.zeros(10), [1], [], np.zeros(64)), RH, 4)
-    assert p.z_hat.shape == codec.Z_SHAPE and p.used == () and p.neighbors == (1,)
+    z = np.random.default_rng(1).standard_normal(WIRE.z_size).astype(np.float32)
+    raw = codec.encode_prediction(RH, 0, 0, 5, z, np.zeros(10), [1], [], np.zeros(64), spec=WIRE)
+    p = codec.decode_prediction(raw, RH, 4, spec=WIRE)
+    assert p.z_hat.shape == WIRE.z_shape and p.used == () and p.neighbors == (1,)
 
 
 def _mem(**over):
@@ -53,16 +57,16 @@ def _mem(**over):
 ])
 def test_bad_memory_is_rejected_with_reason(payload, reason):
     with pytest.raises(codec.MessageRejected) as info:
-        codec.decode_memory(payload, RH, 16)
+        codec.decode_memory(payload, RH, 16, spec=WIRE)
     assert info.value.reason == reason
     assert reason in codec.REJECT_REASONS
 
 
 def test_bad_state_neighbour_ids_rejected():
     raw = codec.encode_state(RH, 0, 0, 0, np.ones(10), [9], np.zeros((1, 2)), np.zeros((1, 2)),
-                             np.zeros((0, 2)), [9], False)
+                             np.zeros((0, 2)), [9], False, spec=WIRE)
     with pytest.raises(codec.MessageRejected):
-        codec.decode_state(raw, RH, 4)
+        codec.decode_state(raw, RH, 4, spec=WIRE)
 
 
 def _state(**over):
@@ -83,7 +87,7 @@ def _state(**over):
     (_state(obs="ones"), "bad_field"),
 ])
 def test_bad_state_is_rejected_with_reason(payload, reason):
-    assert codec.decode_state(_state(), RH, 4).avoid_rel_pos.shape == (2, 2)  # the template is valid
+    assert codec.decode_state(_state(), RH, 4, spec=WIRE).avoid_rel_pos.shape == (2, 2)  # the template is valid
     with pytest.raises(codec.MessageRejected) as info:
-        codec.decode_state(payload, RH, 4)
+        codec.decode_state(payload, RH, 4, spec=WIRE)
     assert info.value.reason == reason

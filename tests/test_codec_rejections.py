@@ -10,9 +10,11 @@ import pytest
 
 
 from swarm_runtime import codec
+from swarm_runtime.wire_spec import WireSpec
 
 
 RH = codec.run_hash("run-a")
+WIRE = WireSpec.default()
 
 
 def _pack(*fields) -> bytes:
@@ -28,20 +30,21 @@ def _cmd(acc=b"\0" * 8, fired=True, sender=1):
 
 
 def _pred(neighbors=(1,), used=(1,), sender=0):
-    return _pack(codec.SCHEMA_VERSION, "pred", RH, sender, 0, 3, np.zeros(codec.Z_SIZE, "<f4").tobytes(),
+    return _pack(codec.SCHEMA_VERSION, "pred", RH, sender, 0, 3, np.zeros(WIRE.z_size, "<f4").tobytes(),
                  np.zeros(10, "<f4").tobytes(), list(neighbors), list(used), np.zeros(64, "<f4").tobytes())
 
 
 def _reason(decode, payload, n=4):
+    sized = {} if decode is codec.decode_command else {"spec": WIRE}  # a command has no agent widths
     with pytest.raises(codec.MessageRejected) as info:
-        decode(payload, RH, n)
+        decode(payload, RH, n, **sized)
     return info.value.reason
 
 
 def test_templates_are_valid():
-    codec.decode_memory(_mem(), RH, 4)
+    codec.decode_memory(_mem(), RH, 4, spec=WIRE)
     codec.decode_command(_cmd(), RH, 4)
-    codec.decode_prediction(_pred(), RH, 4)
+    codec.decode_prediction(_pred(), RH, 4, spec=WIRE)
 
 
 @pytest.mark.parametrize("ver", [codec.SCHEMA_VERSION - 1, 0, codec.SCHEMA_VERSION + 1])

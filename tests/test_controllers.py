@@ -4,14 +4,18 @@ import numpy as np
 import pytest
 
 from physics_server.flocking import A_MAX, flocking_acceleration
+from physics_server.observation import ACTIVE_CHANNEL
 from swarm_runtime import codec
 from swarm_runtime.config import RunConfig
 from swarm_runtime.controllers import CONTROLLERS
+from swarm_runtime.wire_spec import WireSpec
+
+WIRE = WireSpec.default()
 
 
 def _state(rng: np.random.Generator, active: bool, k: int, m: int) -> codec.State:
-    obs = rng.uniform(-1, 1, codec.OBS_DIM).astype(np.float32)
-    obs[6] = 1.0 if active else 0.0
+    obs = rng.uniform(-1, 1, WIRE.obs_width).astype(np.float32)
+    obs[ACTIVE_CHANNEL] = 1.0 if active else 0.0
     return codec.State(sender=0, episode=0, step=3, obs=obs, neighbors=tuple(range(1, k + 1)),
                        rel_pos=rng.normal(0, 0.1, (k, 2)).astype(np.float32),
                        rel_vel=rng.normal(0, 0.5, (k, 2)).astype(np.float32),

@@ -96,7 +96,7 @@ def test_a_shorter_episode_sees_a_prefix_of_a_longer_ones_faults(fault):
 
 def test_inbox_keeps_newest_released_and_counts():
     fm = FaultModel(FaultConfig(delay_steps=1), 0, 0, 20, 4)  # release = s + 2
-    box = MemoryInbox(0, fm)
+    box = MemoryInbox(0, fm, 64)
     h = lambda v: np.full(64, v, dtype=np.float32)
     box.offer(1, 4, h(4), 10, current_step=5)
     box.offer(1, 3, h(3), 10, current_step=5)  # reordered arrival
@@ -114,7 +114,7 @@ def test_inbox_keeps_newest_released_and_counts():
 
 
 def test_neighbor_mean_leaves_out_dead_neighbours():
-    box = MemoryInbox(0, FaultModel(FaultConfig(), 0, 0, 20, 4))
+    box = MemoryInbox(0, FaultModel(FaultConfig(), 0, 0, 20, 4), 64)
     box.offer(1, 3, np.full(64, 1.0, np.float32), 0, current_step=4)
     box.offer(2, 3, np.full(64, 5.0, np.float32), 0, current_step=4)
     mean, used = box.neighbor_mean([1, 2], {1}, current_step=4)  # robot 2 died
@@ -122,7 +122,7 @@ def test_neighbor_mean_leaves_out_dead_neighbours():
 
 
 def test_a_lost_memory_is_counted_as_dropped_only():
-    box = MemoryInbox(0, FaultModel(FaultConfig(loss_prob=1.0), 0, 0, 20, 4))
+    box = MemoryInbox(0, FaultModel(FaultConfig(loss_prob=1.0), 0, 0, 20, 4), 64)
     box.offer(1, 3, np.ones(64, np.float32), 0, current_step=4)
     stats = box.stats[1]
     assert (stats.received, stats.delivered, stats.dropped) == (1, 0, 1) and not box.holds(1, 3)

@@ -12,6 +12,9 @@ from swarm_runtime import codec
 from swarm_runtime.config import RunConfig
 from swarm_runtime.faults import FaultModel
 from swarm_runtime.memory_intake import MAX_CLOCK_AHEAD_NS, MAX_MEMORY_AGE_NS, MemoryIntake
+from swarm_runtime.wire_spec import WireSpec
+
+WIRE = WireSpec.default()
 
 
 def _intake(episodes: int = 3) -> tuple[MemoryIntake, RunConfig]:
@@ -25,7 +28,8 @@ def _open(intake: MemoryIntake, cfg: RunConfig, episode: int) -> None:
 
 def _memory(intake: MemoryIntake, sender: int, episode: int, step: int, sent_ns: int | None = None) -> bytes:
     sent_ns = time.time_ns() if sent_ns is None else sent_ns
-    return codec.encode_memory(intake.rh, sender, episode, step, sent_ns, np.ones(codec.MEMORY_DIM, np.float32))
+    return codec.encode_memory(intake.rh, sender, episode, step, sent_ns, np.ones(WIRE.memory_width, np.float32),
+                               spec=WIRE)
 
 
 def test_a_last_step_memory_arriving_after_the_next_episode_began_is_still_counted():

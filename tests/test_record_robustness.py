@@ -19,6 +19,9 @@ from swarm_runtime.config import FaultConfig, RunConfig
 from swarm_runtime.record import iter_stream, load_record
 from swarm_runtime.replay import main as replay_main
 from swarm_runtime.stats import summarize
+from swarm_runtime.wire_spec import WireSpec
+
+WIRE = WireSpec.default()
 
 ROBOTS, STEPS, EPISODES = 3, 4, 2
 
@@ -52,9 +55,9 @@ def record(tmp_path):
     rh = codec.run_hash(cfg.run_id)
     with open(run_dir / "predictions.msgpack", "wb") as fh:
         for sender in range(ROBOTS):
-            payload = codec.encode_prediction(rh, sender, 0, 0, np.zeros(codec.Z_SHAPE, np.float32),
-                                              np.zeros(codec.OBS_DIM, np.float32), [], [],
-                                              np.zeros(codec.MEMORY_DIM, np.float32))
+            payload = codec.encode_prediction(rh, sender, 0, 0, np.zeros(WIRE.z_shape, np.float32),
+                                              np.zeros(WIRE.obs_width, np.float32), [], [],
+                                              np.zeros(WIRE.memory_width, np.float32), spec=WIRE)
             fh.write(msgpack.packb(payload, use_bin_type=True))
     (run_dir / "robots").mkdir()
     for i in range(ROBOTS):
@@ -232,4 +235,4 @@ def test_summary_sums_every_robots_message_counters(record):
     for k, name in enumerate(names):
         assert messages[name] == sum(10 * i + k + j for i in range(ROBOTS) for j in (1, 2)), name
     assert summary["payload_bytes_per_edge_per_step"] == pytest.approx(
-        memory_wire_bytes() * messages["sent"] / summary["predictions"]["published"])
+        memory_wire_bytes(WIRE) * messages["sent"] / summary["predictions"]["published"])

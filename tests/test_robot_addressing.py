@@ -15,6 +15,10 @@ from swarm_runtime.config import RunConfig
 from swarm_runtime.faults import FaultModel
 from swarm_runtime.memory_intake import MemoryIntake
 from swarm_runtime.robot import RobotNode
+from swarm_runtime.robot_events import RobotToken
+from swarm_runtime.wire_spec import WireSpec
+
+WIRE = WireSpec.default()
 
 
 def test_a_memory_published_under_another_robots_key_is_rejected():
@@ -22,7 +26,8 @@ def test_a_memory_published_under_another_robots_key_is_rejected():
     intake = MemoryIntake(0, cfg)
     intake.start_episode(0, FaultModel(cfg.fault, cfg.seed, 0, cfg.steps, cfg.ticks_per_step), [1, 3])
     # robot 3's memory arriving on robot 1's key
-    intake.file(codec.encode_memory(intake.rh, 3, 0, 2, 0, np.ones(codec.MEMORY_DIM, dtype=np.float32)), 1)
+    intake.file(codec.encode_memory(intake.rh, 3, 0, 2, 0, np.ones(WIRE.memory_width, dtype=np.float32),
+                                    spec=WIRE), 1)
     assert intake.rejected == {"sender_mismatch": 1}
     assert not intake.inbox.holds(3, 2) and not intake.inbox.holds(1, 2)
 
@@ -31,16 +36,16 @@ def test_a_state_addressed_to_another_robot_is_rejected(tmp_path):
     cfg = RunConfig(robots=2, faults="clean", steps=2, run_id="addressing")
     node = RobotNode(0, cfg, port=0, agent=Agent(seed=0), out_dir=tmp_path)
     empty = np.zeros((0, 2), dtype=np.float32)
-    for_robot_1 = codec.encode_state(node.rh, 1, 0, 0, np.ones(codec.OBS_DIM, dtype=np.float32), [],
-                                     empty, empty, empty, [], False)
+    for_robot_1 = codec.encode_state(node.rh, 1, 0, 0, np.ones(WIRE.obs_width, dtype=np.float32), [],
+                                     empty, empty, empty, [], False, spec=WIRE)
     assert node._decode_state(for_robot_1) is None
     assert node.intake.rejected == {"sender_mismatch": 1} and node.states == 0
 
 
 def _state_payload(node: RobotNode, episode: int, step: int) -> bytes:
     empty = np.zeros((0, 2), dtype=np.float32)
-    return codec.encode_state(node.rh, node.me, episode, step, np.ones(codec.OBS_DIM, dtype=np.float32), [],
-                              empty, empty, empty, [], False)
+    return codec.encode_state(node.rh, node.me, episode, step, np.ones(WIRE.obs_width, dtype=np.float32), [],
+                              empty, empty, empty, [], False, spec=WIRE)
 
 
 def test_a_replayed_or_reordered_state_is_rejected_and_does_not_step_the_memory(tmp_path):
@@ -63,8 +68,8 @@ def test_key_index_takes_only_the_canonical_spelling_of_a_robot(tail, index):
 def test_a_liveliness_token_that_is_not_a_robot_of_the_run_is_counted_not_used(tmp_path):
     cfg = RunConfig(robots=3, faults="clean", steps=2, run_id="tokens")
     node = RobotNode(0, cfg, port=0, agent=Agent(seed=0), out_dir=tmp_path)
-    node._handle("robot_alive", "SampleKind.DELETE", key_index("run/x/alive/robot/01"))
-    node._handle("robot_alive", "SampleKind.DELETE", 7)
+    node._handle(RobotToken(key_index("run/x/alive/robot/01"), gone=True))
+    node._handle(RobotToken(7, gone=True))
     assert node.alive == {0, 1, 2} and node.intake.rejected == {"unknown_robot_token": 2}
-    node._handle("robot_alive", "SampleKind.DELETE", key_index("run/x/alive/robot/1"))
+    node._handle(RobotToken(key_index("run/x/alive/robot/1"), gone=True))
     assert node.alive == {0, 2}

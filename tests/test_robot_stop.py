@@ -14,11 +14,16 @@ import numpy as np
 import pytest
 
 from agents.agent import Agent
+from physics_server.observation import ACTIVE_CHANNEL
 from swarm_runtime import codec
 from swarm_runtime.bus import Keys
 from swarm_runtime.config import RunConfig
 from swarm_runtime.robot import RobotNode, _Stop
+from swarm_runtime.robot_events import ControlReceived, StateReceived
+from swarm_runtime.wire_spec import WireSpec
 from test_server_node_inprocess import _Sample  # a Zenoh sample stand-in
+
+WIRE = WireSpec.default()
 
 
 class _Publisher:
@@ -30,8 +35,8 @@ class _Publisher:
 
 
 def _state(me: int, step: int, neighbors: tuple[int, ...]) -> codec.State:
-    obs = np.zeros(codec.OBS_DIM, dtype=np.float32)
-    obs[6] = 1.0  # active
+    obs = np.zeros(WIRE.obs_width, dtype=np.float32)
+    obs[ACTIVE_CHANNEL] = 1.0  # active
     empty = np.zeros((0, 2), dtype=np.float32)
     return codec.State(me, 0, step, obs, neighbors, np.zeros((len(neighbors), 2), dtype=np.float32),
                        np.zeros((len(neighbors), 2), dtype=np.float32), empty, neighbors, True)
@@ -52,7 +57,7 @@ def _node(tmp_path, robots: int, steps: int, run_id: str) -> RobotNode:
 
 def _memory(node: RobotNode, sender: int, step: int) -> _Sample:
     return _Sample("mem", codec.encode_memory(node.rh, sender, 0, step, time.time_ns(),
-                                              np.full(64, sender, dtype=np.float32)))
+                                              np.full(64, sender, dtype=np.float32), spec=WIRE))
 
 
 def _stop(node: RobotNode) -> _Sample:
@@ -70,9 +75,9 @@ def test_stop_during_a_lockstep_wait_is_handled_after_the_step(tmp_path):
     finally:
         timer.join()
     assert node.wait_timeouts == 0 and node.model_steps == 1
-    pred = codec.decode_prediction(node.pub_pred.payloads[-1], node.rh, node.cfg.robots)
+    pred = codec.decode_prediction(node.pub_pred.payloads[-1], node.rh, node.cfg.robots, spec=WIRE)
     assert pred.step == 1 and list(pred.used) == [1]  # the late memory entered the mean
-    assert [kind for kind, _, _ in node.backlog] == ["control"]  # kept for the main loop to act on
+    assert [type(event) for event in node.backlog] == [ControlReceived]  # kept for the main loop to act on
 
 
 @pytest.mark.parametrize("last_step", [True, False])
@@ -92,7 +97,7 @@ def test_a_neighbour_leaving_after_the_runs_last_state_still_counts_in_the_last_
         node._think(st)
     finally:
         timer.join()
-    pred = codec.decode_prediction(node.pub_pred.payloads[-1], node.rh, node.cfg.robots)
+    pred = codec.decode_prediction(node.pub_pred.payloads[-1], node.rh, node.cfg.robots, spec=WIRE)
     assert node.wait_timeouts == 0 and pred.step == 1
     assert list(pred.used) == ([1, 2] if last_step else [2])
 
@@ -110,8 +115,9 @@ def test_steps_set_aside_by_a_wait_run_before_a_stop_that_came_after_them(tmp_pa
 
     node.intake.stop_waiting = stop_arrives_as_the_wait_ends
     st = _state(0, 2, (1,))
-    node.events.put(("state", codec.encode_state(node.rh, st.sender, st.episode, st.step, st.obs, st.neighbors,
-                                                 st.rel_pos, st.rel_vel, st.avoid_rel_pos, st.listen, st.final), 0))
+    node.events.put(StateReceived(codec.encode_state(node.rh, st.sender, st.episode, st.step, st.obs, st.neighbors,
+                                                     st.rel_pos, st.rel_vel, st.avoid_rel_pos, st.listen, st.final,
+                                                     spec=WIRE)))
     timer = threading.Timer(0.3, node._on_mem, args=(1, _memory(node, 1, 0)))
     timer.start()
     try:
@@ -120,7 +126,7 @@ def test_steps_set_aside_by_a_wait_run_before_a_stop_that_came_after_them(tmp_pa
             node._loop()
     finally:
         timer.join()
-    steps = [codec.decode_prediction(p, node.rh, 2).step for p in node.pub_pred.payloads]
+    steps = [codec.decode_prediction(p, node.rh, 2, spec=WIRE).step for p in node.pub_pred.payloads]
     assert steps == [1, 2] and node.wait_timeouts == 0
 
 
@@ -130,9 +136,9 @@ def test_a_robot_resuming_after_a_stall_takes_the_queued_state_before_judging_th
     node = _node(tmp_path, robots=2, steps=2, run_id="stall")
     node.heard_server, node.last_server = True, 0.0  # silent "for ages"
     empty = np.zeros((0, 2), dtype=np.float32)
-    state = codec.encode_state(node.rh, 0, 0, 0, np.ones(codec.OBS_DIM, dtype=np.float32), [], empty, empty,
-                               empty, [], False)
-    node.events.put(("state", state, 0))
+    state = codec.encode_state(node.rh, 0, 0, 0, np.ones(WIRE.obs_width, dtype=np.float32), [], empty, empty,
+                               empty, [], False, spec=WIRE)
+    node.events.put(StateReceived(state))
     node._on_control(_stop(node))
     with pytest.raises(_Stop):
         node._loop()

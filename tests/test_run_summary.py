@@ -10,9 +10,13 @@ import msgpack
 import numpy as np
 import pytest
 
+from physics_server.observation import ACTIVE_CHANNEL
 from swarm_runtime import codec
 from swarm_runtime.config import FaultConfig, RunConfig
+from swarm_runtime.wire_spec import WireSpec
 from test_record_robustness import ROBOTS, STEPS, _episode_arrays
+
+WIRE = WireSpec.default()
 
 
 def _episode(active=None) -> dict:
@@ -35,10 +39,10 @@ def _record(tmp_path, *, clock="lockstep", absent=(), server=None, robots=None, 
     rh = codec.run_hash(cfg.run_id)
     with open(run_dir / "predictions.msgpack", "wb") as fh:
         for key_sender, sender, episode, step, z, bit in preds:
-            obs = np.zeros(codec.OBS_DIM, np.float32)
-            obs[6] = bit
-            payload = codec.encode_prediction(rh, sender, episode, step, np.full(codec.Z_SHAPE, z, np.float32),
-                                              obs, [], [], np.zeros(codec.MEMORY_DIM, np.float32))
+            obs = np.zeros(WIRE.obs_width, np.float32)
+            obs[ACTIVE_CHANNEL] = bit
+            payload = codec.encode_prediction(rh, sender, episode, step, np.full(WIRE.z_shape, z, np.float32),
+                                              obs, [], [], np.zeros(WIRE.memory_width, np.float32), spec=WIRE)
             fh.write(msgpack.packb([key_sender, payload], use_bin_type=True))
         fh.write(stream_tail)
     (run_dir / "robots").mkdir()
@@ -104,7 +108,7 @@ def test_summary_timing_fields_come_from_the_right_counters(tmp_path):
 
 
 def test_prediction_dispersion_leaves_out_inactive_robots(tmp_path):
-    # robot 2 is inactive (obs[6] = 0) and predicts something else; the active ones agree.
+    # robot 2 is inactive (obs[ACTIVE_CHANNEL] = 0) and predicts something else; the active ones agree.
     preds = [(i, i, 0, t, 5.0 if i == 2 else 1.0, 0.0 if i == 2 else 1.0) for i in range(ROBOTS) for t in range(STEPS)]
     s = _summary(_record(tmp_path, preds=preds))
     assert s["episodes"][0]["prediction_dispersion"] == 0.0
@@ -184,9 +188,9 @@ def test_robot_stats_file_holds_link_counters_and_latencies(tmp_path):
     node = RobotNode(0, cfg, port=0, agent=Agent(seed=0), out_dir=tmp_path)
     node._start_episode(0)
     node.intake.listen([], [1, 2], -1)
-    h = np.ones(codec.MEMORY_DIM, np.float32)
-    node.intake.file(codec.encode_memory(node.rh, 1, 0, 0, time.time_ns() - 3_000_000, h), 1)  # 3 ms ago
-    node.intake.file(codec.encode_memory(node.rh, 2, 0, 1, time.time_ns(), h), 2)
+    h = np.ones(WIRE.memory_width, np.float32)
+    node.intake.file(codec.encode_memory(node.rh, 1, 0, 0, time.time_ns() - 3_000_000, h, spec=WIRE), 1)  # 3 ms ago
+    node.intake.file(codec.encode_memory(node.rh, 2, 0, 1, time.time_ns(), h, spec=WIRE), 2)
     node._write_stats()
     stats = json.loads((tmp_path / "robots" / "0.json").read_text())
     assert stats["links"]["1"]["received"] == 1 and stats["links"]["1"]["delivered"] == 1
@@ -222,27 +226,25 @@ def test_a_closed_stdout_ends_the_summary_quietly_after_the_record_is_written(tm
 
 
 def test_a_json_write_cut_short_leaves_the_old_file_and_no_temporary(tmp_path, monkeypatch):
-    from pathlib import Path
+    import os
 
-    from swarm_runtime.record import write_json_atomic
+    from swarm_common.atomic import atomic_write_json
 
     path = tmp_path / "summary.json"
-    write_json_atomic(path, {"old": 1})
-    real_write_text = Path.write_text
+    atomic_write_json(path, {"old": 1})
 
-    def full_disk(self, text, *args, **kw):  # half of it lands, then the disk is full
-        real_write_text(self, text[: len(text) // 2], *args, **kw)
+    def full_disk(fd):  # the text has landed in the temporary; flushing it to disk fails
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(Path, "write_text", full_disk)
+    monkeypatch.setattr(os, "fsync", full_disk)
     with pytest.raises(OSError):
-        write_json_atomic(path, {"new": 2, "padding": "x" * 100})
+        atomic_write_json(path, {"new": 2, "padding": "x" * 100})
     monkeypatch.undo()
     assert json.loads(path.read_text()) == {"old": 1} and sorted(p.name for p in tmp_path.iterdir()) == ["summary.json"]
 
 
 def test_a_summary_that_cannot_be_written_is_one_error_line_and_still_printed(tmp_path, monkeypatch, capsys):
-    from swarm_runtime import record
+    from swarm_runtime import run_cli
     from swarm_runtime.run_cli import _finish
 
     run_dir = _record(tmp_path)
@@ -250,7 +252,7 @@ def test_a_summary_that_cannot_be_written_is_one_error_line_and_still_printed(tm
     def full_disk(path, data, indent=None):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(record, "write_json_atomic", full_disk)
+    monkeypatch.setattr(run_cli, "atomic_write_json", full_disk)
     assert _finish(run_dir, 0) == 1
     out, err = capsys.readouterr()
     assert "1 episode(s) completed" in out

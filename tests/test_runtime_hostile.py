@@ -16,30 +16,33 @@ import pytest
 from swarm_runtime import codec, lifeline
 from swarm_runtime.bus import closing, open_client
 from swarm_runtime.run_cli import _check_display, main as swarm_run_main
+from swarm_runtime.wire_spec import WireSpec
 from test_runtime_support import pid_alive, swarm  # noqa: F401  (fixture)
+
+WIRE = WireSpec.default()
 
 
 def _state(rh: int, robot: int, episode: int, step: int) -> bytes:
     empty = np.zeros((0, 2), dtype=np.float32)
-    return codec.encode_state(rh, robot, episode, step, np.ones(codec.OBS_DIM, dtype=np.float32), [], empty,
-                              empty, empty, [], False)
+    return codec.encode_state(rh, robot, episode, step, np.ones(WIRE.obs_width, dtype=np.float32), [], empty,
+                              empty, empty, [], False, spec=WIRE)
 
 
 def test_well_formed_but_wrong_messages_are_rejected_and_counted(swarm):
     run = swarm("hostile", "--robots", "5", "--faults", "clean", "--steps", "80")
     port, keys, rh = run.started_bus()
-    z = np.zeros(codec.Z_SIZE, dtype=np.float32)
+    z = np.zeros(WIRE.z_size, dtype=np.float32)
     session = open_client(port)
     with closing(session):
         session.put(keys.state(0), _state(rh, 0, -5, 3))  # negative episode (crashed the robot)
         session.put(keys.state(0), _state(rh, 0, 2**40, 3))  # far-future episode (reset the robot)
         session.put(keys.state(1), _state(rh, 1, 0, 10**6))  # step outside the run
-        session.put(keys.mem(2), codec.encode_memory(rh, 2, 7, 3, 0, np.zeros(64, dtype=np.float32)))
+        session.put(keys.mem(2), codec.encode_memory(rh, 2, 7, 3, 0, np.zeros(64, dtype=np.float32), spec=WIRE))
         session.put(keys.progress(), json.dumps({"kind": "step"}))  # aborted the launcher
         session.put(keys.progress(), b"\xff not json")
         for step in range(5):  # robot 0's predictions published on robot 1's key
-            session.put(keys.pred(1), codec.encode_prediction(rh, 0, 0, step, z, np.ones(codec.OBS_DIM),
-                                                               [], [], np.zeros(64)))
+            session.put(keys.pred(1), codec.encode_prediction(rh, 0, 0, step, z, np.ones(WIRE.obs_width),
+                                                               [], [], np.zeros(64), spec=WIRE))
         session.put(keys.pred(0), b"\0" * (codec.MAX_BYTES["pred"] + 1))
         token = session.liveliness().declare_token(keys.robot_alive(99))  # made the server wait
         time.sleep(0.5)

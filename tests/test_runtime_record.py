@@ -3,8 +3,10 @@
 import msgpack
 import numpy as np
 
-from swarm_runtime.record import iter_stream, read_json, write_json_atomic
+from swarm_common.atomic import atomic_write_json
+from swarm_runtime.record import iter_stream, read_json
 from swarm_runtime.stats import memory_wire_bytes, prediction_dispersion
+from swarm_runtime.wire_spec import WireSpec
 
 
 def test_torn_stream_keeps_complete_frames(tmp_path):
@@ -24,13 +26,13 @@ def test_prediction_dispersion_and_wire_size():
     mask[0, 1] = False  # without robot 1 everyone agrees
     assert prediction_dispersion(z, mask) == 0.0
     assert np.isnan(prediction_dispersion(z, np.eye(2, 3, dtype=bool)))  # never two robots at once
-    assert memory_wire_bytes() <= 300
+    assert memory_wire_bytes(WireSpec.default()) <= 300
 
 
 def test_json_is_written_atomically_and_read_back(tmp_path):
     path = tmp_path / "robots" / "3.json"  # the folder does not exist yet
-    write_json_atomic(path, {"robot": 3, "sent": 1})
-    write_json_atomic(path, {"robot": 3, "sent": 2}, indent=1)
+    atomic_write_json(path, {"robot": 3, "sent": 1})
+    atomic_write_json(path, {"robot": 3, "sent": 2}, indent=1)
     assert read_json(path) == {"robot": 3, "sent": 2}
     assert sorted(p.name for p in path.parent.iterdir()) == ["3.json"]  # no temporary left behind
     path.with_suffix(".tmp").write_text('{"robot": 3, "se')  # a writer killed mid-write...

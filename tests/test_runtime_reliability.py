@@ -16,7 +16,10 @@ from swarm_runtime import codec
 from swarm_runtime.bus import closing, open_client
 from swarm_runtime.faults import FaultModel
 from swarm_runtime.record import load_record
+from swarm_runtime.wire_spec import WireSpec
 from test_runtime_support import pid_alive, swarm  # noqa: F401  (fixture)
+
+WIRE = WireSpec.default()
 
 
 def test_killed_robot_and_robot_that_never_starts(swarm):
@@ -67,11 +70,11 @@ def test_garbage_on_the_bus_is_rejected_and_counted(swarm):
     bad_mem = [
         os.urandom(280),  # random bytes
         msgpack.packb([codec.SCHEMA_VERSION, "mem", rh, 1, 0, 20, 0, b"\0" * 12]),  # wrong length
-        codec.encode_memory(rh, 1, 0, 20, 0, h)[:-256] + b"\xc4\x00",  # torn
+        codec.encode_memory(rh, 1, 0, 20, 0, h, spec=WIRE)[:-256] + b"\xc4\x00",  # torn
         msgpack.packb([codec.SCHEMA_VERSION, "mem", rh, 1, 0, 20, 0,
                        np.full(64, np.nan, dtype="<f4").tobytes()]),  # NaN
-        codec.encode_memory(rh, 3, 0, 20, 0, h),  # spoofed sender (published on mem/1)
-        codec.encode_memory(codec.run_hash("another-run"), 1, 0, 20, 0, h),  # other run
+        codec.encode_memory(rh, 3, 0, 20, 0, h, spec=WIRE),  # spoofed sender (published on mem/1)
+        codec.encode_memory(codec.run_hash("another-run"), 1, 0, 20, 0, h, spec=WIRE),  # other run
         os.urandom(1 << 20),  # 1 MB
     ]
     session = open_client(port)

@@ -13,6 +13,9 @@ import pytest
 
 from swarm_runtime import codec
 from swarm_runtime.config import FaultConfig, RunConfig
+from swarm_runtime.wire_spec import WireSpec
+
+WIRE = WireSpec.default()
 
 
 class _Sample:
@@ -86,7 +89,7 @@ class _Session:
     def on_put(self, key: str, payload) -> None:
         if "/state/" not in key:
             return
-        st = codec.decode_state(payload, self.rh, self.cfg.robots)
+        st = codec.decode_state(payload, self.rh, self.cfg.robots, spec=WIRE)
         change = self.events.get((st.sender, st.step))
         if change:
             self.liveliness_change(*change)
@@ -155,7 +158,7 @@ def test_server_death_absence_missing_command_stop_and_progress(tmp_path, monkey
     # inactive in every stepped frame (frame 0 is recorded by engine.reset, before the server
     # deactivates it, so there the absent robot still shows as active)
     for item in session.pubs[keys.state(3)].items[:2]:
-        st = codec.decode_state(item, session.rh, cfg.robots)
+        st = codec.decode_state(item, session.rh, cfg.robots, spec=WIRE)
         assert st.step in (-1, 0) and 4 not in st.neighbors and 4 not in st.listen
     assert not rec.active[1:, 4].any()
     assert stats["never_started"] == [4]  # not the robot that died later
@@ -163,7 +166,8 @@ def test_server_death_absence_missing_command_stop_and_progress(tmp_path, monkey
     assert rec.active[:4, 2].all() and not rec.active[4:, 2].any()
     assert stats["deaths"] == {"2": {"episode": 0, "step": 3}}
     # a token that reappears does not bring the dead robot back: no more states for it
-    steps_to_2 = [codec.decode_state(p, session.rh, cfg.robots).step for p in session.pubs[keys.state(2)].items]
+    steps_to_2 = [codec.decode_state(p, session.rh, cfg.robots, spec=WIRE).step
+                  for p in session.pubs[keys.state(2)].items]
     assert steps_to_2 == [-1, 0, 1, 2, 3]
     # robot 1 said nothing at step 5: its step-4 command is kept and counted missing
     np.testing.assert_allclose(rec.commands[6, 1], _acc(1, 4), rtol=1e-6)
