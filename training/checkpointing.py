@@ -22,9 +22,8 @@ import numpy as np
 import torch
 
 from agents.checkpoint import CheckpointError  # one error type for every checkpoint
-from swarm_common.atomic import atomic_write
-from swarm_common.atomic import atomic_write_text as swarm_atomic_write_text
-from swarm_common.one_line import one_line as swarm_one_line
+from swarm_common.atomic import atomic_write, atomic_write_text
+from swarm_common.one_line import one_line
 
 KILL_ENV = "SWARM_TRAIN_KILL_AT"  # "EPOCH:BATCH" -> the process SIGKILLs itself (resume tests)
 
@@ -32,11 +31,6 @@ KILL_ENV = "SWARM_TRAIN_KILL_AT"  # "EPOCH:BATCH" -> the process SIGKILLs itself
 def atomic_save(obj: Any, path: str | os.PathLike) -> None:
     """``torch.save`` to ``path`` atomically, the folder synced too (the rename survives a power cut)."""
     atomic_write(path, lambda handle: torch.save(obj, handle), sync_folder=True)
-
-
-def atomic_write_text(text: str, path: str | os.PathLike) -> None:
-    """Write a text file atomically, the folder synced too (RUN/config.json and RUN/log.jsonl)."""
-    swarm_atomic_write_text(path, text, sync_folder=True)
 
 
 def load_checkpoint(path: str | os.PathLike, expected_kind: str | tuple[str, ...]) -> dict[str, Any]:
@@ -53,11 +47,6 @@ def load_checkpoint(path: str | os.PathLike, expected_kind: str | tuple[str, ...
         found = data.get("kind") if isinstance(data, dict) else type(data).__name__
         raise CheckpointError(f"{path} is not a {'/'.join(kinds)} checkpoint (kind={found!r})")
     return data
-
-
-def one_line(exc: BaseException) -> str:
-    """An exception's message on one line, at most 160 characters (training's one-line errors)."""
-    return swarm_one_line(exc, limit=160)
 
 
 class TrainingDiverged(RuntimeError):
@@ -94,7 +83,7 @@ def restore_training_state(model: torch.nn.Module, optimizer: torch.optim.Optimi
         optimizer.load_state_dict(resume["state"]["optimizer"])
         restore_rng_state(resume["rng"])
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:  # load_state_dict raises all of these
-        raise CheckpointError(f"{path} does not match this run's model ({one_line(exc)}); use a new --out") from None
+        raise CheckpointError(f"{path} does not match this run's model ({one_line(exc, limit=160)}); use a new --out") from None
 
 
 def prepare_run_dir(run: Path) -> None:
@@ -251,7 +240,8 @@ def write_log(path: str | os.PathLike, records: list[dict[str, Any]]) -> None:
     """Rewrite a JSONL log from the records of completed epochs (drops a killed epoch's line).
 
     A non-finite float is written as null: bare NaN / Infinity is not JSON."""
-    atomic_write_text("".join(json.dumps(_json_safe(r), sort_keys=True, allow_nan=False) + "\n" for r in records), path)
+    atomic_write_text(path, "".join(json.dumps(_json_safe(r), sort_keys=True, allow_nan=False) + "\n" for r in records),
+                      sync_folder=True)
 
 
 def _json_safe(value: Any) -> Any:
@@ -272,12 +262,10 @@ __all__ = [
     "CheckpointError",
     "TrainingDiverged",
     "check_finite_loss",
-    "one_line",
     "load_resume_state",
     "prepare_run_dir",
     "restore_training_state",
     "atomic_save",
-    "atomic_write_text",
     "load_checkpoint",
     "capture_rng_state",
     "seed_global_rngs",
