@@ -19,6 +19,7 @@ def atomic_write(path: str | os.PathLike, write: Callable[[IO[Any]], None], *, b
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     try:
+        os.fchmod(fd, 0o666 & ~_umask())  # mkstemp makes 0600; the file gets the mode open() would give it
         with os.fdopen(fd, "wb" if binary else "w", **({} if binary else {"encoding": "utf-8"})) as handle:
             write(handle)
             handle.flush()
@@ -41,6 +42,20 @@ def atomic_write_json(path: str | os.PathLike, data: Any, *, indent: int | None 
                       sync_folder: bool = False) -> None:
     """Write ``data`` as JSON atomically (serialised first: a value JSON cannot hold leaves the old file)."""
     atomic_write_text(path, json.dumps(data, indent=indent), sync_folder=sync_folder)
+
+
+def _umask() -> int:
+    """The process umask, read without changing it where /proc allows (os.umask alone must set one)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as status:
+            for line in status:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 def fsync_folder(folder: str | os.PathLike) -> None:
