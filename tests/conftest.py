@@ -25,6 +25,7 @@ PROCESS_FILES = {
     "test_deploy_audit.py",  # the audit script in a subprocess
     "test_experiment_children.py",  # child training steps as processes
     "test_experiment_smoke.py",  # swarm-experiment end to end in a subprocess
+    "test_package_arrows.py",  # every module of each package imported in a fresh interpreter
     "test_parallel_steps.py",  # child steps run, interrupted and killed
     "test_run_summary.py",  # swarm-run
     "test_runtime_hostile.py",  # swarm-run and its launcher under hostile conditions
