@@ -7,6 +7,7 @@ import os
 import sys
 from typing import Callable, NoReturn, Sequence
 
+from swarm_common.one_line import first_line
 from swarm_common.termination import terminate_as_interrupt
 
 
@@ -40,7 +41,7 @@ def run_cli(prog: str, run: Callable[[Sequence[str] | None], int], argv: Sequenc
         with terminate_as_interrupt():  # kill PID cleans up like Ctrl-C
             return run(argv)
     except (UsageError, *user_errors) as exc:
-        message = str(exc).splitlines()[0] if str(exc) else f"{prog}: error"
+        message = first_line(str(exc)) or f"{prog}: error"
         if not message.startswith(prog):
             message = f"{prog}: error: {message}"
         print(message, file=sys.stderr)

@@ -9,7 +9,7 @@ import stat
 import pytest
 
 from swarm_common.atomic import atomic_write, atomic_write_json
-from swarm_common.one_line import one_line
+from swarm_common.one_line import first_line, one_line
 from swarm_common.strict_keys import checked_fields
 
 
@@ -59,3 +59,10 @@ def test_one_line_folds_whitespace_and_names_an_empty_exception():
     assert one_line("a\n  b\tc") == "a b c"
     assert one_line(ValueError()) == "ValueError"
     assert one_line(RuntimeError("x" * 300), limit=160) == "x" * 160
+
+
+def test_first_line_keeps_the_first_line_and_names_an_empty_exception():
+    assert first_line(RuntimeError("Error(s) in loading:\n\tMissing key(s)")) == "Error(s) in loading:"
+    assert first_line(KeyError()) == "KeyError"
+    assert first_line("") == ""
+    assert first_line(ValueError("y" * 300), limit=100) == "y" * 100

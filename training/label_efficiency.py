@@ -19,6 +19,7 @@ from typing import Callable, Sequence
 
 from swarm_common.atomic import atomic_write_text
 from swarm_common.cli import UsageError
+from swarm_common.one_line import first_line
 from training.config import METHODS
 
 PROG = "swarm-experiment"
@@ -134,7 +135,7 @@ def _check_settings(root: Path, settings: dict, seeds: Sequence[int]) -> None:
             if not isinstance(recorded, dict) or any(k not in recorded for k in LOCKED_SETTINGS):
                 raise ValueError("not a settings record")
         except (OSError, ValueError) as exc:
-            raise UsageError(f"{PROG}: error: {path} is unreadable ({str(exc).splitlines()[0][:100]}); "
+            raise UsageError(f"{PROG}: error: {path} is unreadable ({first_line(exc, limit=100)}); "
                              f"restore it or use a new --out") from None
         if any(recorded[k] != settings[k] for k in LOCKED_SETTINGS) or any(
                 recorded.get(k, {}) != settings[k] for k in OVERRIDE_SETTINGS):
@@ -212,7 +213,7 @@ def _check_seeds(preset_name: str, data_seed: int, stage0_seed: int, seeds: Sequ
         try:
             check()
         except ValueError as exc:  # both config modules raise one-line ConfigErrors (ValueError)
-            raise UsageError(f"{PROG}: error: {flag}: seed {value} is refused ({str(exc).splitlines()[0]})") from None
+            raise UsageError(f"{PROG}: error: {flag}: seed {value} is refused ({first_line(exc)})") from None
 
 
 def _log_timing(root: Path, row: dict) -> None:

@@ -24,6 +24,7 @@ import numpy as np
 
 from swarm_common.atomic import atomic_write_text
 from swarm_common.cli import OneLineParser, UsageError, run_cli
+from swarm_common.one_line import first_line
 from training.eval.cohort import CANDIDATE_METHOD, METRICS, REFERENCE_METHOD
 from training.eval.pipeline import FEATURE_KINDS
 from training.eval.reports import FAMILY_LABELS, KIND_LABELS, METHOD_LABELS, effect_cell, p_text
@@ -42,7 +43,7 @@ def load_results(path: Path) -> dict[str, Any]:
             results[key]  # noqa: B018  (a KeyError names what is missing)
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise UsageError(f"{PROG}: error: {path} is not a swarm-eval results.json "
-                         f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})") from None
+                         f"({type(exc).__name__}: {first_line(str(exc))})") from None
     return results
 
 

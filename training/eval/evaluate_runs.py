@@ -22,6 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from swarm_common.cli import UsageError
+from swarm_common.one_line import first_line
 from training.eval.budgets import union_of_draws
 from training.eval.cohort import ScoredRun, summarise_runs
 from training.eval.constant_probe import constant_probe_scores, constant_probe_summary
@@ -127,7 +128,7 @@ def evaluate_runs(request: EvalRequest) -> EvalOutcome:
     try:
         dataset = open_dataset(request.data)
     except Exception as exc:  # the reader raises one-line errors for a missing or malformed dataset
-        raise UsageError(f"swarm-eval: error: cannot open dataset {request.data}: {_first_line(exc)}") from None
+        raise UsageError(f"swarm-eval: error: cannot open dataset {request.data}: {first_line(exc)}") from None
     check_out(out)  # before any work: a file in the way would otherwise fail after all the scoring
     manifest_sha = dataset.manifest_sha256
     records = [read_run(Path(p)) for p in request.runs]
@@ -136,7 +137,7 @@ def evaluate_runs(request: EvalRequest) -> EvalOutcome:
         dataset.verify()
     except Exception as exc:
         raise UsageError(f"swarm-eval: error: dataset {request.data} does not match its manifest: "
-                         f"{_first_line(exc)}") from None
+                         f"{first_line(exc)}") from None
     scales = np.asarray(QUANTITY_SCALES, dtype=np.float64)  # [10]
     say = progress_lines(request.progress)
     missing = [name for name in (cfg.label_split, *cfg.families) if name not in dataset.splits]
@@ -222,10 +223,6 @@ def progress_lines(enabled: bool) -> Callable[[str], None]:
     if not enabled:
         return lambda message: None
     return lambda message: print(f"[swarm-eval] {message}", file=sys.stderr)
-
-
-def _first_line(exc: BaseException) -> str:
-    return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
 
 
 def check_out(out: Path) -> None:

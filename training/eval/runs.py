@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from swarm_common.cli import UsageError
+from swarm_common.one_line import first_line
 from training.config import stage1_deviations
 from training.eval.cohort import ScoredRun, pair_runs
 from training.eval.pipeline import EvalConfigError
@@ -96,8 +97,7 @@ def _deploy_meta(deploy_path: Path) -> tuple[dict[str, Any], list[int]]:
         if not isinstance(meta, dict) or not all(isinstance(h, int) for h in horizons):
             raise ValueError("malformed meta or agent_config")
     except Exception as exc:  # load_deploy raises one-line CheckpointErrors; anything else is a bad file too
-        line = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise UsageError(f"swarm-eval: error: cannot load {deploy_path}: {line}") from None
+        raise UsageError(f"swarm-eval: error: cannot load {deploy_path}: {first_line(exc)}") from None
     return meta, horizons
 
 
@@ -108,8 +108,7 @@ def load_agent(record: RunRecord):
     try:
         agent = Agent.load(record.path / "deploy.pt")
     except Exception as exc:  # Agent.load raises its own one-line errors; any failure is a bad file
-        line = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise UsageError(f"swarm-eval: error: cannot load {record.path / 'deploy.pt'}: {line}") from None
+        raise UsageError(f"swarm-eval: error: cannot load {record.path / 'deploy.pt'}: {first_line(exc)}") from None
     return agent
 
 

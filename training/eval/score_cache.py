@@ -15,6 +15,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from swarm_common.atomic import atomic_write
+from swarm_common.one_line import first_line
 from training.eval.pipeline import FEATURE_KINDS, EvalConfig, RunScores
 
 CACHE_FORMAT = 1
@@ -67,6 +68,5 @@ def load_scores(path: Path, key: str, families: Sequence[str],
         return scores
     except Exception as exc:  # zipfile, zlib, npy and key errors alike: a cache entry is disposable
         if on_damaged is not None:
-            line = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-            on_damaged(f"{path} is damaged ({type(exc).__name__}: {line[:120]}); recomputing it")
+            on_damaged(f"{path} is damaged ({type(exc).__name__}: {first_line(exc, limit=120)}); recomputing it")
         return None
