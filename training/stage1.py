@@ -304,8 +304,8 @@ class Stage1Trainer(ResumableTrainer):
         }
 
     def save_best(self, epoch: int, record: dict[str, Any]) -> None:
-        atomic_save({"kind": "stage1", "config": config_to_dict(self.cfg), "dataset_manifest_sha256": self.manifest_sha256,
-                     "stage0_sha256": self.stage0_sha256, "agent_config": self.agent_cfg.to_dict(),
+        atomic_save({"kind": "stage1", "config": config_to_dict(self.cfg),
+                     "dataset_manifest_sha256": self.manifest_sha256, "stage0_sha256": self.stage0_sha256, "agent_config": self.agent_cfg.to_dict(),
                      "epoch": epoch, "selection_loss": record["selection_loss"],
                      "state": {"model": self.model.state_dict()}}, self.path("best.pt"))
 
