@@ -6,6 +6,13 @@ episode's ``MemoryInbox``, memories of a future episode (replayed when it starts
 counters, the current model step and the flag saying the main thread waits for a memory (only
 then does a filed memory wake it). The robot's main thread reads the inbox through the same lock
 (neighbour mean, expected-memory check) and moves the episode on.
+
+A sender publishes each (episode, step) once, in order, and the bus keeps one publisher's order,
+so an arrival not newer than the last one taken from its sender is a replay (``replayed``): it is
+refused before the fault model (which delays and reorders genuine arrivals at the receiver) and
+moves no counter or latency. A memory of a step its sender skips (the fault model is shared) is
+refused too (``skipped_step``): it would stand in the neighbour mean for the sender's real newest
+memory and push that one out of the inbox.
 """
 
 from __future__ import annotations
@@ -46,6 +53,7 @@ class MemoryIntake:
         self.rejected: dict[str, int] = {}
         self.link_totals: dict[int, dict] = {}  # per sender, summed over the closed episodes
         self.latencies_us: list[int] = []
+        self.last_taken: dict[int, tuple[int, int]] = {}  # per sender: (episode, step) last taken
 
     # ----- Zenoh callback thread -----
     def file(self, payload: bytes, key_sender: int) -> bool:
@@ -73,6 +81,13 @@ class MemoryIntake:
         if not -MAX_CLOCK_AHEAD_NS <= age_ns <= MAX_MEMORY_AGE_NS:
             self._count("bad_timestamp")
             return
+        if (msg.episode, msg.step) <= self.last_taken.get(msg.sender, (-1, -1)):
+            self._count("replayed")
+            return
+        if msg.episode >= self.episode - 1 and self._sender_skips(msg):
+            self._count("skipped_step")
+            return
+        self.last_taken[msg.sender] = (msg.episode, msg.step)
         if msg.episode > self.episode:
             # Early memories of the next episode are kept for its start; a flood of them is not.
             if len(self.pending) >= 4 * self.cfg.robots:
@@ -85,6 +100,17 @@ class MemoryIntake:
             self._offer(msg, self.previous[1], self.previous[2])  # counted; never used
         else:  # two episodes old: nothing left to count it in
             self._count("stale_episode")
+
+    def _sender_skips(self, msg: codec.Memory) -> bool:
+        """Whether the fault model says ``msg``'s sender skips (sends nothing at) its step."""
+        if self.inbox is not None and msg.episode == self.episode:
+            faults = self.inbox.faults
+        elif self.previous is not None and msg.episode == self.previous[0]:
+            faults = self.previous[1].faults
+        else:  # a future episode's model (cheap: its schedules are drawn on demand)
+            cfg = self.cfg
+            faults = FaultModel(cfg.fault, cfg.seed, msg.episode, cfg.steps, cfg.ticks_per_step)
+        return faults.skips(msg.sender, msg.step)
 
     def _offer(self, msg: codec.Memory, inbox: MemoryInbox, current_step: int) -> None:
         latency_us = max(0, (time.time_ns() - msg.sent_ns) // 1000)

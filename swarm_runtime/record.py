@@ -46,6 +46,8 @@ class RunRecord:
     pred_used: [E, T, N, N] bool, neighbours whose memory entered robot i's mean at step t.
     skipped_files: files of the record that exist but could not be used, path relative to run_dir
         -> why (the first unreadable episode file, unreadable robot stats files).
+    pred_rejected: prediction messages refused (undecodable, outside the run, under another robot's
+        key, or a second one of the same robot, episode and step); pred_replayed: those last ones.
     """
 
     run_dir: Path
@@ -60,6 +62,7 @@ class RunRecord:
     robots: dict[int, dict] = field(default_factory=dict)
     server: dict = field(default_factory=dict)
     skipped_files: dict[str, str] = field(default_factory=dict)
+    pred_replayed: int = 0
 
     @property
     def predicted(self) -> np.ndarray:
@@ -180,7 +183,7 @@ def load_record(run_dir: str | Path) -> RunRecord:
     adjacency = np.zeros((e_n, t_n, n, n), dtype=bool)  # [E, T, N, N]
     used = np.zeros((e_n, t_n, n, n), dtype=bool)  # [E, T, N, N]
     rh = codec.run_hash(cfg.run_id)
-    rejected = 0
+    rejected = replayed = 0
     stream_path = run_dir / "predictions.msgpack"
     stream = iter_stream(stream_path)
     if stream_path.exists() and not stream_path.is_file():
@@ -197,6 +200,12 @@ def load_record(run_dir: str | Path) -> RunRecord:
                 or (key_sender is not None and key_sender != p.sender)):  # published under another robot's key
             rejected += 1
             continue
+        if not np.isnan(pred_h[p.episode, p.step, p.sender, 0]):
+            # A robot publishes one prediction per model step: a second one is a replay (the
+            # genuine one came first), refused so that it cannot overwrite what the robot predicted.
+            rejected += 1
+            replayed += 1
+            continue
         z_hat[p.episode, p.step, p.sender] = p.z_hat
         pred_obs[p.episode, p.step, p.sender] = p.obs
         pred_h[p.episode, p.step, p.sender] = p.h
@@ -211,4 +220,4 @@ def load_record(run_dir: str | Path) -> RunRecord:
             continue
         robots[robot] = data
     return RunRecord(run_dir, cfg, episodes, z_hat, pred_obs, pred_h, adjacency, used, rejected,
-                     robots, read_json(run_dir / "server.json"), skipped)
+                     robots, read_json(run_dir / "server.json"), skipped, replayed)

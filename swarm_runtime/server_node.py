@@ -68,6 +68,7 @@ class ServerNode:
         self.late_starts: dict[int, dict] = {}
         self.startup_over = False
         self.rejected: dict[str, int] = {}
+        self.last_command: dict[int, tuple[int, int]] = {}  # per robot: (episode, step) last taken
         self.late_commands = 0
         self.missing_commands = 0
         self.expected_commands = 0
@@ -98,7 +99,7 @@ class ServerNode:
             return
         if kind == "alive":
             if who is None or who not in self.expected_robots:  # not a robot this run started
-                self.rejected["unknown_robot_token"] = self.rejected.get("unknown_robot_token", 0) + 1
+                self._reject("unknown_robot_token")
                 return
             if payload.endswith("DELETE"):
                 if who in self.alive:
@@ -113,14 +114,25 @@ class ServerNode:
         try:
             cmd = codec.decode_command(payload, self.rh, self.cfg.robots)
         except codec.MessageRejected as exc:
-            self.rejected[exc.reason] = self.rejected.get(exc.reason, 0) + 1
+            self._reject(exc.reason)
             return
         if who != cmd.sender:
-            self.rejected["sender_mismatch"] = self.rejected.get("sender_mismatch", 0) + 1
-        elif cmd.episode == episode and cmd.step == step:
-            commands[cmd.sender] = cmd.acc
-        elif cmd.episode == episode and cmd.step < step:
-            self.late_commands += 1
+            self._reject("sender_mismatch")
+        elif (cmd.episode, cmd.step) > (episode, step):  # no state of that step went out yet
+            self._reject("out_of_range")
+        elif (cmd.episode, cmd.step) <= self.last_command.get(cmd.sender, (-1, -2)):
+            # A robot answers each state once, in order: a repeat is a replay, and counting it
+            # (late, or as the step's command) would let anyone on the bus move the statistics.
+            self._reject("replayed")
+        else:
+            self.last_command[cmd.sender] = (cmd.episode, cmd.step)
+            if cmd.episode == episode and cmd.step == step:
+                commands[cmd.sender] = cmd.acc
+            elif cmd.episode == episode:
+                self.late_commands += 1
+
+    def _reject(self, reason: str) -> None:
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
 
     def run(self) -> None:
         """Wait for the robots, run every episode, say stop; always close the session."""

@@ -115,7 +115,7 @@ def summarize(rec: RunRecord) -> dict:
         "fault_overrides": _fault_overrides(cfg), "task": cfg.task, "graph": cfg.graph, "controller": cfg.controller,
         "episodes_completed": len(srv.get("episodes_done", [])), "episodes": episodes,
         "messages": dict(totals, sent=sent, rejected=sum(rejected.values()), rejected_by_reason=rejected,
-                         predictions_rejected=rec.pred_rejected),
+                         predictions_rejected=rec.pred_rejected, predictions_replayed=rec.pred_replayed),
         "predictions": {"published": model_steps, "recorded": recorded},
         "memory_wire_bytes": wire,
         "payload_bytes_per_edge_per_step": wire * sent / model_steps if model_steps else 0.0,

@@ -106,7 +106,6 @@ def test_steps_set_aside_by_a_wait_run_before_a_stop_that_came_after_them(tmp_pa
     # Step 1 waits for robot 1's memory of step 0; meanwhile the state of step 2 comes (its agent
     # step is set aside) and, just as the wait ends, the server's stop. Step 2 must still be done.
     node = _node(tmp_path, robots=2, steps=3, run_id="order-test")
-    node._on_mem(1, _memory(node, 1, 1))  # what step 2 will use: no wait there
     stop_waiting = node.intake.stop_waiting
 
     def stop_arrives_as_the_wait_ends():
@@ -118,7 +117,9 @@ def test_steps_set_aside_by_a_wait_run_before_a_stop_that_came_after_them(tmp_pa
     node.events.put(StateReceived(codec.encode_state(node.rh, st.sender, st.episode, st.step, st.obs, st.neighbors,
                                                      st.rel_pos, st.rel_vel, st.avoid_rel_pos, st.listen, st.final,
                                                      spec=WIRE)))
-    timer = threading.Timer(0.3, node._on_mem, args=(1, _memory(node, 1, 0)))
+    # Robot 1's memories come in its send order (an older one after a newer is a replay); step 2
+    # will use the one of step 1, so it does not wait.
+    timer = threading.Timer(0.3, lambda: [node._on_mem(1, _memory(node, 1, s)) for s in (0, 1)])
     timer.start()
     try:
         node._think(_state(0, 1, (1,)))

@@ -200,9 +200,23 @@ def test_a_robot_that_comes_up_after_the_start_up_timeout_is_reported_as_a_late_
 
 def test_lockstep_waits_for_every_live_robot_and_counts_late_commands(tmp_path, monkeypatch):
     cfg = _cfg(step_deadline_s=0.5)
-    policy = lambda robot, step: ("stale", _acc(robot, step)) if (robot, step) == (3, 4) else _acc(robot, step)  # noqa: E731
+    # robot 3 says nothing at step 3, then answers step 4 with its (late) command for step 3
+    answers = {(3, 3): None, (3, 4): ("stale", _acc(3, 3))}
+    policy = lambda robot, step: answers.get((robot, step), _acc(robot, step))  # noqa: E731
     stats, rec, _ = _serve(tmp_path, monkeypatch, cfg, policy, delay={0: 0.05})  # robot 0 always answers late
     np.testing.assert_allclose(rec.commands[1:, 0], [_acc(0, s) for s in range(cfg.steps)], rtol=1e-6)
-    # robot 3 answered step 4 with a command for step 3: late, and step 4's command is missing
-    assert stats["late_commands"] == 1 and stats["missing_commands"] == 1
-    np.testing.assert_allclose(rec.commands[5, 3], _acc(3, 3), rtol=1e-6)
+    # the step-3 command came late and step 4's is missing: both steps keep the step-2 command
+    assert stats["late_commands"] == 1 and stats["missing_commands"] == 2
+    np.testing.assert_allclose(rec.commands[4:6, 3], [_acc(3, 2)] * 2, rtol=1e-6)
+    assert "replayed" not in stats["rejected"]
+
+
+def test_a_repeated_command_is_refused_as_a_replay_not_counted_late(tmp_path, monkeypatch):
+    # A robot answers each state once: a second command of a step it answered (a replay of genuine
+    # traffic) must not count as late, nor be taken as a later step's command.
+    cfg = _cfg(step_deadline_s=0.5)
+    policy = lambda robot, step: ("stale", _acc(9, 9)) if (robot, step) == (3, 4) else _acc(robot, step)  # noqa: E731
+    stats, rec, _ = _serve(tmp_path, monkeypatch, cfg, policy)
+    assert stats["late_commands"] == 0 and stats["missing_commands"] == 1
+    assert stats["rejected"] == {"replayed": 1}
+    np.testing.assert_allclose(rec.commands[5, 3], _acc(3, 3), rtol=1e-6)  # step 3's genuine command kept
