@@ -96,6 +96,7 @@ class RobotNode:
         self.wait_timeouts = 0
         self.model_steps = 0
         self.states = 0  # state messages accepted: one per model step (+1 pre-episode round)
+        self.pre_episode_states = 0  # of those, the pre-episode rounds (step -1: no agent step)
         self.last_state_at = (-1, -2)  # (episode, step) of the newest state accepted
         self.skipped = 0
         self.last_server = time.monotonic()
@@ -280,6 +281,8 @@ class RobotNode:
         self.last_state_at = (st.episode, st.step)
         self.last_server, self.heard_server = time.monotonic(), True
         self.states += 1
+        if st.step < 0:
+            self.pre_episode_states += 1
         return st
 
     def _act(self, st: codec.State) -> None:
@@ -362,7 +365,10 @@ class RobotNode:
         lat = np.asarray(latencies_us, dtype=np.int64)
         stats = {
             "robot": self.me, "pid": os.getpid(), "sent": self.sent, "model_steps": self.model_steps,
-            "states": self.states,
+            "states": self.states, "pre_episode_states": self.pre_episode_states,
+            # Every state of a model step ends in an agent step or a counted skip, unless the robot
+            # was stopped while its agent steps lagged behind its commands (the summary reports it).
+            "unfinished_steps": self.states - self.pre_episode_states - self.model_steps - self.skipped,
             "skipped": self.skipped, "wait_timeouts": self.wait_timeouts, "rejected": rejected,
             "links": {str(j): v for j, v in sorted(link_totals.items())},
             "latency_us": lat.tolist()[-5000:],

@@ -101,6 +101,7 @@ def summarize(rec: RunRecord) -> dict:
         latencies.extend(st.get("latency_us", []))
     for reason, count in rec.server.get("rejected", {}).items():
         rejected[reason] = rejected.get(reason, 0) + count
+    agent_steps = agent_step_check(rec.robots)
     wire = memory_wire_bytes(cfg.wire)
     lat = np.asarray(latencies, dtype=np.float64) / 1000.0  # ms
     srv = rec.server
@@ -117,6 +118,7 @@ def summarize(rec: RunRecord) -> dict:
         "messages": dict(totals, sent=sent, rejected=sum(rejected.values()), rejected_by_reason=rejected,
                          predictions_rejected=rec.pred_rejected, predictions_replayed=rec.pred_replayed),
         "predictions": {"published": model_steps, "recorded": recorded},
+        "agent_steps": agent_steps,
         "memory_wire_bytes": wire,
         "payload_bytes_per_edge_per_step": wire * sent / model_steps if model_steps else 0.0,
         "memory_latency_ms": {"p50": float(np.percentile(lat, 50)) if lat.size else None,
@@ -128,6 +130,7 @@ def summarize(rec: RunRecord) -> dict:
         "repeatable": (cfg.clock == "lockstep" and wait_timeouts == 0 and not srv.get("missing_commands", 0)
                        and not srv.get("deaths") and not set(srv.get("never_started", [])) - set(cfg.absent)
                        and not srv.get("late_starts") and not srv.get("aborted")
+                       and not agent_steps["unfinished"]
                        and len(srv.get("episodes_done", [])) == cfg.episodes),
         "real_time_factor": srv.get("real_time_factor"),
         "wall_s": srv.get("wall_s"), "startup_s": srv.get("startup_s"),
@@ -140,6 +143,28 @@ def summarize(rec: RunRecord) -> dict:
         "robots_without_stats": silent, "aborted": srv.get("aborted", ""),
     }
     return summary
+
+
+def agent_step_check(robots: dict[int, dict]) -> dict:
+    """Whether every model-step state a robot took ended in an agent step or a counted skip: the
+    reporting robots' states (pre-episode rounds left out), model steps, skips, and the states
+    that ended in neither (``unfinished``; per robot in ``unfinished_by_robot``). A robot whose
+    stats lack a count (or hold a non-integer) is left out of the check."""
+    keys = ("states", "pre_episode_states", "model_steps", "skipped")
+    out = {"states": 0, "model_steps": 0, "skipped": 0, "unfinished": 0, "unfinished_by_robot": {}}
+    for robot, st in sorted(robots.items()):
+        values = [st.get(k) for k in keys]
+        if not all(isinstance(v, int) and not isinstance(v, bool) for v in values):
+            continue
+        states, pre_episode, model_steps, skipped = values
+        out["states"] += states - pre_episode
+        out["model_steps"] += model_steps
+        out["skipped"] += skipped
+        unfinished = states - pre_episode - model_steps - skipped
+        if unfinished:
+            out["unfinished"] += unfinished
+            out["unfinished_by_robot"][str(robot)] = unfinished
+    return out
 
 
 def _fault_overrides(cfg) -> dict:
@@ -171,6 +196,11 @@ def format_summary(s: dict) -> str:
     else:
         note = ""
     lines.append(f"  predictions recorded {p['recorded']} of {p['published']} published{note}")
+    steps = s.get("agent_steps", {})
+    if steps.get("unfinished"):
+        lines.append(f"  agent steps: {steps['unfinished']} of {steps['states']} states taken ended in neither a "
+                     f"model step nor a counted skip (per robot {steps['unfinished_by_robot']}): the robots were "
+                     f"stopped while their agent steps lagged behind their commands")
     lat = s["memory_latency_ms"]
     if lat["p50"] is not None:
         lines.append(f"  memory latency p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms; "
