@@ -1,7 +1,8 @@
 """Zenoh plumbing: one router, every other process a client, all on tcp/127.0.0.1:PORT.
 
 Multicast scouting and gossip are off and endpoints explicit (peer mode does not scale past a few
-dozen processes). ``Keys`` builds every key of a run under ``csjepa/<run_id>/``. ``open_client``
+dozen processes). With the run's bus settings (``bus_auth``) the router admits only clients with a
+valid user name and password and applies the run's access-control policy. ``Keys`` builds every key of a run under ``csjepa/<run_id>/``. ``open_client``
 returns a session that the caller must close (``closing`` does it): a callback subscriber left
 open hangs the interpreter at exit. Never fork a process after opening a session in it.
 """
@@ -9,6 +10,7 @@ open hangs the interpreter at exit. Never fork a process after opening a session
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import socket
 import time
@@ -39,9 +41,14 @@ def _base_config(mode: str) -> zenoh.Config:
     return cfg
 
 
-def router_config(port: int) -> zenoh.Config:
-    """Config of the run's router: listens on the run endpoint only."""
+def router_config(port: int, settings: dict | None = None) -> zenoh.Config:
+    """Config of the run's router: listens on the run endpoint only. ``settings``
+    (``bus_auth.read_router_settings``): admit only the users of its dictionary file and apply its
+    access-control policy; None: any local client, everything allowed."""
     cfg = _base_config("router")
+    if settings is not None:
+        cfg.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(settings["dictionary_file"]))
+        cfg.insert_json5("access_control", json.dumps(settings["access_control"]))
     cfg.insert_json5("listen/endpoints", json.dumps([endpoint(port)]))
     # A Zenoh router stamps every data message it forwards with its HLC time by default; nothing
     # here reads sample timestamps (latency uses the sender's clock in the message), so the router
@@ -50,9 +57,13 @@ def router_config(port: int) -> zenoh.Config:
     return cfg
 
 
-def client_config(port: int) -> zenoh.Config:
-    """Config of a client: connects to the run's router, listens nowhere."""
+def client_config(port: int, credentials=None) -> zenoh.Config:
+    """Config of a client: connects to the run's router, listens nowhere; ``credentials``
+    (``bus_auth.Credentials``) identify it to a router that asks for them."""
     cfg = _base_config("client")
+    if credentials is not None:
+        cfg.insert_json5("transport/auth/usrpwd/user", json.dumps(credentials.user))
+        cfg.insert_json5("transport/auth/usrpwd/password", json.dumps(credentials.password))
     cfg.insert_json5("connect/endpoints", json.dumps([endpoint(port)]))
     cfg.insert_json5("listen/endpoints", "[]")
     # Fail fast if the router is not there (instead of retrying forever); a loopback handshake takes
@@ -70,19 +81,28 @@ def port_open(port: int) -> bool:
         return sock.connect_ex(("127.0.0.1", port)) == 0
 
 
-def open_client(port: int, timeout_s: float = 10.0, give_up=None) -> zenoh.Session:
+def open_client(port: int, timeout_s: float = 10.0, give_up=None, credentials=None) -> zenoh.Session:
     """Open a client session to the router on ``port``, retrying for up to ``timeout_s`` (or until
-    ``give_up()`` is true) while the router starts; ConnectionError after that.
+    ``give_up()`` is true) while the router starts; ConnectionError after that (also when the router
+    refuses the credentials: Zenoh reports that as a connect timeout).
+
+    ``credentials`` (``bus_auth.Credentials``): None takes those of the file named by
+    ``bus_auth.CREDENTIALS_ENV`` if that is set (how the launcher hands each child its own), else none.
 
     Zenoh is only asked once the port accepts connections: against a closed port each attempt
     waited out the whole connect timeout, so a router that died at start-up kept every process
     retrying for minutes."""
+    if credentials is None:
+        from swarm_runtime.bus_auth import credentials_from_environment
+
+        credentials = credentials_from_environment()
+    config = functools.partial(client_config, port, credentials)
     deadline = time.monotonic() + timeout_s
     last: Exception | str = "nothing listens on the port"
     while not (give_up is not None and give_up()):
         if port_open(port):
             try:
-                return zenoh.open(client_config(port))
+                return zenoh.open(config())
             except zenoh.ZError as exc:  # the router is not ready (or went away meanwhile)
                 last = exc
         if time.monotonic() >= deadline:
@@ -171,8 +191,9 @@ def key_index(key: object) -> int | None:
     return int(tail) if canonical else None
 
 
-def run_router(port: int) -> int:
-    """Process body of the run's router: serve until SIGINT / SIGTERM, then close."""
+def run_router(port: int, settings_file: str | None = None) -> int:
+    """Process body of the run's router: serve until SIGINT / SIGTERM, then close. ``settings_file``:
+    the run's bus settings (``bus_auth.router_file``), None for a router that admits anyone."""
     import signal
     import threading
 
@@ -183,7 +204,12 @@ def run_router(port: int) -> int:
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     unblock_stop_signals()
     watch_launcher()  # nothing else would ever stop a router whose launcher was killed
-    session = zenoh.open(router_config(port))
+    settings = None
+    if settings_file is not None:
+        from swarm_runtime.bus_auth import read_router_settings
+
+        settings = read_router_settings(settings_file)
+    session = zenoh.open(router_config(port, settings))
     with closing(session):
         while not stop.wait(0.2):
             pass
@@ -193,7 +219,7 @@ def run_router(port: int) -> int:
 if __name__ == "__main__":
     import sys
 
-    if len(sys.argv) != 3 or sys.argv[1] != "--router" or not sys.argv[2].isdigit():
-        print("usage: python -m swarm_runtime.bus --router PORT", file=sys.stderr)
+    if len(sys.argv) not in (3, 4) or sys.argv[1] != "--router" or not sys.argv[2].isdigit():
+        print("usage: python -m swarm_runtime.bus --router PORT [BUS_SETTINGS_FILE]", file=sys.stderr)
         sys.exit(2)
-    sys.exit(run_router(int(sys.argv[2])))
+    sys.exit(run_router(int(sys.argv[2]), sys.argv[3] if len(sys.argv) == 4 else None))

@@ -104,7 +104,8 @@ class RunConfig:
     is kept; in (0, 0.1), half a model step by default); startup_timeout_s: how long the server waits for robots;
     absent: robot ids the launcher deliberately never starts (fault injection: a robot that never
     comes up is reported, not waited for); wire: the widths its messages carry (None: those of the
-    default agent, ``WireSpec.default()``).
+    default agent, ``WireSpec.default()``); bus_auth: per-run credentials and access control on the
+    bus (False, ``--no-bus-auth``, only to measure their cost: anyone on the host can then publish).
     """
 
     robots: int = 16
@@ -127,6 +128,7 @@ class RunConfig:
     startup_timeout_s: float = 30.0
     absent: tuple[int, ...] = ()
     wire: WireSpec | None = None
+    bus_auth: bool = True
 
     def __post_init__(self) -> None:
         if self.faults not in FAULT_PRESETS:
@@ -172,6 +174,8 @@ class RunConfig:
         object.__setattr__(self, "absent", tuple(int(i) for i in self.absent))
         if any(not 0 <= i < self.robots for i in self.absent):
             raise ValueError(f"--absent {list(self.absent)}: robot ids must lie in [0, {self.robots})")
+        if not isinstance(self.bus_auth, bool):
+            raise ValueError(f"bus_auth must be true or false, got {self.bus_auth!r}")
         if not 0 <= self.port <= 65535:
             raise ValueError(f"--port {self.port} is not a TCP port")
 

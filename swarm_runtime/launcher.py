@@ -126,22 +126,47 @@ class Launcher:
         for log in self.logs:
             log.close()
         if router_died:
+            self._record_abort(server, f"the Zenoh router exited unexpectedly (code {router.returncode})")
             say_error(f"swarm-run: error: the Zenoh router exited unexpectedly (code {router.returncode}); "
                       f"see {run_dir / 'router.log'}")
             return 1
         if server.returncode != 0:
+            self._record_abort(server, f"the server exited with code {server.returncode} "
+                                       f"({_last_message(run_dir / 'server.log')})")
             say_error(f"swarm-run: error: the server exited with code {server.returncode} "
                       f"({_last_message(run_dir / 'server.log')}); see {run_dir / 'server.log'}")
             return 1
         return 0
 
+    def _record_abort(self, server: subprocess.Popen, reason: str) -> None:
+        """Write why a broken run ended into server.json's ``aborted`` (the summary reads it there),
+        with the server's own account after it; the server is stopped first, so it cannot overwrite
+        the file afterwards (it writes server.json as it leaves, if it still can)."""
+        from swarm_runtime.record import read_json
+
+        stop_processes([server], grace_s=BROKEN_RUN_EXIT_S)
+        path = self.run_dir / "server.json"
+        stats = read_json(path)
+        own = stats.get("aborted")
+        stats["aborted"] = reason + (f"; {own}" if isinstance(own, str) and own else "")
+        with contextlib.suppress(OSError):  # a full disk: stderr still says why
+            atomic_write_json(path, stats, indent=1)
+
     def _start_children(self, run_robot, agent, env: dict) -> tuple:
         """Router, server, then the robots forked from this process, each in its own process group
         and tracked in ``self.procs`` as soon as it exists; returns (router, server, robots, t_fork)."""
+        from swarm_runtime import bus_auth
+
+        # Fresh credentials for every role, before any process exists (removed by run_cli at the end).
+        self.credentials_run_dir = self.run_dir if self.cfg.bus_auth else None
+        if self.credentials_run_dir is not None:
+            bus_auth.write_run_credentials(self.run_dir, self.cfg.run_id,
+                                           [i for i in range(self.cfg.robots) if i not in self.cfg.absent])
         router = self._start_router(env)
         cfg, run_dir = self.cfg, self.run_dir  # the port may have changed
         server = subprocess.Popen([sys.executable, "-m", "swarm_runtime.server_node", str(run_dir), str(cfg.port)],
-                                  env=env, stdout=self.logs[1], stderr=subprocess.STDOUT, process_group=0)
+                                  env=bus_auth.environment_for(self.credentials_run_dir, bus_auth.SERVER, env),
+                                  stdout=self.logs[1], stderr=subprocess.STDOUT, process_group=0)
         self.procs.append(server)
         gc.collect()
         gc.freeze()  # objects built so far are never scanned again: the children's GC leaves their pages shared
@@ -152,7 +177,8 @@ class Launcher:
             if i in cfg.absent:
                 continue
             proc = ctx.Process(target=run_robot, args=(i, cfg, cfg.port, agent, str(run_dir)), name=f"robot-{i}")
-            proc.start()
+            with bus_auth.credentials_in_environment(self.credentials_run_dir, bus_auth.robot_role(i)):
+                proc.start()  # the forked robot reads its own credentials from the environment
             self.procs.append(proc)
             robots.append(proc)
             with contextlib.suppress(OSError):
@@ -162,11 +188,13 @@ class Launcher:
     def _start_router(self, env: dict) -> subprocess.Popen:
         """Start the router; with an auto-picked port, retry on another one if it was taken meanwhile."""
         from swarm_runtime.bus import free_port, port_open
+        from swarm_runtime.bus_auth import router_file
 
+        settings = [str(router_file(self.credentials_run_dir))] if self.credentials_run_dir is not None else []
         for attempt in range(3):
             port = self.cfg.port
-            router = subprocess.Popen([sys.executable, "-m", "swarm_runtime.bus", "--router", str(port)], env=env,
-                                      stdout=self.logs[0], stderr=subprocess.STDOUT, process_group=0)
+            router = subprocess.Popen([sys.executable, "-m", "swarm_runtime.bus", "--router", str(port), *settings],
+                                      env=env, stdout=self.logs[0], stderr=subprocess.STDOUT, process_group=0)
             self.procs.append(router)
             deadline = time.monotonic() + 10.0
             while not port_open(port) and router.poll() is None and time.monotonic() < deadline:
@@ -255,9 +283,11 @@ class _RunMonitor:
 
     def run(self) -> bool:
         from swarm_runtime.bus import closing, open_client
+        from swarm_runtime.bus_auth import RECORDER, run_credentials
 
+        credentials = run_credentials(self.run_dir, RECORDER) if self.cfg.bus_auth else None
         try:
-            session = open_client(self.cfg.port, give_up=self.router_died)
+            session = open_client(self.cfg.port, give_up=self.router_died, credentials=credentials)
         except ConnectionError:
             if not self.router_died():
                 raise

@@ -18,6 +18,7 @@ from dataclasses import fields
 from pathlib import Path
 
 from swarm_common.atomic import atomic_write_json
+from swarm_runtime.bus_auth import remove_run_credentials
 from swarm_runtime.config import CLOCKS, CONTROLLERS, FAULT_PRESETS, FaultConfig, RunConfig
 from swarm_runtime.launcher import BROKEN_RUN_EXIT_S, Launcher, say_error, silence_stream, stop_processes
 from swarm_runtime.wire_spec import WireSpec
@@ -64,6 +65,9 @@ def build_parser() -> argparse.ArgumentParser:
         else:
             g.add_argument(flag, dest=f"fault_{f.name}", type=int if f.type in (int, "int") else float, default=None)
     p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.add_argument("--no-bus-auth", action="store_true",
+                   help="no bus credentials or access control (only to measure their cost: anyone on the host "
+                        "can then publish on the run's bus)")
     return p
 
 
@@ -79,7 +83,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
                      task=args.task, graph=args.graph, gui=args.gui,
                      agent=str(args.agent) if args.agent else None, port=args.port, run_id=run_id,
                      step_deadline_s=args.deadline, command_deadline_s=args.command_deadline, startup_timeout_s=args.startup_timeout,
-                     absent=tuple(args.absent), wire=WireSpec.default())
+                     absent=tuple(args.absent), wire=WireSpec.default(), bus_auth=not args.no_bus_auth)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -137,6 +141,7 @@ def _main(argv: list[str] | None) -> int:
         # A second Ctrl-C must not cut the clean-up short: children would be left running.
         handlers = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)}
         stop_processes(launcher.procs, grace_s=BROKEN_RUN_EXIT_S if launcher.broken else 3.0)
+        remove_run_credentials(run_dir)  # the passwords die with the run
         for sig, handler in handlers.items():
             signal.signal(sig, handler)
     return _finish(run_dir, code)

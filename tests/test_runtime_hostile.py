@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from swarm_runtime import codec, lifeline
-from swarm_runtime.bus import closing, open_client
+from swarm_runtime.bus import closing
+from swarm_runtime.bus_auth import SERVER, robot_role
 from swarm_runtime.run_cli import _check_display, main as swarm_run_main
 from swarm_runtime.wire_spec import WireSpec
 from test_runtime_support import pid_alive, swarm  # noqa: F401  (fixture)
@@ -32,19 +33,21 @@ def test_well_formed_but_wrong_messages_are_rejected_and_counted(swarm):
     run = swarm("hostile", "--robots", "5", "--faults", "clean", "--steps", "80")
     port, keys, rh = run.started_bus()
     z = np.zeros(WIRE.z_size, dtype=np.float32)
-    session = open_client(port)
-    with closing(session):
-        session.put(keys.state(0), _state(rh, 0, -5, 3))  # negative episode (crashed the robot)
-        session.put(keys.state(0), _state(rh, 0, 2**40, 3))  # far-future episode (reset the robot)
-        session.put(keys.state(1), _state(rh, 1, 0, 10**6))  # step outside the run
-        session.put(keys.mem(2), codec.encode_memory(rh, 2, 7, 3, 0, np.zeros(64, dtype=np.float32), spec=WIRE))
-        session.put(keys.progress(), json.dumps({"kind": "step"}))  # aborted the launcher
-        session.put(keys.progress(), b"\xff not json")
+    # Each message goes out with the credentials of the role that may publish on its key (the router
+    # refuses every other sender, tests/test_bus_access.py): the receivers' own checks are tested here.
+    server, robot0, robot1, robot2 = (run.client(role) for role in (SERVER, robot_role(0), robot_role(1), robot_role(2)))
+    with closing(server), closing(robot0), closing(robot1), closing(robot2):
+        server.put(keys.state(0), _state(rh, 0, -5, 3))  # negative episode (crashed the robot)
+        server.put(keys.state(0), _state(rh, 0, 2**40, 3))  # far-future episode (reset the robot)
+        server.put(keys.state(1), _state(rh, 1, 0, 10**6))  # step outside the run
+        robot2.put(keys.mem(2), codec.encode_memory(rh, 2, 7, 3, 0, np.zeros(64, dtype=np.float32), spec=WIRE))
+        server.put(keys.progress(), json.dumps({"kind": "step"}))  # aborted the launcher
+        server.put(keys.progress(), b"\xff not json")
         for step in range(5):  # robot 0's predictions published on robot 1's key
-            session.put(keys.pred(1), codec.encode_prediction(rh, 0, 0, step, z, np.ones(WIRE.obs_width),
-                                                               [], [], np.zeros(64), spec=WIRE))
-        session.put(keys.pred(0), b"\0" * (codec.MAX_BYTES["pred"] + 1))
-        token = session.liveliness().declare_token(keys.robot_alive(99))  # made the server wait
+            robot1.put(keys.pred(1), codec.encode_prediction(rh, 0, 0, step, z, np.ones(WIRE.obs_width),
+                                                             [], [], np.zeros(64), spec=WIRE))
+        robot0.put(keys.pred(0), b"\0" * (codec.MAX_BYTES["pred"] + 1))
+        token = robot0.liveliness().declare_token(keys.robot_alive(99))  # made the server wait; now refused
         time.sleep(0.5)
         token.undeclare()
     rc, out, err = run.finish()
@@ -54,7 +57,9 @@ def test_well_formed_but_wrong_messages_are_rejected_and_counted(swarm):
     assert s["episodes_completed"] == 1 and not s["dead_robots"]
     by_reason = s["messages"]["rejected_by_reason"]
     assert by_reason.get("out_of_range", 0) >= 4, by_reason  # 3 states + >= 1 memory receiver
-    assert by_reason.get("unknown_robot_token", 0) >= 1, by_reason
+    # No role may declare robot 99's token: the router refuses it (the server's own check of such a
+    # token: tests/test_robot_addressing.py).
+    assert by_reason.get("unknown_robot_token", 0) == 0, by_reason
     assert by_reason.get("progress", 0) == 2 and by_reason.get("oversized_prediction", 0) == 1, by_reason
     assert s["messages"]["predictions_rejected"] == 5  # the spoofed ones, by key
     assert s["predictions"]["recorded"] == s["predictions"]["published"]

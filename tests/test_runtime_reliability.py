@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from swarm_runtime import codec
-from swarm_runtime.bus import closing, open_client
+from swarm_runtime.bus import closing
+from swarm_runtime.bus_auth import SERVER, robot_role
 from swarm_runtime.faults import FaultModel
 from swarm_runtime.record import load_record
 from swarm_runtime.wire_spec import WireSpec
@@ -77,14 +78,16 @@ def test_garbage_on_the_bus_is_rejected_and_counted(swarm):
         codec.encode_memory(codec.run_hash("another-run"), 1, 0, 20, 0, h, spec=WIRE),  # other run
         os.urandom(1 << 20),  # 1 MB
     ]
-    session = open_client(port)
-    with closing(session):
+    # Each key's garbage goes out with the credentials of the role that may publish there (the
+    # router refuses every other sender): the receivers' own checks are tested here.
+    robot1, server, robot2 = (run.client(role) for role in (robot_role(1), SERVER, robot_role(2)))
+    with closing(robot1), closing(server), closing(robot2):
         for payload in bad_mem:
-            session.put(keys.mem(1), payload)
-        for target in (keys.state(0), keys.cmd(2)):
+            robot1.put(keys.mem(1), payload)
+        for session, target in ((server, keys.state(0)), (robot2, keys.cmd(2))):
             session.put(target, os.urandom(64))
             session.put(target, os.urandom(1 << 20))
-        session.put(keys.cmd(2), codec.encode_command(rh, 4, 0, 5, np.zeros(2), False))  # spoofed
+        robot2.put(keys.cmd(2), codec.encode_command(rh, 4, 0, 5, np.zeros(2), False))  # spoofed
         time.sleep(0.3)
     rc, _, err = run.finish()
     assert rc == 0, err[-2000:]

@@ -50,6 +50,15 @@ class SwarmRun:
         cfg = json.loads((self.out / "config.json").read_text())
         return cfg["port"], Keys(cfg["run_id"]), codec.run_hash(cfg["run_id"])
 
+    def client(self, role: str):
+        """A Zenoh session on the live run's router as ``role`` (``bus_auth.robot_role(i)``, ``SERVER``,
+        ``RECORDER``), with that role's credentials (``bus_auth.run_credentials``); the caller closes it."""
+        from swarm_runtime.bus import open_client
+        from swarm_runtime.bus_auth import run_credentials
+
+        cfg = json.loads((self.out / "config.json").read_text())
+        return open_client(cfg["port"], credentials=run_credentials(self.out, role))
+
     def saved_steps(self) -> bool:
         """True once the server saved the first partial episode record (>= 10 model steps)."""
         return (self.out / "episodes" / "episode_000.npz").exists()
