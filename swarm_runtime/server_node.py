@@ -18,6 +18,7 @@ Run as ``python -m swarm_runtime.server_node RUN_DIR PORT`` (the launcher does i
 
 from __future__ import annotations
 
+import contextlib
 import json
 import queue
 import signal
@@ -29,6 +30,7 @@ import numpy as np
 
 from physics_server.observation import POSITION_CHANNELS
 from swarm_common.atomic import atomic_write, atomic_write_json
+from swarm_common.one_line import one_line
 from swarm_runtime import codec
 from swarm_runtime.bus import Keys, closing, declare_data_publisher, key_index, open_client
 from swarm_runtime.config import RunConfig
@@ -77,6 +79,8 @@ class ServerNode:
         self.episodes_done: list[int] = []
         self.recorder_up = False
         self.aborted = ""
+        self.at = (-1, -1)  # (episode, model step) the server is at, for an abort reason
+        self.unsaved_frames = False  # the open episode stepped frames its file does not hold yet
         self.wait_s = 0.0  # time spent collecting commands
         self.physics_s = 0.0  # time spent in the engine (advancing; realtime pacing sleeps excluded)
         self.step_waits: list[float] = []  # per model step: state out -> commands in, s
@@ -172,9 +176,15 @@ class ServerNode:
                          "sim_s": sim_s,
                          "real_time_factor": sim_s / self.stepping_s if self.stepping_s > 0 else None,
                          "real_time_factor_with_resets": sim_s / wall if wall > 0 else None}
+            except BaseException as exc:  # stopped by a signal, the bus gone, or a failure: say why
+                self.aborted = self.aborted or abort_reason(exc, *self.at)
+                raise
             finally:
                 ignore_stop_signals()  # a second stop signal must not cut server.json short
-                self._control({"kind": "stop"})
+                with contextlib.suppress(OSError):  # (a full disk must not cost server.json too)
+                    self._save_unsaved_frames(engine)
+                with contextlib.suppress(Exception):  # the bus may be gone: the record comes first
+                    self._control({"kind": "stop"})
                 self._write_stats(stats)
                 token.undeclare()
                 for s in subs:
@@ -201,6 +211,7 @@ class ServerNode:
     def _episode(self, engine, episode: int) -> float:
         """Run one episode (one bus round trip per model step); returns its simulated seconds."""
         cfg = self.cfg
+        self.at = (episode, -1)
         engine.reset(episode)
         for i in range(cfg.robots):
             if i not in self.alive:
@@ -212,6 +223,7 @@ class ServerNode:
         t_start = t_boundary = time.monotonic()  # wall time of the first model-step boundary
         last_progress = -float("inf")
         for step in range(cfg.steps):
+            self.at = (episode, step)
             if not self.alive:  # nobody left to serve (all died, or the router went away)
                 self.aborted = f"no live robots at episode {episode}, step {step}"
                 self._save(engine, ep_dir / f"episode_{episode:03d}.npz")
@@ -247,6 +259,7 @@ class ServerNode:
             engine.apply({i: commands.get(i) for i in range(cfg.robots)})
             if cfg.clock == "lockstep":
                 engine.advance_model_step()
+                self.unsaved_frames = True
                 self.physics_s += time.monotonic() - t_phys
                 self.ticks += cfg.ticks_per_step
             else:  # 240 Hz physics paced to the wall clock: tick k starts no earlier than boundary + k/40 s
@@ -255,6 +268,7 @@ class ServerNode:
                     _sleep_until(boundary + k * period)
                     t_tick = time.monotonic()
                     engine.advance_control_tick()
+                    self.unsaved_frames = True  # (a frame is recorded at the step's last tick)
                     self.physics_s += time.monotonic() - t_tick
                     self.ticks += 1
                 if time.monotonic() > boundary + 0.1:
@@ -313,6 +327,13 @@ class ServerNode:
 
     def _save(self, engine, path: Path) -> None:
         atomic_write(path, engine.record.save)  # np.savez writes to the handle as it would to the path
+        self.unsaved_frames = False
+
+    def _save_unsaved_frames(self, engine) -> None:
+        """After an abnormal end: the frames stepped since the last save (up to SAVE_EVERY - 1)
+        go to the episode file too, so the record holds every frame the server stepped."""
+        if self.unsaved_frames:
+            self._save(engine, self.run_dir / "episodes" / f"episode_{self.at[0]:03d}.npz")
 
     def _write_stats(self, extra: dict) -> None:
         never = sorted(set(range(self.cfg.robots)) - self.ever_alive)
@@ -327,6 +348,16 @@ class ServerNode:
                      rejected=self.rejected, deaths={str(k): v for k, v in self.deaths.items()},
                      never_started=never, late_starts={str(k): v for k, v in self.late_starts.items()})
         atomic_write_json(self.run_dir / "server.json", stats, indent=1)
+
+
+def abort_reason(exc: BaseException, episode: int, step: int) -> str:
+    """Why a run the server was serving ended early, one line (for server.json's ``aborted``)."""
+    where = f"at episode {episode}, step {step}" if episode >= 0 else "before the first episode"
+    if isinstance(exc, KeyboardInterrupt):
+        return f"the server was stopped by a signal {where}"
+    if isinstance(exc, ConnectionError):
+        return f"the server lost the bus {where}: {one_line(exc, 160)}"
+    return f"the server failed {where}: {type(exc).__name__}: {one_line(exc, 160)}"
 
 
 def main(argv: list[str] | None = None) -> int:

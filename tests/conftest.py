@@ -30,6 +30,7 @@ PROCESS_FILES = {
     "test_parallel_steps.py",  # child steps run, interrupted and killed
     "test_run_summary.py",  # swarm-run
     "test_runtime_forged.py",  # a hostile client against a live swarm-run, next to a clean run
+    "test_runtime_abnormal_end.py",  # swarm-run with its router or server killed mid-run
     "test_runtime_hostile.py",  # swarm-run and its launcher under hostile conditions
     "test_runtime_parity.py",  # swarm-run, compared with the in-process unroll
     "test_runtime_reliability.py",  # swarm-run with killed robots, server or router
