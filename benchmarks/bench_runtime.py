@@ -13,6 +13,10 @@ Prints (medians over repeats):
 - start-up time and total PSS of all processes at N = 16 and N = 108 (targets N = 108: < 10 s, < 3 GB).
 
 Usage: ``python benchmarks/bench_runtime.py [--quick] [--skip-108]`` (quick: shorter runs, one repeat; skip-108: no N = 108 runs).
+
+``--auth-overhead [--repeats K]`` measures only the cost of the bus credentials and access control:
+K lockstep N = 16 runs with them and K with ``--no-bus-auth``, interleaved, and prints the medians of
+lockstep speed and in-run memory latency p50 / p99 of both (target: within 10 %).
 """
 
 from __future__ import annotations
@@ -32,7 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
-from swarm_runtime import codec
+from swarm_runtime import bus_auth, codec
+from swarm_runtime.bus import Keys
 from swarm_runtime.server_node import SAVE_EVERY as _SAVE_EVERY  # the record is rewritten this often
 from swarm_runtime.stats import memory_wire_bytes
 from swarm_runtime.wire_spec import WireSpec
@@ -110,13 +115,14 @@ SWARM_RUN = ("-m", "swarm_runtime.run_cli")
 
 
 def run_swarm(out: Path, robots: int, clock: str, steps: int, faults: str = "combined", *,
-              cpu: bool = False, entry: tuple[str, ...] = SWARM_RUN) -> dict:
+              cpu: bool = False, entry: tuple[str, ...] = SWARM_RUN, flags: tuple[str, ...] = ()) -> dict:
     """One `swarm-run` in a subprocess (its own session); returns summary, server and launch figures,
     and with ``cpu`` the steady-state CPU per model step by role (``cpu_per_step``, seconds).
-    ``entry``: the python arguments that start it (another script taking swarm-run's flags)."""
+    ``entry``: the python arguments that start it (another script taking swarm-run's flags);
+    ``flags``: more swarm-run flags."""
     env = dict(os.environ, SWARM_RUN_MEASURE_PSS="1")
     cmd = [sys.executable, *entry, "--robots", str(robots), "--faults", faults,
-           "--clock", clock, "--steps", str(steps), "--out", str(out), "--quiet", "--startup-timeout", "60"]
+           "--clock", clock, "--steps", str(steps), "--out", str(out), "--quiet", "--startup-timeout", "60", *flags]
     t0 = time.monotonic()
     with tempfile.TemporaryFile("w+") as errors:
         proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=errors, text=True,
@@ -141,8 +147,13 @@ def run_swarm(out: Path, robots: int, clock: str, steps: int, faults: str = "com
 
 
 # ----- latency pattern: Zenoh vs raw UDP -------------------------------------------------------------
-def _pattern_worker(kind: str, me: int, n: int, steps: int, port: int, base_port: int, out_q) -> None:
-    """One process of the latency pattern: send a memory to 4 ring neighbours every 0.1 s."""
+PATTERN_KEYS = Keys("bench")  # the latency pattern's keys: a run's memory keys, of run "bench"
+
+
+def _pattern_worker(kind: str, me: int, n: int, steps: int, port: int, base_port: int, out_q,
+                    auth_dir: str | None = None) -> None:
+    """One process of the latency pattern: send a memory to 4 ring neighbours every 0.1 s (``auth_dir``:
+    as robot ``me``, with the credentials ``bus_auth`` wrote there)."""
     nbrs = [(me + d) % n for d in (-2, -1, 1, 2)]
     inbox: queue.Queue = queue.Queue()
     h = np.zeros(WIRE.memory_width, dtype=np.float32)
@@ -171,9 +182,10 @@ def _pattern_worker(kind: str, me: int, n: int, steps: int, port: int, base_port
     else:
         from swarm_runtime.bus import declare_data_publisher, open_client
 
-        session = open_client(port)
-        pub = declare_data_publisher(session, f"bench/mem/{me}")  # as the robots publish memories
-        subs = [session.declare_subscriber(f"bench/mem/{j}", lambda s: inbox.put(s.payload.to_bytes()))
+        credentials = bus_auth.run_credentials(auth_dir, bus_auth.robot_role(me)) if auth_dir else None
+        session = open_client(port, credentials=credentials)
+        pub = declare_data_publisher(session, PATTERN_KEYS.mem(me))  # as the robots publish memories
+        subs = [session.declare_subscriber(PATTERN_KEYS.mem(j), lambda s: inbox.put(s.payload.to_bytes()))
                 for j in nbrs]
         send = pub.put
 
@@ -197,19 +209,29 @@ def _pattern_worker(kind: str, me: int, n: int, steps: int, port: int, base_port
     out_q.put(lat)
 
 
-def latency_pattern(kind: str, n: int, steps: int) -> tuple[float, float]:
-    """p50 / p99 latency (ms) of the memory pattern over ``kind`` = 'zenoh' or 'udp'."""
+def latency_pattern(kind: str, n: int, steps: int, auth: bool = False) -> tuple[float, float]:
+    """p50 / p99 latency (ms) of the memory pattern over ``kind`` = 'zenoh' or 'udp' (``auth``: Zenoh
+    with a run's credentials and access control, as swarm-run's router)."""
     from swarm_runtime.bus import free_port
 
     port = free_port()
     router = None
-    if kind == "zenoh":
-        router = subprocess.Popen([sys.executable, "-m", "swarm_runtime.bus", "--router", str(port)])
-        time.sleep(1.0)
+    with tempfile.TemporaryDirectory() as auth_dir:
+        if auth:
+            bus_auth.write_run_credentials(auth_dir, PATTERN_KEYS.run_id, list(range(n)))
+        if kind == "zenoh":
+            settings = [str(bus_auth.router_file(auth_dir))] if auth else []
+            router = subprocess.Popen([sys.executable, "-m", "swarm_runtime.bus", "--router", str(port), *settings])
+            time.sleep(1.0)
+        return _run_pattern(kind, n, steps, port, router, auth_dir if auth else None)
+
+
+def _run_pattern(kind: str, n: int, steps: int, port: int, router, auth_dir: str | None) -> tuple[float, float]:
     base = 20000 + (os.getpid() % 2000) * 10
     ctx = multiprocessing.get_context("fork")
     out_q = ctx.Queue()
-    procs = [ctx.Process(target=_pattern_worker, args=(kind, i, n, steps, port, base, out_q)) for i in range(n)]
+    procs = [ctx.Process(target=_pattern_worker, args=(kind, i, n, steps, port, base, out_q, auth_dir))
+             for i in range(n)]
     for p in procs:
         p.start()
     lat = []
@@ -224,12 +246,61 @@ def latency_pattern(kind: str, n: int, steps: int) -> tuple[float, float]:
     return float(np.percentile(arr, 50)), float(np.percentile(arr, 99))
 
 
+def auth_overhead(repeats: int, steps: int, robots: int = 16) -> None:
+    """Lockstep runs with and without bus authentication, interleaved (so a change of machine load
+    hits both alike); prints the medians and the relative differences."""
+    figures: dict[str, list[dict]] = {"with": [], "without": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(repeats):
+            for label, flags in (("with", ()), ("without", ("--no-bus-auth",))):
+                x = run_swarm(Path(tmp) / f"{label}{r}", robots, "lockstep", steps, "clean", flags=flags)
+                s = x["summary"]
+                if s["predictions"]["recorded"] != s["predictions"]["published"]:
+                    raise RuntimeError(f"run {label} {r} lost predictions: not comparable")
+                figures[label].append({"speed": s["real_time_factor"], "p50": s["memory_latency_ms"]["p50"],
+                                       "p99": s["memory_latency_ms"]["p99"]})
+                print(f"  run {r} {label:7s} bus auth: lockstep {s['real_time_factor']:.2f}x, memory latency "
+                      f"p50 {s['memory_latency_ms']['p50']:.2f} ms p99 {s['memory_latency_ms']['p99']:.2f} ms",
+                      flush=True)
+    pattern: dict[str, list[tuple[float, float]]] = {"with": [], "without": []}
+    for r in range(repeats):
+        for label in ("with", "without"):
+            pattern[label].append(latency_pattern("zenoh", robots, steps, auth=label == "with"))
+            print(f"  pattern {r} {label:7s} bus auth: p50 {pattern[label][-1][0]:.2f} ms p99 "
+                  f"{pattern[label][-1][1]:.2f} ms", flush=True)
+    med = {label: {k: float(np.median([f[k] for f in runs])) for k in ("speed", "p50", "p99")}
+           for label, runs in figures.items()}
+    w, wo = med["with"], med["without"]
+    print(f"lockstep N={robots}, faults clean ({steps} steps, {repeats} runs each, interleaved), medians:")
+    for label in ("with", "without"):
+        print(f"  {label:7s} bus auth: {med[label]['speed']:.2f}x real time, memory latency "
+              f"p50 {med[label]['p50']:.2f} ms p99 {med[label]['p99']:.2f} ms")
+    pat = {label: np.median(np.asarray(runs), axis=0) for label, runs in pattern.items()}
+    print(f"memory latency pattern alone ({robots} processes, 4 neighbours, 10 Hz, {steps} steps, {repeats} runs "
+          f"each, interleaved), medians:")
+    for label in ("with", "without"):
+        print(f"  {label:7s} bus auth: p50 {pat[label][0]:.2f} ms p99 {pat[label][1]:.2f} ms")
+    print(f"bus auth cost: lockstep speed {100 * (w['speed'] / wo['speed'] - 1):+.1f} %, memory latency p99 in runs "
+          f"{100 * (w['p99'] / wo['p99'] - 1):+.1f} %, in the pattern alone "
+          f"{100 * (pat['with'][1] / pat['without'][1] - 1):+.1f} % (target: within 10 %)")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run every measurement and print the figures."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="short runs, one repeat")
     p.add_argument("--skip-108", action="store_true", help="leave out the N = 108 runs")
+    p.add_argument("--auth-overhead", action="store_true",
+                   help="only the cost of bus authentication: lockstep N = 16 with and without, interleaved")
+    p.add_argument("--repeats", type=int, default=4, help="--auth-overhead: runs of each kind")
     args = p.parse_args(argv)
+    if args.repeats < 1:
+        p.error("--repeats must be at least 1")
+    if args.auth_overhead:
+        print(f"machine: {os.cpu_count()} CPU cores, load average {os.getloadavg()[0]:.1f} at start")
+        auth_overhead(args.repeats, 50 if args.quick else 200)
+        print(f"load average at end {os.getloadavg()[0]:.1f}")
+        return 0
     repeats = 1 if args.quick else 3
     rt_steps, ls16_steps, ls108_steps = (50, 50, 30) if args.quick else (200, 200, 100)
     print(f"machine: {os.cpu_count()} CPU cores, load average {os.getloadavg()[0]:.1f} at start")

@@ -2,9 +2,10 @@
 
 Multicast scouting and gossip are off and endpoints explicit (peer mode does not scale past a few
 dozen processes). With the run's bus settings (``bus_auth``) the router admits only clients with a
-valid user name and password and applies the run's access-control policy. ``Keys`` builds every key of a run under ``csjepa/<run_id>/``. ``open_client``
-returns a session that the caller must close (``closing`` does it): a callback subscriber left
-open hangs the interpreter at exit. Never fork a process after opening a session in it.
+valid user name and password and applies the run's access-control policy. ``Keys`` builds every
+key of a run under ``csjepa/<run_id>/``. ``open_client`` returns a session that the caller must
+close (``closing`` does it): a callback subscriber left open hangs the interpreter at exit. Never
+fork a process after opening a session in it.
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@ import time
 import pytest
 
 from swarm_runtime import bus_auth
-from swarm_runtime.bus import Keys, closing, free_port, open_client, port_open
+from swarm_runtime.bus import Keys, client_config, closing, free_port, open_client, port_open, router_config
 from swarm_runtime.bus_auth import RECORDER, SERVER, Credentials, robot_role, run_credentials
 
 RUN_ID = "access-test"
@@ -75,6 +75,19 @@ def test_credential_files_are_private_fresh_and_never_shown(tmp_path):
     assert run_credentials(other, SERVER).password != creds[SERVER].password
     bus_auth.remove_run_credentials(tmp_path)
     assert not folder.exists()
+
+
+def test_configs_with_credentials_stay_on_loopback_without_scouting(tmp_path):
+    bus_auth.write_run_credentials(tmp_path, RUN_ID, ROBOTS)
+    router = router_config(7447, bus_auth.read_router_settings(bus_auth.router_file(tmp_path)))
+    client = client_config(7447, run_credentials(tmp_path, SERVER))
+    for cfg, listen, connect in ((router, ["tcp/127.0.0.1:7447"], []), (client, [], ["tcp/127.0.0.1:7447"])):
+        assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
+        assert json.loads(cfg.get_json("scouting/gossip/enabled")) is False
+        assert json.loads(cfg.get_json("listen/endpoints")) == listen
+        assert json.loads(cfg.get_json("connect/endpoints")) == connect
+    assert json.loads(router.get_json("access_control/default_permission")) == "deny"
+    assert json.loads(client.get_json("transport/auth/usrpwd/user")) == SERVER
 
 
 def test_a_bad_credential_file_is_a_one_line_error(tmp_path):

@@ -35,7 +35,7 @@ def test_well_formed_but_wrong_messages_are_rejected_and_counted(swarm):
     z = np.zeros(WIRE.z_size, dtype=np.float32)
     # Each message goes out with the credentials of the role that may publish on its key (the router
     # refuses every other sender, tests/test_bus_access.py): the receivers' own checks are tested here.
-    server, robot0, robot1, robot2 = (run.client(role) for role in (SERVER, robot_role(0), robot_role(1), robot_role(2)))
+    server, robot0, robot1, robot2 = (run.client(role) for role in (SERVER, *map(robot_role, (0, 1, 2))))
     with closing(server), closing(robot0), closing(robot1), closing(robot2):
         server.put(keys.state(0), _state(rh, 0, -5, 3))  # negative episode (crashed the robot)
         server.put(keys.state(0), _state(rh, 0, 2**40, 3))  # far-future episode (reset the robot)
