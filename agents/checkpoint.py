@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
+import re
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -26,8 +28,88 @@ MAX_HORIZON_STEP = 4096
 DEPLOY_DTYPE = torch.float32
 
 
+# The checkpoints the training stages write, by kind: what each one is (for the error that names
+# a file given where another kind belongs).
+TRAINING_KINDS = {
+    "stage0": "a stage-0 checkpoint",
+    "stage0-epoch": "a stage-0 resume checkpoint",
+    "stage1": "a stage-1 best-epoch checkpoint",
+    "stage1-epoch": "a stage-1 resume checkpoint",
+}
+_ANSI_ESCAPE = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
+_TORCH_SOURCE_TAG = re.compile(r"\[enforce fail at [^\]]*\]\s*\.?\s*")  # where in torch's C++ it failed
+_PEEK_LIMIT = 16 * 1024 * 1024  # bytes of a checkpoint's pickle read to find its kind
+
+
 class CheckpointError(Exception):
     """A deployment checkpoint is missing, unreadable, corrupt or does not match the agent."""
+
+
+def describe_kind(kind: object) -> str:
+    """What a checkpoint of ``kind`` is, for an error line ("a stage-1 resume checkpoint (kind 'stage1-epoch')")."""
+    known = {DEPLOY_KIND: "a deploy checkpoint", **TRAINING_KINDS}
+    return f"{known[kind]} (kind {kind!r})" if kind in known else f"a checkpoint of kind {kind!r}"
+
+
+def torch_error_text(exc: BaseException, limit: int = 160) -> str:
+    """A torch loading error as one plain line: its type and first sentence, without terminal
+    escape codes, cut at a word (torch's own texts run to a page of advice)."""
+    text = one_line(_TORCH_SOURCE_TAG.sub("", _ANSI_ESCAPE.sub("", str(exc))))
+    text = re.split(r"(?<=\.)\s+(?=[A-Z(])", text, maxsplit=1)[0].rstrip(". ") if text else ""
+    if len(text) > limit:
+        text = text[:limit].rsplit(" ", 1)[0] + " ..."
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+class _Anything(dict):
+    """What every class a peeked pickle names becomes: nothing of the file's choosing runs."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__()
+
+    def __call__(self, *args, **kwargs):
+        return _Anything()
+
+    def __setstate__(self, state):
+        pass
+
+    def append(self, item):
+        pass
+
+    def extend(self, items):
+        pass
+
+
+class _KindPeek(pickle.Unpickler):
+    def find_class(self, module, name):
+        return _Anything
+
+    def persistent_load(self, pid):
+        return None
+
+
+def peek_kind(path: str | os.PathLike) -> object:
+    """The top-level ``kind`` of a torch checkpoint that ``weights_only`` loading refuses, read
+    without running anything the file names (every class is a stand-in, tensors are skipped);
+    None if it cannot be told."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            names = [n for n in archive.namelist() if n.endswith("/data.pkl") or n == "data.pkl"]
+            if len(names) != 1 or archive.getinfo(names[0]).file_size > _PEEK_LIMIT:
+                return None
+            data = _KindPeek(archive.open(names[0])).load()
+    except Exception:  # any damage: the kind cannot be told
+        return None
+    return data.get("kind") if type(data) is dict else None
+
+
+def _not_a_deploy_checkpoint(source: Path, kind: object) -> CheckpointError:
+    """The error for a training checkpoint given where a deploy checkpoint belongs."""
+    if str(kind).startswith("stage1"):
+        instead = f"pass {source.parent / 'deploy.pt'}"
+    else:
+        instead = "pass the deploy.pt of a stage-1 run (swarm-train stage1 writes RUN/deploy.pt)"
+    return CheckpointError(f"{source} is {describe_kind(kind)}, not a deploy checkpoint: {instead}")
 
 
 def save_deploy(path: str | os.PathLike, agent_config: dict, state_dict: dict[str, torch.Tensor], meta: dict) -> None:
@@ -66,9 +148,14 @@ def load_deploy(path: str | os.PathLike) -> dict[str, Any]:
     try:
         payload = torch.load(source, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises several types for truncated / foreign files
-        raise CheckpointError(f"cannot read deployment checkpoint {source}: {one_line(str(exc), limit=200)}") from None
+        kind = peek_kind(source)  # a training resume file holds more than weights_only allows
+        if kind in TRAINING_KINDS:
+            raise _not_a_deploy_checkpoint(source, kind) from None
+        raise CheckpointError(f"cannot read deployment checkpoint {source}: {torch_error_text(exc)}") from None
     if not isinstance(payload, dict):
         raise CheckpointError(f"{source} is not a deployment checkpoint (top level is {type(payload).__name__})")
+    if payload.get("kind") in TRAINING_KINDS:
+        raise _not_a_deploy_checkpoint(source, payload["kind"])
     if payload.get("kind") != DEPLOY_KIND:
         raise CheckpointError(f"{source} has kind {payload.get('kind')!r}, expected {DEPLOY_KIND!r}")
     if payload.get("format_version") != DEPLOY_FORMAT_VERSION:

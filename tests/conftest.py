@@ -20,6 +20,7 @@ import torch
 PROCESS_FILES = {
     "test_benchmark_smoke.py",  # bench_* scripts in subprocesses
     "test_bus_access.py",  # a run's router with credentials and access control, in a subprocess
+    "test_checkpoint_errors_cli.py",  # swarm-run and swarm-train refusing a checkpoint, in subprocesses
     "test_cli_common.py",  # a CLI in a subprocess writing into a closed pipe
     "test_cli_data.py",  # swarm-data in subprocesses (Ctrl-C, progress output)
     "test_data_robustness.py",  # writers hung or killed in subprocesses

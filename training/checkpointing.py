@@ -15,13 +15,14 @@ import math
 import os
 import random
 import sys
+import zipfile
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
 
-from agents.checkpoint import CheckpointError  # one error type for every checkpoint
+from agents.checkpoint import CheckpointError, describe_kind, torch_error_text  # one error type for every checkpoint
 from swarm_common.atomic import atomic_write, atomic_write_text
 from swarm_common.one_line import one_line
 
@@ -33,19 +34,35 @@ def atomic_save(obj: Any, path: str | os.PathLike) -> None:
     atomic_write(path, lambda handle: torch.save(obj, handle), sync_folder=True)
 
 
+# What to pass where a checkpoint of a kind is wanted and the file given is not one.
+_PASS_INSTEAD = {
+    "stage0": "pass the stage0.pt that `swarm-train stage0` wrote (RUN/stage0.pt)",
+    "stage1": "pass the best.pt of a finished stage-1 run (RUN/best.pt)",
+    "stage0-epoch": "rerun with a new --out",
+    "stage1-epoch": "rerun with a new --out",
+}
+
+
 def load_checkpoint(path: str | os.PathLike, expected_kind: str | tuple[str, ...]) -> dict[str, Any]:
-    """Load a training checkpoint dict and check its ``kind``; one-line ``CheckpointError`` else."""
+    """Load a training checkpoint dict and check its ``kind``; one-line ``CheckpointError`` else,
+    saying what the file is and what to pass instead."""
     path = Path(path)
     kinds = (expected_kind,) if isinstance(expected_kind, str) else tuple(expected_kind)
+    instead = "; ".join(dict.fromkeys(_PASS_INSTEAD[k] for k in kinds if k in _PASS_INSTEAD))
+    instead = f": {instead}" if instead else ""
+    wanted = "/".join(kinds)
     if not path.is_file():
         raise CheckpointError(f"checkpoint not found: {path}")
+    if not zipfile.is_zipfile(path):  # torch.save writes a zip archive; torch's own error is a page long
+        raise CheckpointError(f"cannot read checkpoint {path}: truncated, or not a torch checkpoint "
+                              f"(no complete zip archive){instead}")
     try:
         data = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as exc:  # torch raises many types for a corrupt file
-        raise CheckpointError(f"cannot read checkpoint {path}: {type(exc).__name__}") from None
+        raise CheckpointError(f"cannot read checkpoint {path}: damaged ({torch_error_text(exc, 100)}){instead}") from None
     if not isinstance(data, dict) or data.get("kind") not in kinds:
-        found = data.get("kind") if isinstance(data, dict) else type(data).__name__
-        raise CheckpointError(f"{path} is not a {'/'.join(kinds)} checkpoint (kind={found!r})")
+        found = describe_kind(data.get("kind")) if isinstance(data, dict) else f"a {type(data).__name__}"
+        raise CheckpointError(f"{path} is {found}, not a {wanted} checkpoint{instead}")
     return data
 
 
