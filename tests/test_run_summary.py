@@ -144,7 +144,7 @@ def test_trajectory_plot_draws_each_robots_path(tmp_path, monkeypatch):
     figures = []
     monkeypatch.setattr(plt, "close", lambda fig: figures.append(fig))
     plot_record(run_dir, tmp_path / "plot.png")
-    pos = _episode(active)["positions"]
+    pos = _episode(active)["positions"] * 10.0  # drawn in metres: a 10 m arena
     lines = figures[0].axes[0].get_lines()
     assert len(lines) == 3 * ROBOTS
     for i in range(ROBOTS):
