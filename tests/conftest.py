@@ -29,6 +29,7 @@ PROCESS_FILES = {
     "test_experiment_smoke.py",  # swarm-experiment end to end in a subprocess
     "test_package_arrows.py",  # every module of each package imported in a fresh interpreter
     "test_parallel_steps.py",  # child steps run, interrupted and killed
+    "test_replay_live_run.py",  # swarm-run, then its record replayed (ffmpeg for the .mp4)
     "test_run_summary.py",  # swarm-run
     "test_runtime_forged.py",  # a hostile client against a live swarm-run, next to a clean run
     "test_runtime_abnormal_end.py",  # swarm-run with its router or server killed mid-run
