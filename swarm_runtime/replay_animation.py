@@ -9,6 +9,7 @@ and the simulated time, utility and robots alive in the title. ``.mp4`` takes ff
 from __future__ import annotations
 
 import math
+import subprocess
 import tempfile
 from pathlib import Path
 
@@ -114,7 +115,10 @@ def animate_record(run_dir: Path, out: Path, episode: int = 0, *, stride: int = 
     try:
         with tempfile.TemporaryDirectory(prefix=".replay-", dir=out.parent if out.parent.is_dir() else None) as tmp:
             rendered = Path(tmp) / f"animation{suffix}"
-            anim.save(rendered, writer=writer, dpi=100)
+            try:
+                anim.save(rendered, writer=writer, dpi=100)
+            except subprocess.CalledProcessError as exc:  # ffmpeg refused: its own words are on stderr
+                raise ValueError(f"ffmpeg failed writing {out} (exit code {exc.returncode})") from None
             atomic_write(out, lambda handle: handle.write(rendered.read_bytes()))
     finally:
         plt.close(fig)
