@@ -1,29 +1,20 @@
-"""Markdown table (layout of the paper's Table III) and PNG figures from a results dict."""
+"""Markdown table (layout of the paper's Table III) from a results dict, and ``write_reports``:
+the table and the figures (``training.eval.figures``) of one evaluation."""
 
 from __future__ import annotations
 
 from pathlib import Path
 from typing import Any
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")  # files only, never a display
-import matplotlib.pyplot as plt  # noqa: E402
-from matplotlib.ticker import MaxNLocator  # noqa: E402
-import numpy as np  # noqa: E402
+from training.eval.figures import plot_auc_reduction, plot_learning_curve, plot_seed_effects
+from training.eval.labels import FAMILY_LABELS, KIND_LABELS, METHOD_LABELS, p_text
+from training.eval.statistics import EXACT_MAX_SEEDS
 
-from training.eval.statistics import EXACT_MAX_SEEDS  # noqa: E402
-
-FAMILY_LABELS = {
-    "id_test": "ID",
-    "ring": "Ring OOD",
-    "mutual_knn": "Mutual-kNN",
-    "size_ood": "Size OOD",
-    "equal_weighted": "Equal-weighted",
-}
-METHOD_LABELS = {"cs-jepa": "CS-JEPA", "future-recon": "Future-Recon"}
-METHOD_COLOURS = {"cs-jepa": "#1f5fa8", "future-recon": "#e07b1a"}
-KIND_LABELS = {"z": "Z_hat(t+4) probe (1105-D)", "h": "matched h_t probe (64-D)"}
+__all__ = ["FAMILY_LABELS", "KIND_LABELS", "METHOD_LABELS", "p_text", "effect_cell", "effects_table",
+           "curve_table", "constant_table", "quantity_table", "alpha_table", "markdown_report",
+           "REPORT_FILES", "write_reports", "plot_learning_curve", "plot_auc_reduction", "plot_seed_effects"]
 
 
 def _num(x: float) -> str:
@@ -35,11 +26,6 @@ def _num(x: float) -> str:
 def effect_cell(effect: dict[str, Any]) -> str:
     """``mean [low, high]`` of a paired effect, paper style."""
     return f"{_num(effect['mean'])} [{_num(effect['ci_low'])}, {_num(effect['ci_high'])}]"
-
-
-def p_text(x: float) -> str:
-    """A p value: six decimals, or scientific below 1e-4."""
-    return f"{x:.6f}" if x >= 1e-4 else f"{x:.2e}"
 
 
 def _ci_label(results: dict[str, Any]) -> str:
@@ -212,80 +198,6 @@ def markdown_report(results: dict[str, Any]) -> str:
                       "draws and seeds):", "", alpha_table(results, kind), ""]
     parts += [f"Dataset manifest sha256: `{results['dataset_manifest_sha256']}`", ""]
     return "\n".join(parts)
-
-
-def plot_learning_curve(results: dict[str, Any], path: Path, kind: str = "z") -> None:
-    """Equal-weighted absolute accuracy error at each budget, both methods, 95 % seed intervals, and
-    the constant probe where the results carry it."""
-    budgets = np.asarray(results["config"]["budgets"])
-    fig, ax = plt.subplots(figsize=(4.8, 3.6))
-    for method in ("future-recon", "cs-jepa"):
-        curve = results["learning_curves"][kind]["acc"][method]["equal_weighted"]
-        mean = np.array([c["mean"] for c in curve])  # [K]
-        err = np.array([[c["mean"] - c["ci_low"] for c in curve], [c["ci_high"] - c["mean"] for c in curve]])
-        ax.errorbar(budgets, mean, yerr=err, marker="o" if method == "cs-jepa" else "s", capsize=3,
-                    color=METHOD_COLOURS[method], label=METHOD_LABELS[method],
-                    mfc="white" if method == "future-recon" else METHOD_COLOURS[method])
-        for b, m in zip(budgets, mean):
-            ax.annotate(f"{m:.4f}", (b, m), textcoords="offset points", xytext=(6, 4), fontsize=7,
-                        color=METHOD_COLOURS[method])
-    constant = (results.get("constant_probe") or {}).get("acc")
-    if constant is not None:  # the floor: a probe above this line reads nothing from its features
-        ax.plot(budgets, constant["equal_weighted"]["by_budget"], ls="--", color="grey", lw=1.0,
-                label="Constant probe (label mean)")
-    ax.set_xscale("log", base=2)
-    ax.set_xticks(budgets, [str(b) for b in budgets])
-    ax.set_xlabel("Globally labelled episodes")
-    ax.set_ylabel("Equal-weighted accuracy error")
-    ax.set_title("Label efficiency")
-    ax.legend(frameon=False)
-    fig.tight_layout()
-    fig.savefig(path, dpi=150)
-    plt.close(fig)
-
-
-def plot_auc_reduction(results: dict[str, Any], path: Path, kind: str = "z") -> None:
-    """Per-family relative AUC reduction vs Future-Recon (%), accuracy and agreement panels."""
-    families = list(results["config"]["families"])
-    fig, axes = plt.subplots(1, 2, figsize=(8.0, 3.4))
-    for ax, metric, title in zip(axes, ("acc", "agr"), ("Accuracy-AUC reduction", "Agreement-AUC reduction")):
-        values = [results["relative_auc_reduction_pct"][kind][metric][f] for f in families]
-        ticks = [FAMILY_LABELS.get(f, f).replace(" ", "\n").replace("-", "-\n") for f in families]  # fit 4 bars
-        bars = ax.bar(ticks, values, color=METHOD_COLOURS["cs-jepa"], alpha=0.8)
-        ax.bar_label(bars, fmt="%.1f", fontsize=8)
-        ax.axhline(0.0, color="grey", lw=0.8)
-        ax.set_title(title)
-        ax.set_ylabel("Reduction vs. Future-Recon (%)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=150)
-    plt.close(fig)
-
-
-def plot_seed_effects(results: dict[str, Any], path: Path, kind: str = "z") -> None:
-    """Per-seed equal-weighted AUC deltas (dots) with their mean and 95 % interval (diamond, whisker)."""
-    fig, axes = plt.subplots(1, 2, figsize=(8.6, 2.8))
-    rng = np.random.default_rng(0)  # vertical jitter of the dots only
-    for ax, metric, title, colour in zip(axes, ("agr", "acc"),
-                                         ("Agreement AUC improvement", "Accuracy AUC improvement"),
-                                         ("#e07b1a", "#1f5fa8")):
-        effect = results["effects"][kind][metric]["equal_weighted"]["auc"]
-        deltas = np.asarray(effect["deltas"])  # [S]
-        ax.scatter(deltas, 0.35 + 0.6 * rng.random(deltas.shape[0]), color=colour, s=18)
-        ax.errorbar([effect["mean"]], [1.5], xerr=[[effect["mean"] - effect["ci_low"]],
-                                                   [effect["ci_high"] - effect["mean"]]],
-                    fmt="D", color=colour, mfc="white", capsize=4)
-        ax.axvline(0.0, color="grey", ls="--", lw=0.8)
-        ax.set_ylim(0, 2)
-        ax.set_yticks([])
-        ax.xaxis.set_major_locator(MaxNLocator(5))  # wide negative ranges otherwise crowd the labels
-        ax.tick_params(axis="x", labelsize=8)
-        ax.set_title(f"{title}\nΔ = {effect['mean']:.5f} [{effect['ci_low']:.5f}, {effect['ci_high']:.5f}]",
-                     fontsize=9)
-        ax.set_xlabel(f"CS-JEPA advantage ({effect['n_favourable']}/{effect['n_seeds']} seeds, "
-                      f"p = {p_text(effect['p_value'])})", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=150)
-    plt.close(fig)
 
 
 REPORT_FILES = ("table.md", "learning_curve.png", "auc_reduction.png", "seed_effects.png")
