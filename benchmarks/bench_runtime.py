@@ -15,8 +15,10 @@ Prints (medians over repeats):
 Usage: ``python benchmarks/bench_runtime.py [--quick] [--skip-108]`` (quick: shorter runs, one repeat; skip-108: no N = 108 runs).
 
 ``--auth-overhead [--repeats K]`` measures only the cost of the bus credentials and access control:
-K lockstep N = 16 runs with them and K with ``--no-bus-auth``, interleaved, and prints the medians of
-lockstep speed and in-run memory latency p50 / p99 of both (target: within 10 %).
+K lockstep N = 16 runs with them and K with ``--no-bus-auth``, interleaved, then the latency pattern
+likewise, and prints the medians of lockstep speed, in-run and pattern memory latency p50 / p99 and
+steady-state CPU per model step (the router's and all processes'; less sensitive to other load on
+the machine than wall-clock figures) of both (target: within 10 %).
 """
 
 from __future__ import annotations
@@ -253,28 +255,30 @@ def auth_overhead(repeats: int, steps: int, robots: int = 16) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(repeats):
             for label, flags in (("with", ()), ("without", ("--no-bus-auth",))):
-                x = run_swarm(Path(tmp) / f"{label}{r}", robots, "lockstep", steps, "clean", flags=flags)
-                s = x["summary"]
+                x = run_swarm(Path(tmp) / f"{label}{r}", robots, "lockstep", steps, "clean", cpu=True, flags=flags)
+                s, cpu = x["summary"], x.get("cpu_per_step", {})
                 if s["predictions"]["recorded"] != s["predictions"]["published"]:
                     raise RuntimeError(f"run {label} {r} lost predictions: not comparable")
-                figures[label].append({"speed": s["real_time_factor"], "p50": s["memory_latency_ms"]["p50"],
-                                       "p99": s["memory_latency_ms"]["p99"]})
-                print(f"  run {r} {label:7s} bus auth: lockstep {s['real_time_factor']:.2f}x, memory latency "
-                      f"p50 {s['memory_latency_ms']['p50']:.2f} ms p99 {s['memory_latency_ms']['p99']:.2f} ms",
-                      flush=True)
+                f = {"speed": s["real_time_factor"], "p50": s["memory_latency_ms"]["p50"],
+                     "p99": s["memory_latency_ms"]["p99"], "router_ms": 1e3 * cpu.get("router", np.nan),
+                     "cpu_ms": 1e3 * sum(cpu.values()) if cpu else np.nan}
+                figures[label].append(f)
+                print(f"  run {r} {label:7s} bus auth: lockstep {f['speed']:.2f}x, memory latency "
+                      f"p50 {f['p50']:.2f} ms p99 {f['p99']:.2f} ms; CPU per model step: router "
+                      f"{f['router_ms']:.2f} ms, all {f['cpu_ms']:.1f} ms", flush=True)
     pattern: dict[str, list[tuple[float, float]]] = {"with": [], "without": []}
     for r in range(repeats):
         for label in ("with", "without"):
             pattern[label].append(latency_pattern("zenoh", robots, steps, auth=label == "with"))
             print(f"  pattern {r} {label:7s} bus auth: p50 {pattern[label][-1][0]:.2f} ms p99 "
                   f"{pattern[label][-1][1]:.2f} ms", flush=True)
-    med = {label: {k: float(np.median([f[k] for f in runs])) for k in ("speed", "p50", "p99")}
-           for label, runs in figures.items()}
+    med = {label: {k: float(np.median([f[k] for f in runs])) for k in runs[0]} for label, runs in figures.items()}
     w, wo = med["with"], med["without"]
     print(f"lockstep N={robots}, faults clean ({steps} steps, {repeats} runs each, interleaved), medians:")
     for label in ("with", "without"):
         print(f"  {label:7s} bus auth: {med[label]['speed']:.2f}x real time, memory latency "
-              f"p50 {med[label]['p50']:.2f} ms p99 {med[label]['p99']:.2f} ms")
+              f"p50 {med[label]['p50']:.2f} ms p99 {med[label]['p99']:.2f} ms; CPU per model step (steady state): "
+              f"router {med[label]['router_ms']:.2f} ms, all processes {med[label]['cpu_ms']:.1f} ms")
     pat = {label: np.median(np.asarray(runs), axis=0) for label, runs in pattern.items()}
     print(f"memory latency pattern alone ({robots} processes, 4 neighbours, 10 Hz, {steps} steps, {repeats} runs "
           f"each, interleaved), medians:")
@@ -282,7 +286,8 @@ def auth_overhead(repeats: int, steps: int, robots: int = 16) -> None:
         print(f"  {label:7s} bus auth: p50 {pat[label][0]:.2f} ms p99 {pat[label][1]:.2f} ms")
     print(f"bus auth cost: lockstep speed {100 * (w['speed'] / wo['speed'] - 1):+.1f} %, memory latency p99 in runs "
           f"{100 * (w['p99'] / wo['p99'] - 1):+.1f} %, in the pattern alone "
-          f"{100 * (pat['with'][1] / pat['without'][1] - 1):+.1f} % (target: within 10 %)")
+          f"{100 * (pat['with'][1] / pat['without'][1] - 1):+.1f} % (target: within 10 %); CPU per model step "
+          f"{100 * (w['cpu_ms'] / wo['cpu_ms'] - 1):+.1f} % (router {w['router_ms'] - wo['router_ms']:+.2f} ms)")
 
 
 def main(argv: list[str] | None = None) -> int:
