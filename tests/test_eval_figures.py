@@ -147,3 +147,22 @@ def test_the_entry_point_rerenders_a_folders_figures_from_its_results(tmp_path, 
     assert capsys.readouterr().out.splitlines() == [f"wrote {tmp_path / name}" for name in FIGURES]
     assert main([str(tmp_path / "nowhere")]) == 2
     assert "cannot read" in capsys.readouterr().err
+
+
+def test_swarm_eval_passes_its_preset_on_to_results_json(monkeypatch):
+    from training import cli_eval
+
+    class Stop(Exception):
+        pass
+
+    seen = []
+
+    def evaluate(request):
+        seen.append(request.preset)
+        raise Stop  # the request is all this test needs
+
+    monkeypatch.setattr(cli_eval, "evaluate_runs", evaluate)
+    for name in ("smoke", "paper"):
+        with pytest.raises(Stop):
+            cli_eval.run(["--data", "d", "--runs", "r", "--out", "o", "--preset", name, "--no-progress"])
+    assert seen == ["smoke", "paper"]

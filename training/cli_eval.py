@@ -85,7 +85,8 @@ def run(argv: Sequence[str] | None) -> int:
     """Parse ``argv`` and evaluate (raises ``UsageError`` / ``EvalConfigError`` on user error)."""
     args = build_parser().parse_args(argv)
     request = EvalRequest(data=args.data, runs=args.runs, out=Path(args.out), cfg=resolve_config(args),
-                          use_cache=not args.no_cache, score_only=args.score_only, progress=not args.no_progress)
+                          use_cache=not args.no_cache, score_only=args.score_only, progress=not args.no_progress,
+                          preset=args.preset)
     outcome = evaluate_runs(request)
     say = progress_lines(request.progress)
     if args.score_only:

@@ -46,6 +46,7 @@ class EvalRequest:
     use_cache: bool = True
     score_only: bool = False  # score and cache the runs; no pairing, no report
     progress: bool = True  # progress lines and bars on stderr
+    preset: str | None = None  # the --preset the config started from (results.json's eval_preset)
 
 
 @dataclass
@@ -203,6 +204,7 @@ def evaluate_runs(request: EvalRequest) -> EvalOutcome:
     say(f"constant probe scored in {time.perf_counter() - start:.1f} s")
     results = {
         "config": cfg.to_dict(),
+        **({"eval_preset": request.preset} if request.preset else {}),
         "protocol_deviations": cfg.protocol_deviations() + training_deviations(records),
         "dataset": str(Path(request.data).resolve()),
         "dataset_manifest_sha256": manifest_sha,
