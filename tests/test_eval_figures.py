@@ -46,9 +46,9 @@ def _results(cfg: EvalConfig, n_seeds: int, **extra) -> dict:
 CASES = {
     "paper, 5 seeds": lambda: _results(EvalConfig(n_bootstrap=200), 5, eval_preset="paper"),
     "smoke, 2 seeds": lambda: _results(preset("smoke"), 2, eval_preset="smoke"),
-    "sensitivity, 1 seed": lambda: _results(EvalConfig(n_bootstrap=200, ridge_alpha=10.0,
-                                                       ridge_alpha_grid=(0.001, 0.1, 10.0, 1e3, 1e5, 1e7),
-                                                       quantity_scaling="label_variance"), 1),
+    "sensitivity, 1 seed, 2 families": lambda: _results(EvalConfig(
+        n_bootstrap=200, families=FAMILIES[:2], ridge_alpha_grid=(0.001, 0.1, 10.0, 1e3, 1e5, 1e7),
+        quantity_scaling="label_variance"), 1),
     "30 seeds": lambda: _results(EvalConfig(n_bootstrap=200), 30),
 }
 

@@ -99,7 +99,7 @@ def _frame(fig: Figure, results: dict[str, Any], heading: str, axes: Sequence[An
     if smoke:
         for ax in axes:
             ax.text(0.5, 0.5, "SMOKE", transform=ax.transAxes, ha="center", va="center", rotation=20,
-                    fontsize=36, color=SMOKE_COLOUR, alpha=0.12, zorder=0, in_layout=False)
+                    fontsize=36, color=SMOKE_COLOUR, alpha=0.15, zorder=10, in_layout=False)  # over bars
 
 
 def _new_figure(width_in: float, height_in: float) -> Figure:
