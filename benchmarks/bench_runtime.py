@@ -248,6 +248,56 @@ def _run_pattern(kind: str, n: int, steps: int, port: int, router, auth_dir: str
     return float(np.percentile(arr, 50)), float(np.percentile(arr, 99))
 
 
+def thread_cpu_ns(pid: int) -> int:
+    """CPU nanoseconds run so far by the live threads of ``pid`` (``/proc/<pid>/task/*/schedstat``: finer than
+    the clock ticks of ``/proc/<pid>/stat``)."""
+    total = 0
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            total += int((task / "schedstat").read_text().split()[0])
+        except (OSError, ValueError, IndexError):  # a thread that ended meanwhile
+            pass
+    return total
+
+
+def router_cpu_per_message(auth: bool, messages: int = 20_000) -> float:
+    """Router CPU (microseconds) per memory message forwarded from robot 0 to robot 1, both clients
+    in this process, back to back; ``auth``: with a run's credentials and access control."""
+    from swarm_runtime.bus import closing, declare_data_publisher, free_port, open_client, port_open
+
+    port = free_port()
+    with tempfile.TemporaryDirectory() as auth_dir:
+        settings, creds = [], {0: None, 1: None}
+        if auth:
+            bus_auth.write_run_credentials(auth_dir, PATTERN_KEYS.run_id, [0, 1])
+            settings = [str(bus_auth.router_file(auth_dir))]
+            creds = {i: bus_auth.run_credentials(auth_dir, bus_auth.robot_role(i)) for i in creds}
+        router = subprocess.Popen([sys.executable, "-m", "swarm_runtime.bus", "--router", str(port), *settings])
+        try:
+            while not port_open(port):
+                time.sleep(0.05)
+            got = threading.Semaphore(0)
+            with closing(open_client(port, credentials=creds[0])) as sender, \
+                    closing(open_client(port, credentials=creds[1])) as receiver:
+                sub = receiver.declare_subscriber(PATTERN_KEYS.mem(0), lambda _: got.release())
+                pub = declare_data_publisher(sender, PATTERN_KEYS.mem(0))
+                payload = codec.encode_memory(1, 0, 0, 0, 0, np.zeros(WIRE.memory_width, dtype=np.float32), spec=WIRE)
+                time.sleep(0.5)
+                pub.put(payload)  # the route is set up before the measurement
+                got.acquire()
+                before = thread_cpu_ns(router.pid)
+                for _ in range(messages):
+                    pub.put(payload)
+                for _ in range(messages):
+                    got.acquire()
+                spent = (thread_cpu_ns(router.pid) - before) / 1e9
+                sub.undeclare()
+        finally:
+            router.terminate()
+            router.wait(10)
+    return 1e6 * spent / messages
+
+
 def auth_overhead(repeats: int, steps: int, robots: int = 16) -> None:
     """Lockstep runs with and without bus authentication, interleaved (so a change of machine load
     hits both alike); prints the medians and the relative differences."""
@@ -272,6 +322,10 @@ def auth_overhead(repeats: int, steps: int, robots: int = 16) -> None:
             pattern[label].append(latency_pattern("zenoh", robots, steps, auth=label == "with"))
             print(f"  pattern {r} {label:7s} bus auth: p50 {pattern[label][-1][0]:.2f} ms p99 "
                   f"{pattern[label][-1][1]:.2f} ms", flush=True)
+    per_message: dict[str, list[float]] = {"with": [], "without": []}
+    for r in range(repeats):
+        for label in ("with", "without"):
+            per_message[label].append(router_cpu_per_message(auth=label == "with"))
     med = {label: {k: float(np.median([f[k] for f in runs])) for k in runs[0]} for label, runs in figures.items()}
     w, wo = med["with"], med["without"]
     print(f"lockstep N={robots}, faults clean ({steps} steps, {repeats} runs each, interleaved), medians:")
@@ -284,10 +338,14 @@ def auth_overhead(repeats: int, steps: int, robots: int = 16) -> None:
           f"each, interleaved), medians:")
     for label in ("with", "without"):
         print(f"  {label:7s} bus auth: p50 {pat[label][0]:.2f} ms p99 {pat[label][1]:.2f} ms")
+    us = {label: float(np.median(v)) for label, v in per_message.items()}
+    print(f"router CPU per forwarded memory message (20000 back to back, {repeats} routers each, interleaved), "
+          f"medians: with bus auth {us['with']:.1f} us, without {us['without']:.1f} us")
     print(f"bus auth cost: lockstep speed {100 * (w['speed'] / wo['speed'] - 1):+.1f} %, memory latency p99 in runs "
           f"{100 * (w['p99'] / wo['p99'] - 1):+.1f} %, in the pattern alone "
           f"{100 * (pat['with'][1] / pat['without'][1] - 1):+.1f} % (target: within 10 %); CPU per model step "
-          f"{100 * (w['cpu_ms'] / wo['cpu_ms'] - 1):+.1f} % (router {w['router_ms'] - wo['router_ms']:+.2f} ms)")
+          f"{100 * (w['cpu_ms'] / wo['cpu_ms'] - 1):+.1f} % (router {w['router_ms'] - wo['router_ms']:+.2f} ms), router CPU "
+          f"per message {100 * (us['with'] / us['without'] - 1):+.1f} %")
 
 
 def main(argv: list[str] | None = None) -> int:
