@@ -233,6 +233,34 @@ def test_ridge_alpha_nan_is_refused_by_the_cli_before_any_work(cohort, tmp_path,
     assert not (tmp_path / "o").exists()
 
 
+def test_paper_budgets_on_a_smoke_dataset_are_refused_with_a_hint(cohort, tmp_path, capsys):
+    data, runs, _ = cohort
+    code = cli_eval.main(["--data", str(data), "--runs", *(str(runs / n) for n in PAIR), "--out", str(tmp_path / "o"),
+                          "--no-progress"])
+    err = _one_line_refusal(capsys, code)
+    assert err.endswith("label budget 24 exceeds the label pool of 12 episodes (a smoke dataset: pass --preset "
+                        "smoke, whose label budgets are 2,4,8)"), err
+    assert not (tmp_path / "o").exists()
+
+
+def test_the_headline_is_printed_on_stdout_and_quiet_hides_the_progress(cohort, tmp_path, capsys):
+    data, runs, scored = cohort
+    out = tmp_path / "out"
+    shutil.copytree(scored / "cache", out / "cache")
+    capsys.readouterr()
+    assert cli_eval.main(["--data", str(data), "--runs", *(str(runs / n) for n in PAIR), "--out", str(out),
+                          "--preset", "smoke", "--set", "families=id_test", "-q"]) == 0
+    captured = capsys.readouterr()
+    assert captured.err == ""
+    lines = captured.out.splitlines()
+    assert lines[0].startswith("Future-Recon minus CS-JEPA error AUC, equal-weighted over the evaluation "
+                               "families, 1 paired seed(s), 95% CI, sign-flip p; positive favours CS-JEPA")
+    effects = json.loads((out / "results.json").read_text())["effects"]
+    z = effects["z"]["acc"]["equal_weighted"]["auc"]["mean"]
+    assert len(lines) == 1 + len(effects) <= 15 and lines[1].startswith("  Z_hat(t+4) probe ")
+    assert f"accuracy {z:+.6f} [" in lines[1] and "; agreement " in lines[1]
+
+
 # Defect 5: method and seed of config.json must agree with deploy.pt's own metadata.
 def test_a_run_whose_config_disagrees_with_its_checkpoint_is_refused(cohort, tmp_path, capsys):
     data, runs, scored = cohort

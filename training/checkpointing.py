@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import math
 import os
 import random
@@ -158,13 +159,15 @@ def seed_global_rngs(seed: int) -> None:
 
 
 def warn_on_thread_change(resume: dict[str, Any], path: str | os.PathLike) -> None:
-    """Warn (stderr) when a run resumes at another torch thread count than it last ran with: float32
+    """Warn (a logged warning) when a run resumes at another torch thread count than it last ran with: float32
     reductions are split by thread, so the result is a normal run but not bitwise what an
     uninterrupted run at either count gives. Silent when the count is the same or unrecorded."""
     before, now = resume.get("threads"), torch.get_num_threads()
     if before is not None and before != now:
-        print(f"swarm-train: warning: {path} ran at {before} torch thread(s), this resume at {now}: the "
-              f"run is valid but not bitwise an uninterrupted run (--threads {before} would be)", file=sys.stderr)
+        # swarm-train's logging prints it as "swarm-train: warning: ..." (hidden by -q)
+        logging.getLogger(__name__).warning(
+            f"{path} ran at {before} torch thread(s), this resume at {now}: the run is valid but not bitwise "
+            f"an uninterrupted run (--threads {before} would be)")
 
 
 def capture_rng_state() -> dict[str, Any]:

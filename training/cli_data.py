@@ -3,11 +3,14 @@
     swarm-data --preset paper --out data/paper
     swarm-data --preset smoke --out /tmp/smoke --seed 3 --force
     swarm-data --preset paper --dry-run                       # print the plan, simulate nothing
-    swarm-data --preset paper --out d --tasks flocking,coverage --train-episodes 60 \\
-        --size-ood-sizes 36,72 --steps 120 --process-noise 0.05 --pointmass KEY=VALUE
+    swarm-data --preset paper --out d --set tasks=flocking,coverage --set split.train.episodes=60 \\
+        --set split.size_ood.sizes=36,72 --set steps=120 --set pointmass.kick_episode_prob=0
 
-Every DataConfig field has a flag; per-split fields are --<split>-episodes / -sizes / -graph
-(split names with '-' for '_'). Bad flags or values: one line on stderr, exit code 2.
+Every DataConfig field is a ``--set`` key (``DATA_KEYS``): ``seed``, ``tasks``, ``steps``,
+``process_noise``, ``splits`` (the splits to generate), ``split.NAME.episodes|sizes|graph`` and
+``pointmass.FIELD`` (a PointMassConfig field, VALUE parsed as JSON). The explicit flags (--seed,
+--steps, --train-episodes, --pointmass K=V, ...) are aliases of those keys; all apply in
+command-line order. Bad flags, keys or values: one line on stderr, exit code 2.
 """
 
 from __future__ import annotations
@@ -15,23 +18,21 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import logging
 import sys
 import time
-from typing import Any, Sequence
+from pathlib import Path
+from typing import Any, Callable, Sequence
 
+from swarm_common.cli import (Assignment, OneLineParser, UsageError, add_alias, add_set_option,
+                              add_verbosity_flags, configure_logging, verbosity)
 from swarm_common.termination import terminate_as_interrupt
 from training.data.config import SPLIT_NAMES, ConfigError, DataConfig, PRESETS, preset
 from training.data.manifest import plan_splits
 from training.data.writer import DestinationError, check_plan, write_dataset
 
 PROG = "swarm-data"
-
-
-class _OneLineParser(argparse.ArgumentParser):
-    """argparse that reports a usage error as one line (no usage dump) and exits 2."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        self.exit(2, f"{self.prog}: error: {message}\n")
+log = logging.getLogger("training.cli_data")  # not __name__: that is "__main__" under python -m
 
 
 def _int_list(text: str) -> tuple[int, ...]:
@@ -51,15 +52,39 @@ def _name_list(text: str) -> tuple[str, ...]:
     return values
 
 
+def _json_or_text(raw: str) -> Any:
+    try:
+        return json.loads(raw)  # numbers, true/false, [lists]; anything else is a plain string
+    except ValueError:
+        return raw
+
+
 def _key_value(text: str) -> tuple[str, Any]:
     key, sep, raw = text.partition("=")
     if not sep or not key.strip():
         raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    return key.strip(), _json_or_text(raw)
+
+
+def _int(text: str) -> int:
     try:
-        value = json.loads(raw)  # numbers, true/false, [lists]; anything else is a plain string
+        return int(text)
     except ValueError:
-        value = raw
-    return key.strip(), value
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+
+
+def _float(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+
+
+# ``--set`` keys and the parser of their text; NAME is a split, FIELD a PointMassConfig field.
+TOP_KEYS: dict[str, Callable[[str], Any]] = {"seed": _int, "tasks": _name_list, "steps": _int,
+                                             "process_noise": _float, "splits": _name_list}
+SPLIT_KEYS: dict[str, Callable[[str], Any]] = {"episodes": _int, "sizes": _int_list, "graph": str}
+DATA_KEYS = (*TOP_KEYS, *(f"split.NAME.{k}" for k in SPLIT_KEYS), "pointmass.FIELD")
 
 
 def _flag(split: str) -> str:
@@ -67,51 +92,84 @@ def _flag(split: str) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The swarm-data argument parser (every DataConfig field is a flag; None = keep preset)."""
-    p = _OneLineParser(prog=PROG, description="Generate a CS-JEPA swarm dataset family (atomic write).")
-    p.add_argument("--preset", choices=sorted(PRESETS), default="paper", help="base config (default: paper)")
-    p.add_argument("--out", metavar="DIR", help="output folder (refused if it exists, unless --force)")
+    """The swarm-data argument parser: ``--set`` for every DataConfig field, the explicit flags as
+    its aliases (both collect ``Assignment`` s in ``args.overrides``)."""
+    p = OneLineParser(prog=PROG, description="Generate a CS-JEPA swarm dataset family (atomic write).")
+    p.add_argument("--preset", choices=sorted(PRESETS), default="paper", help="base config")
+    p.add_argument("--out", metavar="DIR", help="output folder (refused if it exists, unless --force; "
+                   "required unless --dry-run; default: none)")
     p.add_argument("--force", action="store_true", help="replace an existing dataset once the new one is complete "
                    "(refused if the folder holds anything but the dataset)")
     p.add_argument("--dry-run", action="store_true", help="print the episode plan and exit without simulating")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
-    p.add_argument("--seed", type=int, metavar="S", help="base seed of every episode seed")
-    p.add_argument("--tasks", type=_name_list, metavar="A,B", help="comma-separated task names")
-    p.add_argument("--steps", type=int, metavar="T", help="frames per episode (>= 20)")
-    p.add_argument("--process-noise", "--noise", dest="process_noise", type=float, metavar="X",
-                   help="process noise std")
-    p.add_argument("--splits", type=_name_list, metavar="A,B", help="generate only these splits (comma-separated)")
-    p.add_argument("--pointmass", type=_key_value, action="append", default=[], metavar="KEY=VALUE",
-                   help="override a PointMassConfig field (repeatable; VALUE parsed as JSON)")
+    add_verbosity_flags(p)
+    add_set_option(p, what=f"a data config field: {', '.join(DATA_KEYS)}", example="split.train.graph=ring")
+    add_alias(p, "--seed", key="seed", type=int, metavar="S", help="base seed of every episode seed")
+    add_alias(p, "--tasks", key="tasks", type=_name_list, metavar="A,B", help="comma-separated task names")
+    add_alias(p, "--steps", key="steps", type=int, metavar="T", help="frames per episode (>= 20)")
+    add_alias(p, "--process-noise", "--noise", key="process_noise", type=float, metavar="X", help="process noise std")
+    add_alias(p, "--splits", key="splits", type=_name_list, metavar="A,B",
+              default_text="every split of the preset", help="generate only these splits (comma-separated)")
+    add_alias(p, "--pointmass", key=lambda kv: (f"pointmass.{kv[0]}", kv[1]), type=_key_value, metavar="KEY=VALUE",
+              shown="pointmass.KEY=VALUE", help="override a PointMassConfig field (repeatable; VALUE parsed as JSON)")
     for split in SPLIT_NAMES:
         f = _flag(split)
-        p.add_argument(f"--{f}-episodes", dest=f"{split}__episodes", type=int, metavar="E",
-                       help=f"episodes in {split}")
-        p.add_argument(f"--{f}-sizes", dest=f"{split}__sizes", type=_int_list, metavar="N,N",
-                       help=f"swarm sizes of {split}")
-        p.add_argument(f"--{f}-graph", dest=f"{split}__graph", metavar="GRAPH", help=f"graph of {split}")
+        add_alias(p, f"--{f}-episodes", key=f"split.{split}.episodes", type=int, metavar="E",
+                  help=f"episodes in {split}")
+        add_alias(p, f"--{f}-sizes", key=f"split.{split}.sizes", type=_int_list, metavar="N,N",
+                  help=f"swarm sizes of {split}")
+        add_alias(p, f"--{f}-graph", key=f"split.{split}.graph", metavar="GRAPH", help=f"graph of {split}")
     return p
 
 
+def _parsed(item: Assignment, parse: Callable[[str], Any]) -> Any:
+    """The value of ``item``: an alias's is parsed already, ``--set`` text is parsed here."""
+    if not item.raw:
+        return item.value
+    try:
+        return parse(item.value)
+    except argparse.ArgumentTypeError as exc:
+        raise ConfigError(f"--set {item.key}: {exc}") from None
+
+
+def _unknown_key(item: Assignment) -> ConfigError:
+    return ConfigError(f"--set: unknown data config key {item.key!r} (known: {', '.join(DATA_KEYS)})")
+
+
 def config_from_args(args: argparse.Namespace) -> DataConfig:
-    """Apply the flags to the chosen preset; ConfigError (one line) on a bad combination."""
+    """Apply the assignments (``--set`` and its aliases, in order) to the chosen preset;
+    ConfigError (one line) on an unknown key or a bad combination."""
     cfg = preset(args.preset)
-    top: dict[str, Any] = {k: getattr(args, k) for k in ("seed", "tasks", "steps", "process_noise")
-                           if getattr(args, k) is not None}
-    splits = list(cfg.splits)
-    for i, spec in enumerate(splits):
-        changes = {fld: getattr(args, f"{spec.name}__{fld}") for fld in ("episodes", "sizes", "graph")}
-        changes = {k: v for k, v in changes.items() if v is not None}
-        if changes:
-            splits[i] = dataclasses.replace(spec, **changes)
-    if args.splits is not None:
-        unknown = [s for s in args.splits if s not in {sp.name for sp in splits}]
-        if unknown:
-            raise ConfigError(f"--splits: unknown split(s) {', '.join(unknown)} (known: {', '.join(SPLIT_NAMES)})")
-        splits = [sp for sp in splits if sp.name in args.splits]
+    top: dict[str, Any] = {}
+    split_changes: dict[str, dict[str, Any]] = {}
     pointmass = dict(cfg.pointmass)
-    for key, value in args.pointmass:
-        pointmass[key] = value
+    selected: Assignment | None = None
+    for item in args.overrides:
+        head, _, rest = item.key.partition(".")
+        if item.key in TOP_KEYS:
+            value = _parsed(item, TOP_KEYS[item.key])
+            if item.key == "splits":
+                selected = item._replace(value=value)
+            else:
+                top[item.key] = value
+        elif head == "split":
+            name, _, field = rest.partition(".")
+            if name not in SPLIT_NAMES:
+                raise ConfigError(f"--set {item.key}: unknown split {name!r} (known: {', '.join(SPLIT_NAMES)})")
+            if field not in SPLIT_KEYS:
+                raise _unknown_key(item)
+            split_changes.setdefault(name, {})[field] = _parsed(item, SPLIT_KEYS[field])
+        elif head == "pointmass" and rest:
+            pointmass[rest] = _parsed(item, _json_or_text)
+        else:
+            raise _unknown_key(item)
+    splits = [dataclasses.replace(spec, **split_changes.get(spec.name, {})) for spec in cfg.splits]
+    if selected is not None:
+        unknown = [s for s in selected.value if s not in {sp.name for sp in splits}]
+        if unknown:
+            flag = selected.flag if selected.flag != "--set" else "--set splits"
+            raise ConfigError(f"{flag}: unknown split(s) {', '.join(unknown)} (known: {', '.join(SPLIT_NAMES)})")
+        splits = [sp for sp in splits if sp.name in selected.value]
     return dataclasses.replace(cfg, **top, splits=tuple(splits), pointmass=pointmass).validate()
 
 
@@ -130,19 +188,30 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
-    except SystemExit as exc:  # argparse already printed its one line (or the help)
+    except UsageError as exc:  # one line: a bad flag or value
+        print(exc, file=sys.stderr)
+        return exc.code
+    except SystemExit as exc:  # --help printed
         return int(exc.code or 0)
+    with configure_logging(PROG, args, ("training",)):
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
     try:
         cfg = config_from_args(args)
+        log.debug("resolved data config (--preset %s + overrides): %s", args.preset, json.dumps(cfg.to_dict()))
         if args.dry_run:
             check_plan(cfg)  # a dry run refuses what a real run would
             _print_plan(cfg)
             return 0
         if not args.out:
             raise ConfigError("--out DIR is required (or use --dry-run)")
+        log.debug("output folder: %s", Path(args.out).absolute())
         start = time.perf_counter()
+        progress = not args.no_progress and verbosity(args) <= logging.INFO
         with terminate_as_interrupt():  # SIGTERM runs the writer's cleanup too
-            manifest = write_dataset(cfg, args.out, force=args.force, progress=not args.no_progress)
+            manifest = write_dataset(cfg, args.out, force=args.force, progress=progress)
         elapsed = time.perf_counter() - start
     except (ConfigError, DestinationError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)

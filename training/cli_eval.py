@@ -1,13 +1,14 @@
 """``swarm-eval``: label-efficiency evaluation of paired stage-1 runs.
 
     swarm-eval --data DIR --runs RUN [RUN ...] --out OUT [--preset paper|smoke] [--stride S]
-               [--set KEY=VALUE ...] [--no-cache] [--no-progress]
+               [--set KEY=VALUE ...] [--no-cache] [--no-progress] [-v | -q]
 
 Method and seed come from each ``RUN/config.json``; runs are paired by seed.  Writes
 ``OUT/results.json`` (everything), ``OUT/table.md`` (paper Table III layout) and three PNG figures;
 per-run probe scores are cached in ``OUT/cache/<run>.npz`` keyed by the run's ``deploy.pt`` sha256,
 the dataset manifest sha256 and the score-relevant eval config (a damaged cache file is noted and
-recomputed).  Refusals (unknown or corrupt run, a run whose ``config.json`` and ``deploy.pt`` disagree
+recomputed).  When done it prints the headline (per probe, the equal-weighted accuracy and agreement
+AUC deltas with intervals and p) on stdout.  Refusals (unknown or corrupt run, a run whose ``config.json`` and ``deploy.pt`` disagree
 on method or seed, dataset mismatch or a dataset file that fails its manifest sha256, pair without a
 shared stage-0 encoder, bad config value, ``--out`` not a folder) are one line and exit code 2.
 """
@@ -15,14 +16,20 @@ shared stage-0 encoder, bad config value, ``--out`` not a folder) are one line a
 from __future__ import annotations
 
 import argparse
+import json
+import logging
 import sys
 import typing
 from pathlib import Path
 from typing import Sequence
 
 from training.eval.evaluate_runs import EvalRequest, evaluate_runs, progress_lines
+from training.eval.headline import headline_lines
 from training.eval.pipeline import EvalConfig, EvalConfigError, preset
-from swarm_common.cli import OneLineParser, run_cli
+from swarm_common.cli import (OneLineParser, add_alias, add_set_option, add_verbosity_flags, configure_logging,
+                              run_cli, verbosity)
+
+log = logging.getLogger("training.cli_eval")  # not __name__: that is "__main__" under python -m
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -31,12 +38,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, help="dataset folder (swarm-data --out)")
     p.add_argument("--runs", required=True, nargs="+", help="stage-1 run folders of both methods")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--preset", choices=("paper", "smoke"), default="paper", help="eval preset (default paper)")
-    p.add_argument("--stride", type=int, help="evaluate every S-th window (default: preset's)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override an eval config field (repeatable; lists comma-separated)")
+    p.add_argument("--preset", choices=("paper", "smoke"), default="paper",
+                   help="eval preset (smoke for a swarm-data --preset smoke dataset)")
+    add_set_option(p, what="an eval config field (lists comma-separated; an unknown key lists them all)",
+                   example="budgets=2,4,8")
+    add_alias(p, "--stride", key="window_stride", type=int, metavar="S", help="evaluate every S-th window")
     p.add_argument("--no-cache", action="store_true", help="recompute every run even if cached")
     p.add_argument("--no-progress", action="store_true", help="no progress lines on stderr")
+    add_verbosity_flags(p)
     p.add_argument("--score-only", action="store_true",
                    help="score and cache the given runs (no pairing, no report): lets a cohort's runs be "
                         "scored as they finish; a later full call reads the cache")
@@ -44,17 +53,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def resolve_config(args: argparse.Namespace) -> EvalConfig:
-    """Preset, then ``--stride``, then ``--set`` overrides (typed by the field's default)."""
+    """Preset, then ``--set`` and ``--stride`` (its alias) in order (typed by the field's default)."""
     data = preset(args.preset).to_dict()
-    if args.stride is not None:
-        data["window_stride"] = args.stride
     overridden = set()
     for item in args.overrides:
-        key, sep, raw = item.partition("=")
-        key = key.strip()
-        if not sep or key not in data:
-            raise EvalConfigError(f"--set expects KEY=VALUE with a known key, got {item!r} "
+        key, raw = item.key, item.value
+        if key not in data:
+            raise EvalConfigError(f"--set expects KEY=VALUE with a known key, got {f'{key}={raw}'!r} "
                                   f"(known: {', '.join(sorted(data))})")
+        overridden.add(key)
+        if not item.raw:  # an alias's value, parsed by its flag
+            data[key] = raw
+            continue
         default = data[key]
         try:
             if isinstance(default, list):
@@ -64,7 +74,6 @@ def resolve_config(args: argparse.Namespace) -> EvalConfig:
                 data[key] = type(default)(raw)
         except ValueError:
             raise EvalConfigError(f"--set {key}: cannot parse {raw!r}") from None
-        overridden.add(key)
     if "budgets" in overridden and "auc_weights" not in overridden:
         # The preset's weights were derived from its own budgets: derive them again for the new ones.
         data["auc_weights"] = None
@@ -84,15 +93,25 @@ def _item_type(key: str) -> type:
 def run(argv: Sequence[str] | None) -> int:
     """Parse ``argv`` and evaluate (raises ``UsageError`` / ``EvalConfigError`` on user error)."""
     args = build_parser().parse_args(argv)
-    request = EvalRequest(data=args.data, runs=args.runs, out=Path(args.out), cfg=resolve_config(args),
-                          use_cache=not args.no_cache, score_only=args.score_only, progress=not args.no_progress,
-                          preset=args.preset)
+    with configure_logging("swarm-eval", args, ("training",)):
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
+    cfg = resolve_config(args)
+    log.debug("resolved eval config (--preset %s + --set): %s", args.preset, json.dumps(cfg.to_dict()))
+    log.debug("dataset %s, output folder %s, runs %s", Path(args.data).absolute(), Path(args.out).absolute(),
+              ", ".join(str(Path(r).absolute()) for r in args.runs))
+    request = EvalRequest(data=args.data, runs=args.runs, out=Path(args.out), cfg=cfg, use_cache=not args.no_cache,
+                          score_only=args.score_only,
+                          progress=not args.no_progress and verbosity(args) <= logging.INFO, preset=args.preset)
     outcome = evaluate_runs(request)
     say = progress_lines(request.progress)
     if args.score_only:
         say(f"scored {outcome.runs_scored} run(s) into {request.out / 'cache'}; no report (--score-only)")
     else:
         say(f"wrote {outcome.written[0]} and {', '.join(p.name for p in outcome.written[1:])}")
+        print("\n".join(headline_lines(outcome.results or {})))
     return 0
 
 

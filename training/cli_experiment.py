@@ -2,7 +2,7 @@
 
     swarm-experiment label-efficiency --seeds K --preset paper|smoke --out ROOT
                      [--seed-offset S] [--stage0-seed S0] [--data-seed D] [--jobs J] [--no-progress]
-                     [--stage0-set KEY=VALUE ...] [--stage1-set KEY=VALUE ...]
+                     [--set stage0.KEY=VALUE ...] [--set stage1.KEY=VALUE ...] [-v | -q]
 
 Runs data -> stage 0 -> stage 1 (CS-JEPA and Future-Recon per seed) -> evaluation by calling the
 other CLIs' ``main(argv)``.  Layout: ``ROOT/data``, ``ROOT/stage0``, ``ROOT/runs/<method>-seed<S>``,
@@ -10,9 +10,10 @@ other CLIs' ``main(argv)``.  Layout: ``ROOT/data``, ``ROOT/stage0``, ``ROOT/runs
 ``ROOT/timings.jsonl`` (one line per finished step, appended as it finishes).  A rerun skips every
 finished artefact (dataset with a manifest, ``stage0.pt``, run folders with ``deploy.pt`` +
 ``config.json``, an evaluation whose runs are unchanged); unfinished training steps are re-invoked
-and resume from their own ``last.pt``.  ``--stage0-set`` / ``--stage1-set`` override fields of the
-stage-0 config / of every stage-1 run's config (``swarm-train --set``), e.g. ``--stage1-set
-epochs=100``.  A rerun with another ``--preset``, ``--data-seed``, ``--stage0-seed`` or other
+and resume from their own ``last.pt``.  ``--set stage0.KEY=VALUE`` / ``--set stage1.KEY=VALUE``
+(aliases ``--stage0-set KEY=VALUE`` / ``--stage1-set KEY=VALUE``) override fields of the stage-0
+config / of every stage-1 run's config (``swarm-train --set``), e.g. ``--set stage1.epochs=100``;
+``-v`` / ``-q`` are handed on to every step.  A rerun with another ``--preset``, ``--data-seed``, ``--stage0-seed`` or other
 overrides than ``experiment.json`` records is refused (one line, exit 2): the finished artefacts
 would be reused under the wrong settings.  Other seeds and ``--jobs`` may change.
 """
@@ -20,17 +21,23 @@ would be reused under the wrong settings.  Other seeds and ``--jobs`` may change
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 from typing import Sequence
 
-from swarm_common.cli import OneLineParser, run_cli
+from swarm_common.cli import (OneLineParser, UsageError, add_alias, add_set_option, add_verbosity_flags,
+                              configure_logging, run_cli, verbosity, verbosity_flags)
 from training.label_efficiency import PROG, LabelEfficiencyRequest, label_efficiency
+
+log = logging.getLogger("training.cli_experiment")  # not __name__: that is "__main__" under python -m
+STAGES = ("stage0", "stage1")
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``swarm-experiment`` argument parser."""
     p = OneLineParser(prog=PROG, description="end-to-end experiments")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
+    sub = p.add_subparsers(dest="command", required=True, parser_class=OneLineParser, metavar="EXPERIMENT",
+                           help="the experiment to run (label-efficiency; it has its own --help)")
     le = sub.add_parser("label-efficiency", help="data -> stage 0 -> stage 1 (both methods) -> eval")
     le.add_argument("--seeds", type=int, required=True, help="number of stage-1 outer seeds K")
     le.add_argument("--seed-offset", type=int, default=0, help="first stage-1 seed (seeds offset..offset+K-1)")
@@ -42,22 +49,45 @@ def build_parser() -> argparse.ArgumentParser:
     le.add_argument("--jobs", type=int, default=1,
                     help="stage-1 trainings run side by side as child processes, each with "
                          "cpu_count // jobs torch threads (default 1: one at a time, in this process)")
-    for stage, flag in (("stage0", "--stage0-set"), ("stage1", "--stage1-set")):
-        le.add_argument(flag, dest=f"{stage}_set", action="append", default=[], metavar="KEY=VALUE",
-                        help=f"override a {stage} config field of the experiment's {stage} training "
-                             f"(repeatable; swarm-train's --set, e.g. {flag} epochs=100)")
+    add_set_option(le, what="a training config field of the stage-0 run (stage0.KEY) or of every stage-1 run "
+                             "(stage1.KEY), as swarm-train's --set KEY=VALUE", example="stage1.epochs=100")
+    for stage in STAGES:
+        add_alias(le, f"--{stage}-set", key=lambda text, stage=stage: (stage, text), metavar="KEY=VALUE",
+                  shown=f"{stage}.KEY=VALUE", default_text="none",
+                  help=f"override a {stage} config field of the experiment's {stage} training (repeatable)")
+    add_verbosity_flags(le)
     return p
+
+
+def stage_overrides(args: argparse.Namespace) -> dict[str, list[str]]:
+    """``{"stage0": ["epochs=1"], "stage1": [...]}``: ``--set stage0.KEY=VALUE`` and the
+    ``--stage0-set KEY=VALUE`` aliases, as each step's ``swarm-train --set`` items, in order."""
+    sets: dict[str, list[str]] = {stage: [] for stage in STAGES}
+    for item in args.overrides:
+        if item.raw:
+            stage, _, key = item.key.partition(".")
+            if stage not in sets or not key:
+                raise UsageError(f"{PROG}: error: --set {item.key}=...: expected stage0.KEY=VALUE or "
+                                 f"stage1.KEY=VALUE (a field of swarm-train's stage-0 or stage-1 config)")
+            sets[stage].append(f"{key}={item.value}")
+        else:
+            sets[item.key].append(item.value)
+    return sets
 
 
 def run(argv: Sequence[str] | None) -> int:
     """Parse ``argv`` and run the chosen experiment."""
     args = build_parser().parse_args(argv)
-    say = lambda msg: print(f"[{PROG}] {msg}", file=sys.stderr, flush=True)  # noqa: E731
-    request = LabelEfficiencyRequest(
-        seeds=args.seeds, out=args.out, preset=args.preset, seed_offset=args.seed_offset,
-        stage0_seed=args.stage0_seed, data_seed=args.data_seed, jobs=args.jobs, progress=not args.no_progress,
-        stage0_set=tuple(args.stage0_set), stage1_set=tuple(args.stage1_set))
-    return label_efficiency(request, say)
+    with configure_logging(PROG, args, ("training",)):
+        sets = stage_overrides(args)
+        request = LabelEfficiencyRequest(
+            seeds=args.seeds, out=args.out, preset=args.preset, seed_offset=args.seed_offset,
+            stage0_seed=args.stage0_seed, data_seed=args.data_seed, jobs=args.jobs,
+            progress=not args.no_progress and verbosity(args) <= logging.INFO,
+            stage0_set=tuple(sets["stage0"]), stage1_set=tuple(sets["stage1"]),
+            step_flags=tuple(verbosity_flags(args)))
+        log.debug("experiment request: %s", request)
+        return label_efficiency(request, log.info)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -19,43 +19,48 @@ from its last completed epoch.
 from __future__ import annotations
 
 import argparse
+import json
+import logging
 import os
 import sys
+from pathlib import Path
 from typing import Sequence
 
-from swarm_common.cli import OneLineParser, UsageError, run_cli
+from swarm_common.cli import (OneLineParser, UsageError, add_set_option, add_verbosity_flags, configure_logging,
+                              run_cli, verbosity)
 from training.config import METHODS, PRESETS, ConfigError, preset
+
+log = logging.getLogger("training.cli_train")  # not __name__: that is "__main__" under python -m
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``swarm-train`` argument parser (subcommands stage0, stage1, describe)."""
     parser = OneLineParser(prog="swarm-train", description="Train CS-JEPA / Future-Recon swarm agents.")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser, metavar="COMMAND",
+                                help="stage0, stage1 or describe (each has its own --help)")
 
     def common(p: argparse.ArgumentParser) -> None:
-        p.add_argument("--preset", choices=PRESETS, default="paper", help="config preset (default paper)")
+        p.add_argument("--preset", choices=PRESETS, default="paper", help="config preset")
         p.add_argument("--data", required=True, help="dataset folder written by swarm-data")
         p.add_argument("--out", required=True, help="run folder (created; resumed if it holds a run)")
-        p.add_argument(
-            "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-            help="override a config field (repeatable)",
-        )
+        add_set_option(p, what="a field of the stage's config (an unknown key lists them all)", example="epochs=3")
         p.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
+        add_verbosity_flags(p)
         p.add_argument("--threads", type=int, default=0, metavar="T",
                        help="torch threads, 1..4 per CPU core (at most 256; default: torch's choice); stage 1 "
                             "runs each batch as T data-parallel shards; bitwise resume needs the same T")
 
     p0 = sub.add_parser("stage0", help="mean-target JEPA pretraining of the local encoder")
     common(p0)
-    p0.add_argument("--seed", type=int, default=None, help="training seed (default: preset's)")
+    p0.add_argument("--seed", type=int, default=None, help="training seed, like --set seed=S (default: the preset's)")
 
     p1 = sub.add_parser("stage1", help="CS-JEPA or Future-Recon on the frozen stage-0 encoder")
     common(p1)
     p1.add_argument("--stage0", required=True, help="stage-0 checkpoint (RUN/stage0.pt)")
-    p1.add_argument("--method", required=True, choices=METHODS)
+    p1.add_argument("--method", required=True, choices=METHODS, help="stage-1 objective")
     p1.add_argument("--seed", type=int, required=True, help="outer training seed")
 
-    sub.add_parser("describe", help="print parameter counts of both methods")
+    add_verbosity_flags(sub.add_parser("describe", help="print parameter counts of both methods"))
     return parser
 
 
@@ -68,10 +73,33 @@ def _resolve_config(args: argparse.Namespace, stage: str):
         flags["method"] = args.method
     cfg = cfg.replace(**flags)
     # --set wins over flags only for keys the flags do not pin; a clash is a user error.
-    pinned = [a.partition("=")[0].strip() for a in args.overrides if a.partition("=")[0].strip() in flags]
+    pinned = [a.key for a in args.overrides if a.key in flags]
     if pinned:
         raise ConfigError(f"--set {pinned[0]}=... conflicts with the --{pinned[0]} flag")
-    return cfg.with_overrides(args.overrides)
+    return cfg.with_overrides([f"{a.key}={a.value}" for a in args.overrides])
+
+
+def _preset_hint(args: argparse.Namespace, stage: str) -> str:
+    """`` (it was made with --preset P: ...)`` when the run folder's recorded config is another
+    preset's (with this command's seed, method and --set), else ``""``: a rerun or resume with
+    the wrong --preset is the usual cause of "trained with a different config"."""
+    from training.config import config_to_dict
+
+    name = "stage0_config.json" if stage == "stage0" else "config.json"
+    try:
+        recorded = json.loads((Path(args.out) / name).read_text())["config"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return ""
+    for other in PRESETS:
+        if other == args.preset:
+            continue
+        try:
+            expected = config_to_dict(_resolve_config(argparse.Namespace(**{**vars(args), "preset": other}), stage))
+        except ValueError:
+            continue
+        if all(recorded.get(k) == v for k, v in expected.items() if k in recorded):
+            return f" (it was made with --preset {other}: rerun with --preset {other})"
+    return ""
 
 
 # More intra-op threads than this only oversubscribes the cores; far more crashes or hangs torch.
@@ -102,6 +130,11 @@ def _open_dataset(path: str):
 def run(argv: Sequence[str] | None) -> int:
     """Parse ``argv`` and run the subcommand (raises UsageError / ConfigError on user error)."""
     args = build_parser().parse_args(argv)
+    with configure_logging("swarm-train", args, ("training",)):
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
     if args.command == "describe":
         from training.describe import describe_text
 
@@ -117,21 +150,26 @@ def run(argv: Sequence[str] | None) -> int:
         import torch
 
         torch.set_num_threads(args.threads)
+    progress = not args.no_progress and verbosity(args) <= logging.INFO
     try:
+        cfg = _resolve_config(args, args.command)
+        log.debug("resolved %s config (--preset %s + flags + --set): %s", args.command, args.preset,
+                  json.dumps(cfg.to_dict()))
+        log.debug("dataset %s, run folder %s%s", Path(args.data).absolute(), Path(args.out).absolute(),
+                  f", stage-0 checkpoint {Path(args.stage0).absolute()}" if args.command == "stage1" else "")
         if args.command == "stage0":
             from training.stage0 import train_stage0
 
-            cfg = _resolve_config(args, "stage0")
-            result = train_stage0(cfg, _open_dataset(args.data), args.out, progress=not args.no_progress)
+            result = train_stage0(cfg, _open_dataset(args.data), args.out, progress=progress)
         else:
             from training.stage1 import train_stage1
 
-            cfg = _resolve_config(args, "stage1")
-            result = train_stage1(
-                cfg, _open_dataset(args.data), args.stage0, args.out, progress=not args.no_progress
-            )
-    except (ConfigError, CheckpointError, DatasetError) as exc:  # DatasetError: e.g. a split the run needs
+            result = train_stage1(cfg, _open_dataset(args.data), args.stage0, args.out, progress=progress)
+    except (ConfigError, DatasetError) as exc:  # DatasetError: e.g. a split the run needs
         raise UsageError(f"swarm-train: error: {exc}") from None
+    except CheckpointError as exc:
+        hint = _preset_hint(args, args.command) if "different config" in str(exc) else ""
+        raise UsageError(f"swarm-train: error: {exc}{hint}") from None
     except TrainingDiverged as exc:  # not bad input: the run failed (exit 1), its last good epoch is kept
         raise UsageError(f"swarm-train: error: {exc}", code=1) from None
     print(result.summary)

@@ -53,6 +53,7 @@ class LabelEfficiencyRequest:
     progress: bool = True  # progress bars from the steps
     stage0_set: tuple[str, ...] = ()  # KEY=VALUE overrides of the stage-0 config
     stage1_set: tuple[str, ...] = ()  # KEY=VALUE overrides of every stage-1 config
+    step_flags: tuple[str, ...] = ()  # -v / -q, handed on to every step
 
 
 def run_dir(root: Path, method: str, seed: int) -> Path:
@@ -292,7 +293,7 @@ def label_efficiency(args: LabelEfficiencyRequest, say: Callable[[str], None]) -
     sets = {stage: [arg for item in override_assignments(overrides[f"{stage}_overrides"]) for arg in ("--set", item)]
             for stage in ("stage0", "stage1")}
     log = lambda row: _log_timing(root, row)  # noqa: E731
-    quiet = [] if args.progress else ["--no-progress"]
+    quiet = [*([] if args.progress else ["--no-progress"]), *args.step_flags]
     alone = ["--threads", str(_threads_per_run(1))]  # a step run in this process, one at a time
     steps: list[tuple[str, bool, Callable[[], int]]] = [
         ("dataset", (data / "manifest.json").is_file(),
@@ -310,9 +311,10 @@ def label_efficiency(args: LabelEfficiencyRequest, say: Callable[[str], None]) -
             training.append((f"stage 1 {method} seed {seed}", _run_finished(out),
                              ["stage1", "--preset", args.preset, "--data", str(data), "--stage0",
                               str(stage0_dir / "stage0.pt"), "--method", method, "--seed", str(seed),
-                              "--out", str(out), *sets["stage1"]], out))
+                              "--out", str(out), *sets["stage1"], *args.step_flags], out))
     if args.jobs == 1:
-        steps += [(name, done, lambda argv=argv: cli_train.main([*argv, *alone, *quiet]))
+        no_bars = [] if args.progress else ["--no-progress"]  # argv holds the step flags already
+        steps += [(name, done, lambda argv=argv: cli_train.main([*argv, *alone, *no_bars]))
                   for name, done, argv, _ in training]
     runs = [run_dir(root, m, s) for s in seeds for m in METHODS]
     total = len(steps) + (len(training) if args.jobs > 1 else 0) + 1

@@ -218,6 +218,15 @@ def smoke() -> DataConfig:
 PRESETS = {"paper": paper, "smoke": smoke}
 
 
+def preset_of(config: Mapping[str, Any]) -> str | None:
+    """The preset whose config a dataset's recorded ``config`` (manifest.json) is, seed aside; None
+    for a config with other overrides (what a hint like "pass --preset smoke" is built on)."""
+    for name, make in PRESETS.items():
+        if {**make().to_dict(), "seed": config.get("seed")} == dict(config):
+            return name
+    return None
+
+
 def preset(name: str) -> DataConfig:
     """The preset config called `name` (ConfigError if unknown)."""
     try:

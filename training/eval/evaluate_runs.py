@@ -10,6 +10,7 @@ publishes ``results.json`` and the reports through ``OUT/.staging``. A refusal i
 from __future__ import annotations
 
 import json
+import logging
 import os
 import shutil
 import sys
@@ -32,6 +33,7 @@ from training.eval.reports import REPORT_FILES, write_reports
 from training.eval.runs import check_runs, load_agent, read_run, training_deviations
 from training.eval.score_cache import cache_key, load_scores, save_scores
 
+log = logging.getLogger(__name__)
 STAGING_DIR = ".staging"  # OUT/.staging: the new results.json and reports before they replace the old
 
 
@@ -55,6 +57,7 @@ class EvalOutcome:
 
     written: list[Path]
     runs_scored: int
+    results: dict | None = None  # what results.json holds (None for ``score_only``)
 
 
 class LabelSource:
@@ -148,7 +151,8 @@ def evaluate_runs(request: EvalRequest) -> EvalOutcome:
     try:  # the draws depend on the dataset only: refuse impossible budgets before any compute
         draws = make_draws(labels, cfg)
     except ValueError as exc:
-        raise UsageError(f"swarm-eval: error: {exc}") from None
+        hint = preset_hint(dataset.manifest.get("config"), cfg) if "exceeds the label pool" in str(exc) else ""
+        raise UsageError(f"swarm-eval: error: {exc}{hint}") from None
     spread = None if request.score_only else label_spread(labels, cfg.families, scales, kept)
     weights = None
     if cfg.quantity_scaling == "label_variance" and spread is not None:  # refuses a flat quantity before any compute
@@ -163,7 +167,7 @@ def evaluate_runs(request: EvalRequest) -> EvalOutcome:
         entry = out / "cache" / f"{rec.run_id}.npz"
         if entry.exists() and not entry.is_file():  # the cache write would fail after the scoring
             raise UsageError(f"swarm-eval: error: {entry} exists and is not a file")
-    note = lambda msg: print(f"[swarm-eval] note: {msg}", file=sys.stderr)  # noqa: E731 (shown even with --no-progress)
+    note = log.warning  # shown even with --no-progress (not with -q)
     cached_scores = {} if not request.use_cache else {
         rec.run_id: load_scores(out / "cache" / f"{rec.run_id}.npz", keys[rec.run_id], cfg.families,
                                 on_damaged=note)
@@ -217,14 +221,28 @@ def evaluate_runs(request: EvalRequest) -> EvalOutcome:
         **({"selected_ridge_alpha": {run.run_id: {kind: a.tolist() for kind, a in run.scores.alphas.items()}
                                      for run in scored}} if cfg.ridge_alpha_grid else {}),
     }
-    return EvalOutcome(publish(results, out), len(records))
+    return EvalOutcome(publish(results, out), len(records), results)
+
+
+def preset_hint(data_config: Any, cfg: EvalConfig) -> str:
+    """The hint after "label budget K exceeds the label pool": `` (a smoke dataset: pass --preset
+    smoke, ...)`` when the dataset is a data preset's whose eval budgets are not ``cfg``'s (the
+    paper's budgets exceed a smoke train split), else how to lower the budgets."""
+    from training.data.config import preset_of
+    from training.eval.pipeline import preset
+
+    name = preset_of(data_config) if isinstance(data_config, dict) else None
+    if name is not None and preset(name).budgets != cfg.budgets:
+        budgets = ",".join(map(str, preset(name).budgets))
+        return f" (a {name} dataset: pass --preset {name}, whose label budgets are {budgets})"
+    return " (lower the budgets with --set budgets=K1,K2,K3, or use a dataset with a larger label split)"
 
 
 def progress_lines(enabled: bool) -> Callable[[str], None]:
-    """``say(message)``: one ``[swarm-eval]`` progress line on stderr, or nothing."""
+    """``say(message)``: one ``[swarm-eval]`` progress line on stderr (logged at INFO), or nothing."""
     if not enabled:
         return lambda message: None
-    return lambda message: print(f"[swarm-eval] {message}", file=sys.stderr)
+    return log.info
 
 
 def check_out(out: Path) -> None:
@@ -281,5 +299,5 @@ def publish(results: dict, out: Path) -> list[Path]:
     return [out / "results.json", *(out / p.name for p in reports)]
 
 
-__all__ = ["EvalOutcome", "EvalRequest", "evaluate_runs", "LabelSource", "DatasetSource",
+__all__ = ["EvalOutcome", "EvalRequest", "evaluate_runs", "preset_hint", "LabelSource", "DatasetSource",
            "label_spread", "progress_lines", "check_out", "make_out", "publish", "STAGING_DIR"]
