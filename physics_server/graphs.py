@@ -133,11 +133,14 @@ class GraphKind:
     dynamic: bool
     build: Callable[[int, np.random.Generator], np.ndarray] | None = None
     from_positions: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
+    min_robots: int = 2
+    """The fewest robots the graph can be built for (a ring lattice of half degree h needs 2 h + 1)."""
 
 
 GRAPHS: dict[str, GraphKind] = {
-    "small_world": GraphKind("small_world", dynamic=False, build=small_world_adjacency),
-    "ring": GraphKind("ring", dynamic=False, build=ring_adjacency),
+    "small_world": GraphKind("small_world", dynamic=False, build=small_world_adjacency,
+                             min_robots=MAX_DEGREE + 1),
+    "ring": GraphKind("ring", dynamic=False, build=ring_adjacency, min_robots=3),
     "mutual_knn": GraphKind("mutual_knn", dynamic=True, from_positions=mutual_knn_adjacency),
 }
 

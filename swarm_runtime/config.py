@@ -29,6 +29,14 @@ CLOCKS = ("lockstep", "realtime")
 MAX_EPISODES = 1000
 MAX_STEPS = 100_000  # 10^4 s of simulated time per episode
 MAX_RECORD_FLOATS = 2 * 2**30  # 8 GiB of float32 predictions when the record is loaded back
+MAX_ROBOTS = 512
+RECORD_MODES: dict[str, str] = {
+    "full": "every file: episodes, robot and server stats, predictions.msgpack (replay needs it)",
+    "summary": "the record without predictions.msgpack (recorded while the run lasts, for the summary, "
+               "then deleted)",
+    "none": "only config.json, summary.json and the router / server logs",
+}
+"""``--record`` modes: what the run folder keeps once the summary is written (docs/runtime.md, "Run record")."""
 
 
 @dataclass(frozen=True)
@@ -105,7 +113,8 @@ class RunConfig:
     absent: robot ids the launcher deliberately never starts (fault injection: a robot that never
     comes up is reported, not waited for); wire: the widths its messages carry (None: those of the
     default agent, ``WireSpec.default()``); bus_auth: per-run credentials and access control on the
-    bus (False, ``--no-bus-auth``, only to measure their cost: anyone on the host can then publish).
+    bus (False, ``--no-bus-auth``, only to measure their cost: anyone on the host can then publish);
+    record: what the run folder keeps (``RECORD_MODES``).
     """
 
     robots: int = 16
@@ -129,6 +138,7 @@ class RunConfig:
     absent: tuple[int, ...] = ()
     wire: WireSpec | None = None
     bus_auth: bool = True
+    record: str = "full"
 
     def __post_init__(self) -> None:
         if self.faults not in FAULT_PRESETS:
@@ -137,8 +147,8 @@ class RunConfig:
             object.__setattr__(self, "fault", FaultConfig.preset(self.faults))
         if not isinstance(self.fault, FaultConfig):
             raise ValueError(f"fault must be a fault-parameter mapping, got {type(self.fault).__name__}")
-        if not 2 <= self.robots <= 512:
-            raise ValueError(f"--robots {self.robots} must lie in [2, 512]")
+        if not 2 <= self.robots <= MAX_ROBOTS:
+            raise ValueError(f"--robots {self.robots} must lie in [2, {MAX_ROBOTS}]")
         if self.clock not in CLOCKS:
             raise ValueError(f"unknown clock {self.clock!r}; choose one of {', '.join(CLOCKS)}")
         if self.controller not in CONTROLLERS:
@@ -174,6 +184,8 @@ class RunConfig:
         object.__setattr__(self, "absent", tuple(int(i) for i in self.absent))
         if any(not 0 <= i < self.robots for i in self.absent):
             raise ValueError(f"--absent {list(self.absent)}: robot ids must lie in [0, {self.robots})")
+        if self.record not in RECORD_MODES:
+            raise ValueError(f"unknown --record {self.record!r}; choose one of {', '.join(RECORD_MODES)}")
         if not isinstance(self.bus_auth, bool):
             raise ValueError(f"bus_auth must be true or false, got {self.bus_auth!r}")
         if not 0 <= self.port <= 65535:

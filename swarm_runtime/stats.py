@@ -66,6 +66,34 @@ def prediction_dispersion(z_hat: np.ndarray, mask: np.ndarray) -> float:
     return float(np.mean(values)) if values else float("nan")
 
 
+def prediction_spread(z_hat: np.ndarray, mask: np.ndarray) -> float:
+    """The dispersion's reference: mean squared distance of every counted Z_hat(t+4) of the episode
+    (all steps and robots) to their common centroid, per element; NaN with fewer than two.
+
+    z_hat: [T, N, horizons, tokens, token_width]; mask: [T, N] bool, as for ``prediction_dispersion``.
+    A dispersion near it means the robots agree no better than two predictions drawn from anywhere
+    in the episode; near 0, that they agree at each step.
+    """
+    rows = z_hat[:, :, -1].reshape(z_hat.shape[0], z_hat.shape[1], -1)[mask]  # [counted, tokens * token_width]
+    if len(rows) < 2:
+        return float("nan")
+    return float(((rows - rows.mean(axis=0)) ** 2).mean())
+
+
+def configured_loss_rate(fault: FaultConfig) -> float:
+    """The share of memory messages the fault model drops in the long run: ``loss_prob``, or with
+    ``burst`` the Gilbert-Elliott chain's stationary mix of its good and bad states' drop rates."""
+    if not fault.burst:
+        return float(fault.loss_prob)
+    to_bad, to_good = fault.ge_p_good_bad, fault.ge_p_bad_good
+    bad_share = to_bad / (to_bad + to_good) if to_bad + to_good > 0 else 0.0
+    return float(bad_share * fault.ge_loss_bad + (1.0 - bad_share) * fault.ge_loss_good)
+
+
+def _ratio(numerator: float, denominator: float) -> float | None:
+    return numerator / denominator if denominator and np.isfinite(denominator) else None
+
+
 def summarize(rec: RunRecord) -> dict:
     """The summary dict the launcher prints and writes to summary.json."""
     cfg = rec.config
@@ -73,15 +101,20 @@ def summarize(rec: RunRecord) -> dict:
     for e, ep in enumerate(rec.episodes):
         q = ep["quantities"]  # [T+1, 10]
         active = ep["active"]  # [T+1, N]
+        dispersion = prediction_dispersion(rec.z_hat[e], rec.predicted_active[e])
+        spread = prediction_spread(rec.z_hat[e], rec.predicted_active[e])
         episodes.append({
             "episode": e, "frames": int(q.shape[0]),
             "utility": float(np.mean(ep["utility"])),
+            "utility_final": float(ep["utility"][-1]),
             "task_score": float(np.mean(q[:, _Q["task_score"]])),
             "connectivity": float(np.mean(q[:, _Q["connectivity"]])),
             "collision_fraction": float(np.mean(q[:, _Q["collision_fraction"]])),
             "collision_frames": int(np.sum(q[:, _Q["collision_fraction"]] > 0)),
             "inactive_robots_at_end": np.flatnonzero(~active[-1]).tolist(),
-            "prediction_dispersion": prediction_dispersion(rec.z_hat[e], rec.predicted_active[e]),
+            "prediction_dispersion": dispersion,
+            "prediction_spread": spread,
+            "prediction_relative_dispersion": _ratio(dispersion, spread),
         })
     totals = {k: 0 for k in ("received", "delivered", "dropped", "late", "used", "ignored")}
     sent = 0
@@ -112,11 +145,13 @@ def summarize(rec: RunRecord) -> dict:
     reporting = sorted(i for i in rec.robots if 0 <= i < cfg.robots)
     recorded = int(rec.predicted[..., reporting].sum()) if reporting else 0
     summary = {
-        "run_id": cfg.run_id, "robots": cfg.robots, "faults": cfg.faults, "clock": cfg.clock,
+        "run_id": cfg.run_id, "record": cfg.record, "robots": cfg.robots, "faults": cfg.faults, "clock": cfg.clock,
         "fault_overrides": _fault_overrides(cfg), "task": cfg.task, "graph": cfg.graph, "controller": cfg.controller,
         "episodes_completed": len(srv.get("episodes_done", [])), "episodes": episodes,
         "messages": dict(totals, sent=sent, rejected=sum(rejected.values()), rejected_by_reason=rejected,
-                         predictions_rejected=rec.pred_rejected, predictions_replayed=rec.pred_replayed),
+                         predictions_rejected=rec.pred_rejected, predictions_replayed=rec.pred_replayed,
+                         loss_rate=_ratio(totals["dropped"], totals["received"]),
+                         loss_rate_configured=configured_loss_rate(cfg.fault)),
         "predictions": {"published": model_steps, "recorded": recorded},
         "agent_steps": agent_steps,
         "memory_wire_bytes": wire,
@@ -173,21 +208,50 @@ def _fault_overrides(cfg) -> dict:
     return {k: v for k, v in asdict(cfg.fault).items() if preset[k] != v}
 
 
-def format_summary(s: dict) -> str:
-    """Human-readable multi-line summary."""
+SUMMARY_DOC = "docs/runtime.md"
+"""Where every figure of the printed summary is defined (its "Summary" table)."""
+
+
+def _percent(share: float | None) -> str:
+    return "n/a" if share is None else f"{100 * share:.1f} %"
+
+
+def _episode_lines(ep: dict, model_dt_s: float) -> list[str]:
+    """The two lines of one episode: closed-loop scores, then the robots' prediction agreement."""
+    frames = ep["frames"]
+    lines = [f"  episode {ep['episode']} ({frames} frames, {(frames - 1) * model_dt_s:.1f} s): "
+             f"utility mean {ep['utility']:+.3f} over the frames, final {ep.get('utility_final', float('nan')):+.3f} "
+             f"(at most 1); task score mean {ep['task_score']:.3f} (0-1); connectivity mean "
+             f"{ep['connectivity']:.3f} (share of robots in the largest group); collisions mean "
+             f"{ep['collision_fraction']:.3f} (share of robots in contact; {ep['collision_frames']} frames with any)"
+             + (f"; inactive at end {ep['inactive_robots_at_end']}" if ep["inactive_robots_at_end"] else "")]
+    relative, spread = ep.get("prediction_relative_dispersion"), ep.get("prediction_spread", float("nan"))
+    reference = ("" if relative is None else
+                 f" = {relative:.2f} of the episode's prediction spread {spread:.3g} (0: the robots agree at "
+                 f"every step; 1: no closer than predictions from anywhere in the episode)")
+    lines.append(f"  episode {ep['episode']} predictions of Z(t+4): dispersion {ep['prediction_dispersion']:.3g} "
+                 f"(mean squared distance to the step's centroid, per element){reference}")
+    return lines
+
+
+def format_summary(s: dict, model_dt_s: float = 0.1) -> str:
+    """Human-readable multi-line summary: each figure with its unit and meaning (defined in
+    ``SUMMARY_DOC``)."""
     overrides = s["fault_overrides"]
     faults = s["faults"] + (" (" + ", ".join(f"{k}={v}" for k, v in overrides.items()) + ")" if overrides else "")
     lines = [f"run {s['run_id']}: {s['robots']} robots, task={s['task']}, graph={s['graph']}, "
              f"controller={s['controller']}, faults={faults}, clock={s['clock']}, "
              f"{s['episodes_completed']} episode(s) completed"]
     for ep in s["episodes"]:
-        lines.append(f"  episode {ep['episode']}: utility {ep['utility']:+.3f}  task {ep['task_score']:.3f}  "
-                     f"connectivity {ep['connectivity']:.3f}  collisions {ep['collision_fraction']:.3f} "
-                     f"({ep['collision_frames']} frames)  prediction dispersion {ep['prediction_dispersion']:.3g}"
-                     + (f"  inactive at end {ep['inactive_robots_at_end']}" if ep["inactive_robots_at_end"] else ""))
+        lines.extend(_episode_lines(ep, model_dt_s))
     m = s["messages"]
-    lines.append(f"  memory messages: sent {m['sent']}, received {m['received']}, delivered {m['delivered']}, "
-                 f"dropped {m['dropped']}, late {m['late']}, rejected {m['rejected']} {m['rejected_by_reason'] or ''}")
+    per_message = f"{m['received'] / m['sent']:.2f} per message sent" if m["sent"] else "none sent"
+    rejected = f" {m['rejected_by_reason']}" if m["rejected_by_reason"] else ""
+    lines.append(f"  memory messages: sent {m['sent']} (one per robot and model step, unless inactive or skipping); received "
+                 f"{m['received']} (counted per edge: one memory sent reaches each robot listening to its "
+                 f"sender, {per_message}); dropped {m['dropped']} by the fault model = loss "
+                 f"{_percent(m.get('loss_rate'))} of received (configured {_percent(m.get('loss_rate_configured'))}); "
+                 f"delivered {m['delivered']}, of which late {m['late']}; rejected {m['rejected']}{rejected}")
     p = s["predictions"]
     if p["recorded"] < p["published"]:
         note = "  (the record is incomplete)"
@@ -195,7 +259,8 @@ def format_summary(s: dict) -> str:
         note = "  (more than the reporting robots published: some robots wrote no stats)"
     else:
         note = ""
-    lines.append(f"  predictions recorded {p['recorded']} of {p['published']} published{note}")
+    lines.append(f"  predictions recorded {p['recorded']} of {p['published']} published "
+                 f"(one per robot and model step){note}")
     steps = s.get("agent_steps", {})
     if steps.get("unfinished"):
         lines.append(f"  agent steps: {steps['unfinished']} of {steps['states']} states taken ended in neither a "
@@ -203,19 +268,19 @@ def format_summary(s: dict) -> str:
                      f"stopped while their agent steps lagged behind their commands")
     lat = s["memory_latency_ms"]
     if lat["p50"] is not None:
-        lines.append(f"  memory latency p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms; "
+        lines.append(f"  memory latency (sent to received) p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms; "
                      f"{s['memory_wire_bytes']} B per memory message, "
                      f"{s['payload_bytes_per_edge_per_step']:.0f} B per edge per step")
     rtf, share = s["real_time_factor"], s["late_command_share"]
     cmd = s.get("commands", {})
     if s["clock"] == "realtime":
-        lines.append(f"  real-time factor {'n/a' if rtf is None else f'{rtf:.3f}'}, late commands "
+        lines.append(f"  real-time factor {'n/a' if rtf is None else f'{rtf:.3f}'} (simulated / wall time), late commands "
                      f"{'n/a' if share is None else f'{100 * share:.2f} %'}, server step overruns {s['step_overruns']}")
     else:
         missing = (f", commands missing at the deadline {cmd['missing']} of {cmd['expected']}"
                    if cmd.get("missing") else "")
         timing = "" if s["repeatable"] else " (not repeatable: the record depends on timing, not only on the seed)"
-        lines.append(f"  lockstep speed {'n/a' if rtf is None else f'{rtf:.2f}x'} real time, "
+        lines.append(f"  lockstep speed {'n/a' if rtf is None else f'{rtf:.2f}x'} real time (simulated / wall time), "
                      f"wait timeouts {s['lockstep_wait_timeouts']}{missing}{timing}")
     if s["aborted"]:
         lines.append(f"  run aborted: {s['aborted']}")
@@ -229,4 +294,5 @@ def format_summary(s: dict) -> str:
     silent = [i for i in s.get("robots_without_stats", []) if i not in s["never_started"]]
     if silent:
         lines.append(f"  robots that wrote no stats (killed?): {silent}")
+    lines.append(f"  every figure is defined in {SUMMARY_DOC} (\"Summary\")")
     return "\n".join(lines)
