@@ -1,4 +1,6 @@
-"""The channels of a run exported to MCAP (mcap_export.py): topic, JSON schema, what it carries.
+"""The channels of a run in Foxglove: topic, JSON schema, what it carries. The export of a record
+(mcap_export.py) and the live view of a run (live_view.py) write them, with the messages of
+foxglove_messages.py.
 
 Messages are JSON (MCAP message encoding ``json``) described by JSON Schemas (schema encoding
 ``jsonschema``). Where Foxglove has a well-known schema the channel uses it under its name
