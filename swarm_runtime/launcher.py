@@ -36,6 +36,7 @@ PRED_QUIET_S = 0.3  # then record until no prediction arrived for this long (the
 from swarm_common.atomic import atomic_write_json
 from swarm_runtime.config import RunConfig
 from swarm_runtime.lifeline import LAUNCHER_PID_ENV, stop_signals_held
+from swarm_runtime.run_progress import RunProgress, silence_stream
 
 
 def stop_processes(procs: list, grace_s: float = 3.0) -> None:
@@ -215,22 +216,10 @@ class Launcher:
         returns whether the router died first."""
         return _RunMonitor(self, server, router, robots, t_fork, fork_s).run()
 
-    def _print_progress(self, line: str) -> None:
-        self._to_stderr("\r" + line.ljust(90))
-
-    def _to_stderr(self, text: str) -> None:
-        """Progress goes to stderr; if nobody reads it any more (``2>&1 | head``), the run goes on
-        without it instead of dying on a broken pipe."""
-        try:
-            print(text, end="", file=sys.stderr, flush=True)
-        except OSError:
-            self.quiet = True
-            silence_stream(sys.stderr)
-
 
 class _RunMonitor:
     """The launcher's watch over a started run: it records every prediction into
-    predictions.msgpack, redraws the progress line, times the robots' start-up (launch.json) and
+    predictions.msgpack, shows the progress (``RunProgress``), times the robots' start-up (launch.json) and
     stops the server when the router dies. ``run`` returns whether the router died first."""
 
     def __init__(self, launcher: Launcher, server: subprocess.Popen, router: subprocess.Popen, robots: list,
@@ -244,6 +233,8 @@ class _RunMonitor:
         self.stream_lock = threading.Lock()
         self.last_prediction_at = time.monotonic()
         self.progress_line = "starting"
+        self.progress_done = 0  # model steps stepped, over every episode
+        self.progress = RunProgress(self.cfg.episodes * self.cfg.steps, enabled=not launcher.quiet)
         self.rejected_progress = 0  # progress messages that were not the server's
         self.rejected_predictions = 0  # oversized payloads on a prediction key
         self.expected_robots = self.cfg.robots - len(self.cfg.absent)
@@ -267,7 +258,10 @@ class _RunMonitor:
 
     def take_progress(self, sample) -> None:
         try:
-            self.progress_line = progress_line(json.loads(sample.payload.to_bytes()), self.cfg)
+            message = json.loads(sample.payload.to_bytes())
+            self.progress_line = progress_line(message, self.cfg)
+            if message["kind"] == "step":  # progress_line checked its fields
+                self.progress_done = message["episode"] * self.cfg.steps + message["step"]
         except (ValueError, TypeError, KeyError, RecursionError):  # not our server's progress message
             self.rejected_progress += 1
 
@@ -313,12 +307,11 @@ class _RunMonitor:
         self.launch["recorder_rejected"] = {"progress": self.rejected_progress,
                                             "oversized_prediction": self.rejected_predictions}
         self._write_launch()
-        if not self.launcher.quiet:
-            self.launcher._to_stderr("\n")
+        self.progress.close()
         return router_died
 
     def _watch_until_the_server_is_done(self) -> bool:
-        """Poll the server every 0.1 s, redrawing progress every 1 s; returns whether the router died
+        """Poll the server every 0.1 s, showing progress every 1 s; returns whether the router died
         (the bus is gone, so the server cannot finish: it is stopped)."""
         last_redraw = 0.0
         while self.server.poll() is None:
@@ -328,8 +321,8 @@ class _RunMonitor:
                 return True
             if self.launch["all_alive_s"] is not None and "pss" not in self.launch and self.launcher.measure_memory:
                 self.launch["pss"] = total_pss([p.pid for p in self.launcher.procs] + [os.getpid()])
-            if not self.launcher.quiet and time.monotonic() - last_redraw > 1.0:
-                self.launcher._print_progress(self.progress_line)
+            if time.monotonic() - last_redraw > 1.0:
+                self.progress.show(self.progress_done, self.progress_line)
                 last_redraw = time.monotonic()
         return False
 
@@ -362,13 +355,6 @@ def say_error(line: str) -> None:
         print(line, file=sys.stderr, flush=True)
     except OSError:
         silence_stream(sys.stderr)
-
-
-def silence_stream(stream) -> None:
-    """Point a standard stream whose reader has gone at /dev/null, so later writes (error lines,
-    the interpreter's exit flush) cannot raise."""
-    with contextlib.suppress(OSError, ValueError):
-        os.dup2(os.open(os.devnull, os.O_WRONLY), stream.fileno())
 
 
 def progress_line(p: object, cfg: RunConfig) -> str:

@@ -11,6 +11,10 @@ Layout of a run folder::
     server.json                  server stats (real-time factor, late commands, deaths)
     summary.json                 the summary the launcher printed
 
+``--record summary`` deletes predictions.msgpack once the summary is written, ``--record none``
+everything but ``KEPT_BY_NONE`` (``trim_record``); the replay tools refuse such records
+(``check_replayable``).
+
 Every file is written atomically or as an append-only stream, so a run that was cut short still
 loads: ``load_record`` keeps whatever complete frames exist. A damaged or tampered record loads as
 far as it can: an unreadable episode file ends the episode list, an unreadable robot stats file is
@@ -73,6 +77,34 @@ class RunRecord:
     def predicted_active(self) -> np.ndarray:
         """[E, T, N] bool: robot n predicted at step t while active (its observation's active bit)."""
         return self.predicted & (np.nan_to_num(self.pred_obs[..., ACTIVE_CHANNEL]) > 0.5)
+
+
+PREDICTIONS_FILE = "predictions.msgpack"
+KEPT_BY_NONE = ("config.json", "summary.json", "router.log", "server.log")
+_WRITTEN_BY_A_RUN = ("agent.pt", "pids.json", "launch.json", "server.json", "server.prof", PREDICTIONS_FILE,
+                     "episodes", "robots")  # all that --record none deletes (nothing a run did not write)
+
+
+def trim_record(run_dir: Path, mode: str) -> None:
+    """Delete what ``--record MODE`` does not keep (``RECORD_MODES``), once summary.json is written."""
+    import shutil
+
+    drop = {"full": (), "summary": (PREDICTIONS_FILE,), "none": _WRITTEN_BY_A_RUN}[mode]
+    for name in drop:
+        path = run_dir / name
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path, ignore_errors=True)
+        elif path.exists() or path.is_symlink():
+            path.unlink(missing_ok=True)
+
+
+def check_replayable(run_dir: Path, cfg: RunConfig) -> None:
+    """A record written with ``--record summary`` or ``none`` holds no predictions (and ``none`` no
+    episodes) for the replay tools: one-line ValueError saying so."""
+    if cfg.record != "full":
+        kept = "no episodes or predictions" if cfg.record == "none" else f"no {PREDICTIONS_FILE}"
+        raise ValueError(f"{run_dir} was recorded with --record {cfg.record}: it keeps {kept} to replay; "
+                         f"rerun swarm-run with --record full (its summary is in {run_dir / 'summary.json'})")
 
 
 def read_json(path: Path) -> dict:

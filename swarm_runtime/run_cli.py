@@ -7,83 +7,22 @@ written: flags, the deploy checkpoint (``--agent``, whose widths must match the 
 
 from __future__ import annotations
 
-import argparse
 import json
+import logging
 import os
-import secrets
 import signal
 import sys
-import time
-from dataclasses import fields
 from pathlib import Path
 
 from swarm_common.atomic import atomic_write_json
+from swarm_common.cli import UsageError, configure_logging, verbosity
 from swarm_runtime.bus_auth import remove_run_credentials
-from swarm_runtime.config import CLOCKS, CONTROLLERS, FAULT_PRESETS, FaultConfig, RunConfig
+from swarm_runtime.config import RunConfig
 from swarm_runtime.launcher import BROKEN_RUN_EXIT_S, Launcher, say_error, silence_stream, stop_processes
+from swarm_runtime.run_flags import PROG, RUNS_FOLDER, build_parser, config_from_args
 from swarm_runtime.wire_spec import WireSpec
 
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # one line, exit 2
-        say_error(f"swarm-run: error: {message}")
-        raise SystemExit(2)
-
-
-def build_parser() -> argparse.ArgumentParser:
-    """The `swarm-run` command line."""
-    # The registries import scipy (~0.5 s): here, inside main's Ctrl-C handling, not at import.
-    from physics_server.graphs import GRAPHS
-    from physics_server.tasks import TASK_NAMES
-
-    p = _Parser(prog="swarm-run", description="Run a CS-JEPA swarm on the Zenoh bus.")
-    p.add_argument("--robots", type=int, default=16)
-    p.add_argument("--faults", choices=FAULT_PRESETS, default="combined")
-    p.add_argument("--controller", choices=CONTROLLERS, default="nominal")
-    p.add_argument("--clock", choices=CLOCKS, default="lockstep")
-    p.add_argument("--episodes", type=int, default=1)
-    p.add_argument("--steps", type=int, default=200, help="model steps per episode (0.1 s each)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", type=Path, default=None, help="run folder (default runs/<run id>)")
-    p.add_argument("--gui", action="store_true")
-    p.add_argument("--agent", type=Path, default=None, help="deploy checkpoint (default: random init from --seed)")
-    p.add_argument("--port", type=int, default=0, help="router port (default: a free one)")
-    p.add_argument("--task", choices=TASK_NAMES, default="flocking", help="collective task (physics_server.tasks)")
-    p.add_argument("--graph", choices=sorted(GRAPHS), default="small_world",
-                   help="communication graph (physics_server.graphs)")
-    p.add_argument("--deadline", type=float, default=2.0, help="lockstep wait per model step, seconds")
-    p.add_argument("--command-deadline", type=float, default=0.05,
-                   help="realtime: commands are due this long after each model-step boundary, seconds")
-    p.add_argument("--startup-timeout", type=float, default=30.0)
-    p.add_argument("--absent", type=int, nargs="*", default=[],
-                   help="fault injection: robot ids that are never started")
-    g = p.add_argument_group("fault parameters (override the preset)")
-    for f in fields(FaultConfig):
-        flag = "--" + f.name.replace("_", "-")
-        if f.type in (bool, "bool"):
-            g.add_argument(flag, dest=f"fault_{f.name}", action=argparse.BooleanOptionalAction, default=None)
-        else:
-            g.add_argument(flag, dest=f"fault_{f.name}", type=int if f.type in (int, "int") else float, default=None)
-    p.add_argument("--quiet", action="store_true", help="no progress line")
-    p.add_argument("--no-bus-auth", action="store_true",
-                   help="no bus credentials or access control (only to measure their cost: anyone on the host "
-                        "can then publish on the run's bus)")
-    return p
-
-
-def config_from_args(args: argparse.Namespace) -> RunConfig:
-    """Resolve the command line into a RunConfig (ValueError on a bad combination)."""
-    overrides = {f.name: getattr(args, f"fault_{f.name}") for f in fields(FaultConfig)
-                 if getattr(args, f"fault_{f.name}") is not None}
-    fault = FaultConfig.from_dict({**vars(FaultConfig.preset(args.faults)), **overrides})
-    _check_loss_flags(overrides, fault)
-    run_id = f"{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(3)}"
-    return RunConfig(robots=args.robots, faults=args.faults, fault=fault, controller=args.controller,
-                     clock=args.clock, episodes=args.episodes, steps=args.steps, seed=args.seed,
-                     task=args.task, graph=args.graph, gui=args.gui,
-                     agent=str(args.agent) if args.agent else None, port=args.port, run_id=run_id,
-                     step_deadline_s=args.deadline, command_deadline_s=args.command_deadline, startup_timeout_s=args.startup_timeout,
-                     absent=tuple(args.absent), wire=WireSpec.default(), bus_auth=not args.no_bus_auth)
+log = logging.getLogger("swarm_runtime.run_cli")  # not __name__: that is "__main__" under python -m
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -99,22 +38,35 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(argv: list[str] | None) -> int:
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except UsageError as exc:  # a bad flag or value: one line
+        say_error(str(exc))
+        return exc.code
+    except SystemExit as exc:  # --help printed
+        return int(exc.code or 0)
+    with configure_logging(PROG, args, ("swarm_runtime",)):
+        return _run(args)
+
+
+def _run(args) -> int:
     from agents.checkpoint import CheckpointError  # imports torch: after the cheap flag checks
 
     try:
         cfg = config_from_args(args)
-        if args.agent is not None:
-            _check_agent(args.agent, cfg.wire)
+        if cfg.agent is not None:
+            _check_agent(Path(cfg.agent), cfg.wire)
         _check_engine_config(cfg)
         _check_world_observation(cfg.wire)
         _check_display(cfg.gui)
-        run_dir = args.out if args.out is not None else Path("runs") / cfg.run_id
+        run_dir = args.out if args.out is not None else RUNS_FOLDER / cfg.run_id
         _check_out_dir(run_dir)
     except (ValueError, CheckpointError) as exc:
         say_error(f"swarm-run: error: {exc}")
         return 2
-    if cfg.port == 0:
+    _log_plan(cfg, run_dir)
+    auto_port = cfg.port == 0
+    if auto_port:
         from swarm_runtime.bus import free_port
 
         cfg = cfg.with_(port=free_port())
@@ -127,7 +79,7 @@ def _main(argv: list[str] | None) -> int:
     except OSError as exc:
         say_error(f"swarm-run: error: cannot write the run record to {run_dir}: {exc}")
         return 2
-    launcher = Launcher(cfg, run_dir, quiet=args.quiet, auto_port=args.port == 0)
+    launcher = Launcher(cfg, run_dir, quiet=verbosity(args) > logging.INFO, auto_port=auto_port)
     code = 1
     try:
         code = launcher.run()
@@ -145,6 +97,17 @@ def _main(argv: list[str] | None) -> int:
         for sig, handler in handlers.items():
             signal.signal(sig, handler)
     return _finish(run_dir, code)
+
+
+def _log_plan(cfg: RunConfig, run_dir: Path) -> None:
+    """-v: the resolved config, the run folder and what the record will hold."""
+    from swarm_runtime.stats import prediction_record_bytes
+
+    log.debug("resolved run config: %s", json.dumps(cfg.to_dict()))
+    log.debug("run folder: %s", run_dir.absolute())
+    size = prediction_record_bytes(cfg) / 1e6
+    log.debug("--record %s: predictions.msgpack about %.0f MB%s", cfg.record, size,
+              "" if cfg.record == "full" else ", deleted once the summary is written")
 
 
 def _port_taken(port: int) -> bool:
@@ -189,17 +152,6 @@ def _check_out_dir(run_dir: Path) -> None:
             break
 
 
-def _check_loss_flags(overrides: dict, fault: FaultConfig) -> None:
-    """A loss flag of the model that is not in use would be ignored in silence: refuse it."""
-    bursty = [name for name in overrides if name.startswith("ge_")]
-    if fault.burst and "loss_prob" in overrides:
-        raise ValueError("--loss-prob has no effect with --burst (Gilbert-Elliott loss); "
-                         "set --ge-loss-good / --ge-loss-bad instead")
-    if not fault.burst and bursty:
-        flags = " ".join("--" + name.replace("_", "-") for name in bursty)
-        raise ValueError(f"{flags} only apply with --burst (Gilbert-Elliott loss)")
-
-
 def _check_engine_config(cfg: RunConfig) -> None:
     """Reject settings the world engine would refuse (unknown task/graph, too few robots) up front."""
     from physics_server.engine_config import EngineConfig  # not .server: that imports pybullet
@@ -221,7 +173,7 @@ def _check_display(gui: bool, platform: str = sys.platform, environ=os.environ) 
 
 def _finish(run_dir: Path, code: int) -> int:
     """Summarize the record (also a partial one), print and write summary.json."""
-    from swarm_runtime.record import load_record, read_json
+    from swarm_runtime.record import load_record, read_json, trim_record
     from swarm_runtime.stats import format_summary, summarize
 
     try:
@@ -239,10 +191,13 @@ def _finish(run_dir: Path, code: int) -> int:
     except OSError as exc:  # e.g. a full disk: the summary is still printed below
         say_error(f"swarm-run: error: cannot write {run_dir / 'summary.json'}: {exc}")
         code = code or 1
+    else:  # what --record summary / none leave out goes only once the summary is safe
+        trim_record(run_dir, summary.get("record", "full"))
     aborted = code == 0 and bool(summary["aborted"])
     try:
         print(format_summary(summary))
-        print(f"run record: {run_dir}", flush=True)
+        mode = summary.get("record", "full")
+        print(f"run record: {run_dir}" + ("" if mode == "full" else f" (--record {mode})"), flush=True)
     except BrokenPipeError:  # `swarm-run ... | head` closed stdout; the record and summary.json are written
         silence_stream(sys.stdout)  # so the exit flush cannot raise
         code = code or 141  # a failure code wins; else exit like a program stopped by SIGPIPE

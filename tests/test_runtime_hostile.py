@@ -117,7 +117,8 @@ def test_children_have_own_process_groups_and_leave_after_kill_9_of_the_launcher
     (["--faults", "loss", "--skip-prob", "0.5"], "asynchronous"),
     (["--burst", "--loss-prob", "0.3"], "--loss-prob has no effect with --burst"),
     (["--faults", "loss", "--ge-loss-bad", "0.9", "--ge-p-bad-good", "0.1"], "--ge-p-bad-good --ge-loss-bad only apply"),
-    (["--robots", "4"], "--graph small_world --robots 4: a ring lattice"),  # the default graph, named
+    (["--robots", "4"], "--robots 4 must lie in [5, 512] with --graph small_world"),  # the default graph, named
+    (["--robots", "2", "--graph", "ring"], "the ring graph needs at least 3 robots"),
 ])
 def test_bad_flags_are_one_line_errors(capsys, tmp_path, flags, message):
     out = tmp_path / "run"
