@@ -7,6 +7,7 @@ import os
 from dataclasses import asdict
 from pathlib import Path
 
+import msgpack
 import numpy as np
 
 from physics_server.collective import QUANTITY_NAMES
@@ -48,6 +49,20 @@ def memory_wire_bytes(spec: WireSpec) -> int:
     """Wire size of one memory message of widths ``spec`` (header + 4 B per memory float)."""
     return len(codec.encode_memory(0xFFFFFFFF, 107, 0, 199, 1_700_000_000_000_000_000,
                                    np.zeros(spec.memory_width, dtype=np.float32), spec=spec))
+
+
+def prediction_record_bytes(cfg) -> int:
+    """Size of ``--record full``'s predictions.msgpack for RunConfig ``cfg``: one entry (the
+    recorder's framing around a prediction message with every neighbour slot used) per started
+    robot, model step and episode."""
+    from physics_server.graphs import MAX_DEGREE
+
+    spec = cfg.wire
+    message = codec.encode_prediction(0xFFFFFFFF, 511, 999, 99_999, np.zeros(spec.z_shape, np.float32),
+                                      np.zeros(spec.obs_width, np.float32), range(MAX_DEGREE), range(MAX_DEGREE),
+                                      np.zeros(spec.memory_width, np.float32), spec=spec)
+    entry = len(msgpack.packb([511, message], use_bin_type=True))
+    return entry * cfg.episodes * cfg.steps * (cfg.robots - len(cfg.absent))
 
 
 def prediction_dispersion(z_hat: np.ndarray, mask: np.ndarray) -> float:
