@@ -26,11 +26,12 @@ def export_mcap(run_dir: str | Path, out: str | Path, *, z_hat: bool = False) ->
     """Write the record in ``run_dir`` to ``out`` (an .mcap file, written atomically) and return its
     path; ``z_hat`` also puts each robot's whole prediction on /predictions. An unreadable record,
     one without a saved episode or an ``out`` that is a folder -> one-line ValueError."""
-    from swarm_runtime.record import load_record
+    from swarm_runtime.record import check_replayable, load_record
     from swarm_runtime.replay import checked_out_path
 
     out = checked_out_path(Path(out), ".mcap")
     rec = load_record(run_dir)
+    check_replayable(rec)
     if not rec.episodes:
         why = "".join(f"; {name}: {reason}" for name, reason in rec.skipped_files.items())
         raise ValueError(f"{run_dir} holds no saved episode{why}")

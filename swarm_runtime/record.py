@@ -98,9 +98,10 @@ def trim_record(run_dir: Path, mode: str) -> None:
             path.unlink(missing_ok=True)
 
 
-def check_replayable(run_dir: Path, cfg: RunConfig) -> None:
+def check_replayable(rec: "RunRecord") -> None:
     """A record written with ``--record summary`` or ``none`` holds no predictions (and ``none`` no
     episodes) for the replay tools: one-line ValueError saying so."""
+    run_dir, cfg = rec.run_dir, rec.config
     if cfg.record != "full":
         kept = "no episodes or predictions" if cfg.record == "none" else f"no {PREDICTIONS_FILE}"
         raise ValueError(f"{run_dir} was recorded with --record {cfg.record}: it keeps {kept} to replay; "

@@ -44,9 +44,10 @@ def checked_out_path(out: Path, default_suffix: str = ".png") -> Path:
 def load_episode(run_dir: Path, episode: int):
     """(RunRecord, episode arrays) of episode ``episode``; an unreadable record or an episode it does
     not hold -> one-line ValueError (naming the files skipped, if any)."""
-    from swarm_runtime.record import load_record
+    from swarm_runtime.record import check_replayable, load_record
 
     rec = load_record(run_dir)
+    check_replayable(rec)
     if not 0 <= episode < len(rec.episodes):
         why = "".join(f"; {name}: {reason}" for name, reason in rec.skipped_files.items()
                       if not name.startswith("robots"))
