@@ -31,6 +31,7 @@ PROCESS_FILES = {
     "test_parallel_steps.py",  # child steps run, interrupted and killed
     "test_replay_live_run.py",  # swarm-run, then its record replayed (ffmpeg for the .mp4)
     "test_run_summary.py",  # swarm-run
+    "test_run_summary_live.py",  # tiny swarm-runs: the printed summary, --record, the default folder
     "test_runtime_forged.py",  # a hostile client against a live swarm-run, next to a clean run
     "test_runtime_abnormal_end.py",  # swarm-run with its router or server killed mid-run
     "test_runtime_hostile.py",  # swarm-run and its launcher under hostile conditions
