@@ -45,6 +45,7 @@ PROCESS_EXEMPT = {
     "test_docs_hygiene.py": "one `git ls-files`, well under a second",
     "test_runtime_support.py": "helpers of the swarm-run tests, no tests of its own",
     "test_wire_spec.py": "calls swarm-run's main only with arguments it refuses before it starts anything",
+    "test_run_flags.py": "calls swarm-run's main only with --help and arguments it refuses before it starts anything",
 }
 # Check committed files under results/ (runs, evaluations, the replication data manifest): file,
 # or file::test function where the rest of the file tests code.
