@@ -80,8 +80,10 @@ def total_pss(pids: list[int]) -> dict:
 class Launcher:
     """One `swarm-run` invocation."""
 
-    def __init__(self, cfg: RunConfig, run_dir: Path, quiet: bool = False, auto_port: bool = True):
+    def __init__(self, cfg: RunConfig, run_dir: Path, quiet: bool = False, auto_port: bool = True,
+                 view=None):
         self.cfg, self.run_dir, self.quiet, self.auto_port = cfg, run_dir, quiet, auto_port
+        self.view_options, self.view = view, None  # live_view.ViewOptions; the LiveView once started
         self.procs: list = []
         self.t_launch = _T_IMPORT
         self.measure_memory = os.environ.get("SWARM_RUN_MEASURE_PSS") == "1"
@@ -123,7 +125,15 @@ class Launcher:
         atomic_write_json(run_dir / "pids.json", {"launcher": os.getpid(), "router": router.pid, "server": server.pid,
                                                   "robots": {p.name.split("-")[1]: p.pid for p in robots}})
         fork_s = time.monotonic() - t_fork
-        router_died = self._monitor(server, router, robots, t_fork, fork_s)
+        if self.view_options is not None:  # after the fork: no robot inherits the view's threads or sockets
+            from swarm_runtime.live_view import start_view
+
+            self.view = start_view(self.cfg, self.view_options, say_error)
+        try:
+            router_died = self._monitor(server, router, robots, t_fork, fork_s)
+        finally:
+            if self.view is not None:
+                self.view.close()
         for log in self.logs:
             log.close()
         if router_died:
@@ -251,10 +261,13 @@ class _RunMonitor:
         if len(raw) > codec.MAX_BYTES["pred"]:
             self.rejected_predictions += 1
             return
-        entry = msgpack.packb([key_index(sample.key_expr), raw], use_bin_type=True)
+        key_robot = key_index(sample.key_expr)
+        entry = msgpack.packb([key_robot, raw], use_bin_type=True)
         with self.stream_lock:
             self.stream.write(entry)
             self.last_prediction_at = time.monotonic()
+        if self.launcher.view is not None:
+            self.launcher.view.take_prediction(key_robot, raw)
 
     def take_progress(self, sample) -> None:
         try:

@@ -61,6 +61,7 @@ def _run(args) -> int:
         _check_display(cfg.gui)
         run_dir = args.out if args.out is not None else RUNS_FOLDER / cfg.run_id
         _check_out_dir(run_dir)
+        view = _view_options(args)
     except (ValueError, CheckpointError) as exc:
         say_error(f"swarm-run: error: {exc}")
         return 2
@@ -79,7 +80,7 @@ def _run(args) -> int:
     except OSError as exc:
         say_error(f"swarm-run: error: cannot write the run record to {run_dir}: {exc}")
         return 2
-    launcher = Launcher(cfg, run_dir, quiet=verbosity(args) > logging.INFO, auto_port=auto_port)
+    launcher = Launcher(cfg, run_dir, quiet=verbosity(args) > logging.INFO, auto_port=auto_port, view=view)
     code = 1
     try:
         code = launcher.run()
@@ -108,6 +109,20 @@ def _log_plan(cfg: RunConfig, run_dir: Path) -> None:
     size = prediction_record_bytes(cfg) / 1e6
     log.debug("--record %s: predictions.msgpack about %.0f MB%s", cfg.record, size,
               "" if cfg.record == "full" else ", deleted once the summary is written")
+
+
+def _view_options(args):
+    """--view / --view-port / --view-save as live_view.ViewOptions (ValueError on a bad combination)."""
+    from swarm_runtime.live_view import ViewOptions
+
+    if args.view_port is not None and not args.view:
+        raise ValueError("--view-port only applies with --view")
+    save = args.view_save
+    if save is not None:
+        if save.is_dir():
+            raise ValueError(f"--view-save {save} is a folder; give a file name such as {save / 'run.mcap'}")
+        save = save if save.suffix else save.with_name(save.name + ".mcap")
+    return ViewOptions(serve=args.view, port=args.view_port or 0, save=save)
 
 
 def _port_taken(port: int) -> bool:

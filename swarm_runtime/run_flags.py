@@ -177,6 +177,14 @@ def build_parser() -> argparse.ArgumentParser:
                    "can then publish on the run's bus)")
     p.add_argument("--out", type=Path, default=None, metavar="DIR",
                    help=f"run folder, new or empty (default: {RUNS_FOLDER}/<run id>)")
+    v = p.add_argument_group("live view in Foxglove (docs/runtime.md, \"Watching and replaying\")")
+    v.add_argument("--view", action="store_true",
+                   help="serve the run as it happens to the Foxglove app over a WebSocket on 127.0.0.1 "
+                        "(prints the ws:// URL to open)")
+    v.add_argument("--view-port", type=int, default=None, metavar="P",
+                   help="--view: the WebSocket's port (default: a free one)")
+    v.add_argument("--view-save", type=Path, default=None, metavar="FILE",
+                   help="write the live view to this .mcap file as the run goes (default: none)")
     add_verbosity_flags(p)
     add_set_option(p, what="a run config field: " + ", ".join(RUN_SET_KEYS), example="fault.loss_prob=0.3")
     g = p.add_argument_group("fault parameters (override the --faults preset; aliases of --set fault.NAME=...)")

@@ -27,6 +27,7 @@ PROCESS_FILES = {
     "test_deploy_audit.py",  # the audit script in a subprocess
     "test_experiment_children.py",  # child training steps as processes
     "test_experiment_smoke.py",  # swarm-experiment end to end in a subprocess
+    "test_live_view_run.py",  # swarm-run --view --view-save
     "test_package_arrows.py",  # every module of each package imported in a fresh interpreter
     "test_parallel_steps.py",  # child steps run, interrupted and killed
     "test_replay_live_run.py",  # swarm-run, then its record replayed (ffmpeg for the .mp4)
