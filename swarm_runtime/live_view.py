@@ -17,6 +17,7 @@ breaks the run: a failure is one warning line, and the view (or the failed half 
 from __future__ import annotations
 
 import json
+import logging
 import queue
 import socket
 import threading
@@ -62,6 +63,10 @@ def start_view(cfg, options: ViewOptions, say: Callable[[str], None]) -> "LiveVi
         return None
     view = LiveView(cfg, foxglove.Context(), say)
     if options.serve:
+        if not logging.getLogger("swarm_runtime").isEnabledFor(logging.DEBUG):
+            # A viewer that leaves without closing is no concern of the run: the SDK would print it
+            # on the run's stderr (through the root logger); -v leaves its lines on.
+            logging.getLogger("foxglove.websocket").setLevel(logging.CRITICAL)
         try:
             view.server = foxglove.start_server(name=f"swarm-run {cfg.run_id}", host=HOST, port=options.port,
                                                 context=view.context)

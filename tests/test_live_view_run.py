@@ -28,7 +28,7 @@ def test_a_live_view_serves_on_loopback_and_saves_the_records_frames(tmp_path):
     finally:
         run.kill_all()
     assert rc == 0, err[-2000:]
-    assert "warning" not in err, err
+    assert err == "", err  # no warning, and nothing from the SDK about the client that left abruptly
     with pytest.raises(ConnectionRefusedError):  # the server went with the run
         socket.create_connection(("127.0.0.1", port), timeout=5).close()
     rec = load_record(run.out)
