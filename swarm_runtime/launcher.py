@@ -320,6 +320,7 @@ class _RunMonitor:
         self.launch["recorder_rejected"] = {"progress": self.rejected_progress,
                                             "oversized_prediction": self.rejected_predictions}
         self._write_launch()
+        self.progress.show(self.progress_done, self.progress_line)  # where the run ended, not 1 s before
         self.progress.close()
         return router_died
 
