@@ -129,7 +129,8 @@ class LiveView:
     # ----- called by the launcher -----
     def take_prediction(self, key_robot: int | None, raw: bytes) -> None:
         """A prediction payload as the recorder received it, with the robot id of its key."""
-        self.inbox.put((key_robot, raw))
+        if not self.failed:  # a failed view keeps no backlog
+            self.inbox.put((key_robot, raw))
 
     def close(self) -> None:
         """Show the steps still pending, finish the MCAP file (with its ``run`` metadata), stop the server."""

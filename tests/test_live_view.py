@@ -153,3 +153,18 @@ def test_no_view_asked_starts_nothing():
     assert start_view(_config(), ViewOptions(), print) is None
     with pytest.raises(ValueError, match="--view-port 70000 is not a TCP port"):
         ViewOptions(serve=True, port=70000)
+
+
+def test_a_view_that_fails_mid_run_is_one_warning_and_takes_nothing_more(tmp_path, monkeypatch):
+    import swarm_runtime.foxglove_messages as messages
+
+    cfg = _config()
+    lines = []
+    view = start_view(cfg, ViewOptions(save=tmp_path / "live.mcap"), lines.append)
+    monkeypatch.setattr(messages, "frame_messages", lambda *a, **k: iter([("/swarm", {"utility": float("nan")})]))
+    for key_robot, payload in _stream(cfg, *_states(np.random.default_rng(1))):
+        view.take_prediction(key_robot, payload)
+    view.close()
+    assert len(lines) == 1 and lines[0].startswith("swarm-run: warning: the live view stopped: "), lines
+    assert view.inbox.empty()
+    assert read_mcap(tmp_path / "live.mcap")[0]["frames"] == "0"
