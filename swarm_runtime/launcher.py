@@ -229,8 +229,9 @@ class Launcher:
 
 class _RunMonitor:
     """The launcher's watch over a started run: it records every prediction into
-    predictions.msgpack (and hands it to the live view, live_view.py), shows the progress (``RunProgress``), times the robots' start-up (launch.json) and
-    stops the server when the router dies. ``run`` returns whether the router died first."""
+    predictions.msgpack (and hands it to the live view, live_view.py), shows the progress
+    (``RunProgress``), times the robots' start-up (launch.json) and stops the server when the router
+    dies. ``run`` returns whether the router died first."""
 
     def __init__(self, launcher: Launcher, server: subprocess.Popen, router: subprocess.Popen, robots: list,
                  t_fork: float, fork_s: float):
