@@ -80,6 +80,32 @@ class Assignment(NamedTuple):
 SET_FLAG = "--set"
 
 
+def int_value(text: str) -> int:
+    """argparse type: an integer, or the one-line error every command gives."""
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+
+
+def float_value(text: str) -> float:
+    """argparse type: a number."""
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+
+
+def bool_value(text: str) -> bool:
+    """argparse type: true / false (also 1 / 0, yes / no, on / off)."""
+    lowered = text.strip().lower()
+    if lowered in ("1", "true", "yes", "on"):
+        return True
+    if lowered in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+
+
 def split_assignment(text: str, flag: str = SET_FLAG) -> tuple[str, str]:
     """``"key = value"`` -> ``("key", "value")``; a one-line ``argparse.ArgumentTypeError`` without
     ``=`` or a key (argparse reports it as ``PROG: error: argument --set: ...``)."""
@@ -266,5 +292,6 @@ def _stdout_closed() -> bool:
 
 
 __all__ = ["Assignment", "DefaultsHelpFormatter", "OneLineParser", "SET_FLAG", "UsageError", "add_alias",
+           "bool_value", "float_value", "int_value",
            "add_set_option", "add_verbosity_flags", "command_logging", "configure_logging", "run_cli",
            "split_assignment", "verbosity", "verbosity_flags"]

@@ -15,7 +15,8 @@ from dataclasses import MISSING, fields
 from pathlib import Path
 from typing import Any, Callable
 
-from swarm_common.cli import (Assignment, OneLineParser, add_alias, add_set_option, add_verbosity_flags)
+from swarm_common.cli import (Assignment, OneLineParser, add_alias, add_set_option, add_verbosity_flags, bool_value,
+                               float_value, int_value)
 from swarm_runtime.config import (CLOCKS, CONTROLLERS, FAULT_PRESETS, MAX_ROBOTS, RECORD_MODES, FaultConfig,
                                   RunConfig)
 from swarm_runtime.wire_spec import WireSpec
@@ -25,29 +26,6 @@ RUNS_FOLDER = Path("runs") / "swarm"
 """Where a run's folder goes without ``--out``: ``runs/swarm/<run id>`` (training runs use runs/)."""
 FAULT_PREFIX = "fault."
 _NOT_KEYS = {"run_id", "wire", "fault"}  # set by the launcher, not by a user
-
-
-def _int(text: str) -> int:
-    try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-
-
-def _float(text: str) -> float:
-    try:
-        return float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-
-
-def _bool(text: str) -> bool:
-    lowered = text.strip().lower()
-    if lowered in ("1", "true", "yes", "on"):
-        return True
-    if lowered in ("0", "false", "no", "off"):
-        return False
-    raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
 
 
 def _optional_text(text: str) -> str | None:
@@ -61,7 +39,7 @@ def _int_tuple(text: str) -> tuple[int, ...]:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
 
 
-_PARSERS: dict[str, Callable[[str], Any]] = {"int": _int, "float": _float, "bool": _bool, "str": str,
+_PARSERS: dict[str, Callable[[str], Any]] = {"int": int_value, "float": float_value, "bool": bool_value, "str": str,
                                              "str | None": _optional_text, "tuple[int, ...]": _int_tuple}
 RUN_KEYS: dict[str, Callable[[str], Any]] = {f.name: _PARSERS[f.type] for f in fields(RunConfig)
                                              if f.name not in _NOT_KEYS}

@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from swarm_common.cli import (Assignment, OneLineParser, UsageError, add_alias, add_set_option,
-                              add_verbosity_flags, configure_logging, verbosity)
+                              add_verbosity_flags, configure_logging, float_value, int_value, verbosity)
 from swarm_common.termination import terminate_as_interrupt
 from training.data.config import SPLIT_NAMES, ConfigError, DataConfig, PRESETS, preset
 from training.data.manifest import plan_splits
@@ -66,24 +66,10 @@ def _key_value(text: str) -> tuple[str, Any]:
     return key.strip(), _json_or_text(raw)
 
 
-def _int(text: str) -> int:
-    try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-
-
-def _float(text: str) -> float:
-    try:
-        return float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-
-
 # ``--set`` keys and the parser of their text; NAME is a split, FIELD a PointMassConfig field.
-TOP_KEYS: dict[str, Callable[[str], Any]] = {"seed": _int, "tasks": _name_list, "steps": _int,
-                                             "process_noise": _float, "splits": _name_list}
-SPLIT_KEYS: dict[str, Callable[[str], Any]] = {"episodes": _int, "sizes": _int_list, "graph": str}
+TOP_KEYS: dict[str, Callable[[str], Any]] = {"seed": int_value, "tasks": _name_list, "steps": int_value,
+                                             "process_noise": float_value, "splits": _name_list}
+SPLIT_KEYS: dict[str, Callable[[str], Any]] = {"episodes": int_value, "sizes": _int_list, "graph": str}
 DATA_KEYS = (*TOP_KEYS, *(f"split.NAME.{k}" for k in SPLIT_KEYS), "pointmass.FIELD")
 
 
