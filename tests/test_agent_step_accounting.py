@@ -16,16 +16,9 @@ from swarm_runtime.config import FaultConfig, RunConfig
 from swarm_runtime.robot import RobotNode
 from swarm_runtime.robot_events import ThinkLater
 from swarm_runtime.wire_spec import WireSpec
+from test_robot_stop import _Publisher  # a publisher that keeps what it is given
 
 WIRE = WireSpec.default()
-
-
-class _Publisher:
-    def __init__(self):
-        self.payloads: list[bytes] = []
-
-    def put(self, payload: bytes) -> None:
-        self.payloads.append(payload)
 
 
 def _state_payload(node: RobotNode, step: int) -> bytes:
