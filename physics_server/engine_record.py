@@ -32,6 +32,8 @@ class EngineView:
 RECORD_FIELDS = ("positions", "velocities", "altitude_m", "commands", "active", "adjacency",
                  "task_vectors", "quantities", "utility", "targets")
 """The arrays of an ``EngineRecord`` (its fields, in order): what ``load`` requires."""
+ABORTED_KEY = "aborted"
+"""The episode file's text entry beside the arrays: why the episode ended early, or ""."""
 
 
 @dataclass
@@ -49,9 +51,10 @@ class EngineRecord:
     utility: np.ndarray  # [T] float32
     targets: np.ndarray  # [N, 2] float32
 
-    def save(self, path: str | Path) -> None:
-        """Write the arrays to an ``.npz`` file."""
-        np.savez(path, **asdict(self))
+    def save(self, path, aborted: str = "") -> None:
+        """Write the arrays to an ``.npz`` file (a path or a binary handle), with ``aborted``: why the
+        episode ended early ("" when it ran to its end or is still running)."""
+        np.savez(path, **asdict(self), **{ABORTED_KEY: np.array(aborted)})
 
     @classmethod
     def load(cls, path: str | Path) -> "EngineRecord":
@@ -68,3 +71,10 @@ class EngineRecord:
         if missing:
             raise ValueError(f"{path}: not an engine record (missing {missing})")
         return cls(**{name: arrays[name] for name in RECORD_FIELDS})
+
+    @staticmethod
+    def aborted(path: str | Path) -> str:
+        """Why the episode in the file at ``path`` ended early ("" if it did not, or if the file was
+        written before the field existed)."""
+        with np.load(path, allow_pickle=False) as data:
+            return str(data[ABORTED_KEY]) if ABORTED_KEY in data.files else ""

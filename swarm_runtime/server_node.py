@@ -81,6 +81,7 @@ class ServerNode:
         self.aborted = ""
         self.at = (-1, -1)  # (episode, model step) the server is at, for an abort reason
         self.unsaved_frames = False  # the open episode stepped frames its file does not hold yet
+        self.episode_open = False  # an episode was reset and has not run to its end
         self.wait_s = 0.0  # time spent collecting commands
         self.physics_s = 0.0  # time spent in the engine (advancing; realtime pacing sleeps excluded)
         self.step_waits: list[float] = []  # per model step: state out -> commands in, s
@@ -213,6 +214,7 @@ class ServerNode:
         cfg = self.cfg
         self.at = (episode, -1)
         engine.reset(episode)
+        self.episode_open = True
         for i in range(cfg.robots):
             if i not in self.alive:
                 engine.deactivate(i)
@@ -286,6 +288,7 @@ class ServerNode:
             if (step + 1) % SAVE_EVERY == 0 or step + 1 == cfg.steps:
                 self._save(engine, ep_dir / f"episode_{episode:03d}.npz")
         self.stepping_s += t_boundary - t_start  # first boundary -> last boundary
+        self.episode_open = False
         return cfg.steps * 0.1
 
     def _pre_episode_step(self, engine, episode: int) -> None:
@@ -326,13 +329,15 @@ class ServerNode:
             self.pub_state[i].put(payload)
 
     def _save(self, engine, path: Path) -> None:
-        atomic_write(path, engine.record.save)  # np.savez writes to the handle as it would to the path
+        # np.savez writes to the handle as it would to the path
+        atomic_write(path, lambda handle: engine.record.save(handle, aborted=self.aborted))
         self.unsaved_frames = False
 
     def _save_unsaved_frames(self, engine) -> None:
         """After an abnormal end: the frames stepped since the last save (up to SAVE_EVERY - 1)
-        go to the episode file too, so the record holds every frame the server stepped."""
-        if self.unsaved_frames:
+        go to the episode file too, so the record holds every frame the server stepped, and the
+        open episode's file says why it ended."""
+        if self.unsaved_frames or (self.aborted and self.episode_open):
             self._save(engine, self.run_dir / "episodes" / f"episode_{self.at[0]:03d}.npz")
 
     def _write_stats(self, extra: dict) -> None:

@@ -29,8 +29,31 @@ def test_an_interrupted_server_saves_every_stepped_frame_and_says_why(tmp_path, 
         _serve(tmp_path, monkeypatch, _cfg(steps=40), policy)
     stats = json.loads((tmp_path / "server.json").read_text())
     assert said in stats["aborted"]
-    frames = EngineRecord.load(tmp_path / "episodes" / "episode_000.npz").positions.shape[0]
+    episode_file = tmp_path / "episodes" / "episode_000.npz"
+    frames = EngineRecord.load(episode_file).positions.shape[0]
     assert frames == stop_at + 1 == stats["ticks"] // _cfg().ticks_per_step + 1  # reset frame + each step
+    assert EngineRecord.aborted(episode_file) == stats["aborted"]
+
+
+def test_an_abort_right_after_a_periodic_save_still_marks_the_episode_file(tmp_path, monkeypatch):
+    from physics_server.engine_record import EngineRecord
+
+    def policy(robot, step):
+        if step == SAVE_EVERY:  # every stepped frame is already saved
+            raise KeyboardInterrupt
+        return _acc(robot, step)
+
+    with pytest.raises(KeyboardInterrupt):
+        _serve(tmp_path, monkeypatch, _cfg(steps=40), policy)
+    said = json.loads((tmp_path / "server.json").read_text())["aborted"]
+    assert said and EngineRecord.aborted(tmp_path / "episodes" / "episode_000.npz") == said
+
+
+def test_an_episode_that_ran_to_its_end_says_so(tmp_path, monkeypatch):
+    from physics_server.engine_record import EngineRecord
+
+    _serve(tmp_path, monkeypatch, _cfg(steps=12), _acc)
+    assert EngineRecord.aborted(tmp_path / "episodes" / "episode_000.npz") == ""
 
 
 def test_an_abort_before_the_first_episode_names_no_step():
