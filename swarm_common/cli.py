@@ -76,6 +76,16 @@ class Assignment(NamedTuple):
         """True when ``value`` is ``--set`` text still to be parsed by the field's type."""
         return self.flag == SET_FLAG
 
+    def parsed(self, parse: Callable[[str], Any], error: type[Exception] = ValueError) -> Any:
+        """The value: an alias's is parsed already, ``--set`` text is parsed here by ``parse`` (an
+        argparse type); a bad one raises ``error("--set KEY: ...")``."""
+        if not self.raw:
+            return self.value
+        try:
+            return parse(self.value)
+        except argparse.ArgumentTypeError as exc:
+            raise error(f"{SET_FLAG} {self.key}: {exc}") from None
+
 
 SET_FLAG = "--set"
 

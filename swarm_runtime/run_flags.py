@@ -180,16 +180,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _parsed(item: Assignment, parse: Callable[[str], Any]) -> Any:
-    """The value of ``item``: an alias's is parsed already, ``--set`` text is parsed here."""
-    if not item.raw:
-        return item.value
-    try:
-        return parse(item.value)
-    except argparse.ArgumentTypeError as exc:
-        raise ValueError(f"--set {item.key}: {exc}") from None
-
-
 def config_from_args(args: argparse.Namespace) -> RunConfig:
     """Apply the assignments (``--set`` and its aliases, in order) to RunConfig's defaults; a
     one-line ValueError on an unknown key, a bad value or a bad combination."""
@@ -197,10 +187,10 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
     fault_items: dict[str, Assignment] = {}  # the last assignment of each fault field
     for item in args.overrides:
         if item.key in RUN_KEYS:
-            run[item.key] = _parsed(item, RUN_KEYS[item.key])
+            run[item.key] = item.parsed(RUN_KEYS[item.key])
         elif item.key.startswith(FAULT_PREFIX) and item.key[len(FAULT_PREFIX):] in FAULT_KEYS:
             name = item.key[len(FAULT_PREFIX):]
-            fault_items[name] = item._replace(value=_parsed(item, FAULT_KEYS[name]))
+            fault_items[name] = item._replace(value=item.parsed(FAULT_KEYS[name]))
         else:
             raise ValueError(f"--set: unknown run config key {item.key!r} (known: {', '.join(RUN_SET_KEYS)})")
     faults = run.get("faults", _default(RunConfig, "faults"))

@@ -108,16 +108,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _parsed(item: Assignment, parse: Callable[[str], Any]) -> Any:
-    """The value of ``item``: an alias's is parsed already, ``--set`` text is parsed here."""
-    if not item.raw:
-        return item.value
-    try:
-        return parse(item.value)
-    except argparse.ArgumentTypeError as exc:
-        raise ConfigError(f"--set {item.key}: {exc}") from None
-
-
 def _unknown_key(item: Assignment) -> ConfigError:
     return ConfigError(f"--set: unknown data config key {item.key!r} (known: {', '.join(DATA_KEYS)})")
 
@@ -133,7 +123,7 @@ def config_from_args(args: argparse.Namespace) -> DataConfig:
     for item in args.overrides:
         head, _, rest = item.key.partition(".")
         if item.key in TOP_KEYS:
-            value = _parsed(item, TOP_KEYS[item.key])
+            value = item.parsed(TOP_KEYS[item.key], ConfigError)
             if item.key == "splits":
                 selected = item._replace(value=value)
             else:
@@ -144,9 +134,9 @@ def config_from_args(args: argparse.Namespace) -> DataConfig:
                 raise ConfigError(f"--set {item.key}: unknown split {name!r} (known: {', '.join(SPLIT_NAMES)})")
             if field not in SPLIT_KEYS:
                 raise _unknown_key(item)
-            split_changes.setdefault(name, {})[field] = _parsed(item, SPLIT_KEYS[field])
+            split_changes.setdefault(name, {})[field] = item.parsed(SPLIT_KEYS[field], ConfigError)
         elif head == "pointmass" and rest:
-            pointmass[rest] = _parsed(item, _json_or_text)
+            pointmass[rest] = item.parsed(_json_or_text, ConfigError)
         else:
             raise _unknown_key(item)
     splits = [dataclasses.replace(spec, **split_changes.get(spec.name, {})) for spec in cfg.splits]
