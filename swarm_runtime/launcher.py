@@ -235,8 +235,10 @@ class _RunMonitor:
 
     def __init__(self, launcher: Launcher, server: subprocess.Popen, router: subprocess.Popen, robots: list,
                  t_fork: float, fork_s: float):
-        from swarm_runtime.bus import Keys
+        from swarm_runtime import codec
+        from swarm_runtime.bus import Keys, key_index
 
+        self.max_prediction_bytes, self.key_index = codec.MAX_BYTES["pred"], key_index  # (per-message use)
         self.launcher, self.cfg, self.run_dir = launcher, launcher.cfg, launcher.run_dir
         self.server, self.router, self.robots, self.t_fork = server, router, robots, t_fork
         self.keys = Keys(self.cfg.run_id)
@@ -254,15 +256,12 @@ class _RunMonitor:
 
     # ----- Zenoh callbacks -----
     def record_prediction(self, sample) -> None:
-        from swarm_runtime import codec
-        from swarm_runtime.bus import key_index
-
         raw = sample.payload.to_bytes()
         # Decoding is left to load_record; only what could break the stream is refused here.
-        if len(raw) > codec.MAX_BYTES["pred"]:
+        if len(raw) > self.max_prediction_bytes:
             self.rejected_predictions += 1
             return
-        key_robot = key_index(sample.key_expr)
+        key_robot = self.key_index(sample.key_expr)
         entry = msgpack.packb([key_robot, raw], use_bin_type=True)
         with self.stream_lock:
             self.stream.write(entry)
