@@ -14,7 +14,8 @@ import numpy as np
 from physics_server import graphs
 from physics_server.crazyflie import params as cf
 from physics_server.tasks import get_task
-from physics_server.units import ARENA_SIDE_M, DT, V_MAX, V_REF
+from physics_server.units import ARENA_SIDE_M, DT, V_MAX
+from physics_server.worlds import DEFAULT_WORLD, get_world
 from swarm_common.strict_keys import checked_fields
 
 _RATE_TOL = 1e-9
@@ -38,7 +39,7 @@ class EngineConfig:
     altitude_m: float = 1.0
     seed: int = 0
     arena_side_m: float = ARENA_SIDE_M
-    v_ref: float = V_REF
+    v_ref: float = get_world(DEFAULT_WORLD).v_ref  # the speed scale the default world's models learn
     v_max: float = V_MAX
     walls: bool = True
     drag: bool = True

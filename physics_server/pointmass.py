@@ -65,6 +65,12 @@ class EpisodeBatch:
 
 
 
+def _heading_vectors(q: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """Flocking task vectors q [E, N, 2] rotated by each episode's heading angle [E]."""
+    cos, sin = np.cos(angle)[:, None], np.sin(angle)[:, None]  # [E, 1]
+    return np.stack([cos * q[..., 0] - sin * q[..., 1], sin * q[..., 0] + cos * q[..., 1]], axis=-1)
+
+
 def simulate(cfg: PointMassConfig, *, task: str, n_robots: int, graph: str, n_episodes: int,
              rng: np.random.Generator) -> EpisodeBatch:
     """Simulate n_episodes episodes of n_robots robots; deterministic given ``rng``.
@@ -108,7 +114,11 @@ def simulate_episodes(cfg: PointMassConfig, *, task: str, n_robots: int, graph: 
     state = np.ascontiguousarray(np.moveaxis(np.concatenate([pos, vel], axis=-1), -1, 0))  # [4, E, N]
     out_state = np.empty((n_ep, steps, n, 4), dtype=np.float32)  # frames, cast as stored
     out_task = np.empty((n_ep, steps, n, 2), dtype=np.float32)
-    law_gains = np.concatenate([gains_arr, stacked["task_gain"][:, None]], axis=-1).T[:, :, None]  # [5, E, 1]
+    law_schedule = np.ascontiguousarray(stacked["law_gains"].transpose(1, 2, 0)[..., None])  # [T, 5, E, 1]
+    switching = cfg.regime_switches[1] > 0
+    heading = stacked["heading"]  # [E, T] flocking heading angle, 0 = +x
+    targets_at = targets[:, None] + stacked["target_shift"][:, :, None, :]  # [E, T, N, 2]
+    targets_at = np.clip(targets_at, 0.05, 0.95) if switching else targets_at
     offset = (np.arange(n_ep) * n)[:, None, None]  # [E, 1, 1] flat robot index of robot 0
     if graph_kind.dynamic:
         out_adj = np.empty((n_ep, steps, n, n), dtype=bool)
@@ -118,8 +128,8 @@ def simulate_episodes(cfg: PointMassConfig, *, task: str, n_robots: int, graph: 
         static_mask = static_mask.reshape(n_ep * n, -1)  # [E*N, K]
         out_adj = (static_adj[:, None] & active[..., :, None] & active[..., None, :])  # [E, T, N, N]
         nbr_op = neighbour_mean(nbr_flat, static_mask)
-    constant_q = not task_spec.has_targets  # flocking: q is the same for every frame
-    q = task_spec.task_vectors(pos, targets) if constant_q else None  # [E, N, 2]
+    constant_q = not task_spec.has_targets  # flocking: q is the same within a heading segment
+    q = _heading_vectors(task_spec.task_vectors(pos, targets), heading[:, 0]) if constant_q else None
     work = pair_workspace(n_ep, n)
     knn_k = min(KNN_K, n - 1)  # small swarms have fewer candidates
     for t in range(steps):
@@ -135,12 +145,14 @@ def simulate_episodes(cfg: PointMassConfig, *, task: str, n_robots: int, graph: 
             act_flat = act.reshape(-1)  # [E*N]
             nbr_op = neighbour_mean(nbr_flat, static_mask & act_flat[nbr_flat] & act_flat[:, None])
         if not constant_q:
-            q = task_spec.task_vectors(state[:2].transpose(1, 2, 0), targets)  # [E, N, 2]
+            q = task_spec.task_vectors(state[:2].transpose(1, 2, 0), targets_at[:, t])  # [E, N, 2]
+        elif t > 0 and switching and not np.array_equal(heading[:, t], heading[:, t - 1]):
+            q = _heading_vectors(task_spec.task_vectors(pos, targets), heading[:, t])  # [E, N, 2]
         q_act = np.where(act[..., None], q, 0.0)  # [E, N, 2]
         out_state[:, t], out_task[:, t] = state.transpose(1, 2, 0), q_act
         state = fast_step(state, q_act.transpose(2, 0, 1), act, active[:, min(t + 1, steps - 1)],
-                          nbr_op, law_gains, impulse[:, t].transpose(2, 0, 1), pairs, cfg.dt,
-                          cfg.n_avoid)
+                          nbr_op, law_schedule[t], impulse[:, t].transpose(2, 0, 1), pairs, cfg.dt,
+                          cfg.n_avoid, cfg.v_ref)
 
     out_pos, out_vel = out_state[..., :2], out_state[..., 2:]  # [E, T, N, 2] views
     labels = collective_state(out_pos, out_vel, active, out_task, task)  # [E, T, 10]

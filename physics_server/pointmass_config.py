@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-from physics_server.units import DT, EPISODE_STEPS
+from physics_server.units import DT, EPISODE_STEPS, V_REF
 from swarm_common.strict_keys import checked_fields
 
 LAYOUTS: tuple[str, ...] = ("flock", "mill", "split", "scatter")
@@ -46,6 +46,14 @@ class PointMassConfig:
     kick_fraction_range: tuple[float, float] = (0.2, 0.6)  # fraction of robots kicked together
     kick_speed_range: tuple[float, float] = (0.8, 2.0)     # kick magnitude, normalised speed
     n_avoid: int = 4                     # nearest sensed robots used for separation
+    v_ref: float = V_REF                 # arena units per second of one normalised velocity unit
+    # Within-episode regime switches: at each switch the episode draws a new regime (a layout's
+    # gain scales, with fresh law and task gains, as at the start) and, with task_switch_prob, a
+    # new task goal (flocking: a new heading; formation / coverage: the targets shifted together).
+    regime_switches: tuple[int, int] = (0, 0)  # inclusive range per episode (as many as fit)
+    regime_min_gap: int = 20             # frames from the start, the end and between switches
+    task_switch_prob: float = 0.0
+    target_shift_max: float = 0.3        # largest shift of a target set per axis, arena units
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.dt <= 0 or self.process_noise < 0:
@@ -64,6 +72,12 @@ class PointMassConfig:
             raise ValueError(f"layout_weights needs {len(LAYOUTS)} non-negative weights {LAYOUTS}")
         if self.n_avoid < 0 or self.kick_max_count < 1:
             raise ValueError("n_avoid must be >= 0 and kick_max_count >= 1")
+        if not self.v_ref > 0 or not 0.0 <= self.task_switch_prob <= 1.0 or self.target_shift_max < 0:
+            raise ValueError("v_ref must be > 0, task_switch_prob in [0, 1], target_shift_max >= 0")
+        lo, hi = self.regime_switches
+        if not 0 <= lo <= hi or self.regime_min_gap < 1:
+            raise ValueError(f"regime_switches must satisfy 0 <= low <= high and regime_min_gap >= 1, "
+                             f"got {self.regime_switches}, {self.regime_min_gap}")
 
     @classmethod
     def from_dict(cls, values: dict) -> "PointMassConfig":

@@ -93,23 +93,71 @@ def _kick_schedule(cfg: PointMassConfig, n: int, steps: int,
     return kicks
 
 
+def _draw_layout(cfg: PointMassConfig, rng: np.random.Generator) -> str:
+    weights = np.asarray(cfg.layout_weights, dtype=np.float64)
+    return LAYOUTS[int(rng.choice(len(LAYOUTS), p=weights / weights.sum()))]
+
+
+def _task_gain(task_spec, layout: str, rng: np.random.Generator) -> float:
+    return float(rng.uniform(*task_spec.task_gain_range) * LAYOUT_GAIN_SCALES[layout][4])
+
+
+def _switch_frames(cfg: PointMassConfig, steps: int, rng: np.random.Generator) -> np.ndarray:
+    """Sorted frames [S] at which the regime switches, each regime_min_gap from the start, the end
+    and the other switches (a uniform draw of the gaps' slack)."""
+    lo, hi = cfg.regime_switches
+    fit = max(steps // cfg.regime_min_gap - 1, 0)  # short episodes take as many as fit
+    count = min(int(rng.integers(lo, hi + 1)), fit)
+    slack = steps - (count + 1) * cfg.regime_min_gap  # frames free to distribute, >= 0
+    cuts = np.sort(rng.integers(0, slack + 1, size=count))  # [S]
+    return cfg.regime_min_gap * np.arange(1, count + 1) + cuts
+
+
+def regime_schedule(cfg: PointMassConfig, task_spec, layout: str, gains: np.ndarray, task_gain: float,
+                    rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """Per-frame law gains [T, 5], flocking heading angle [T] and target shift [T, 2] of one episode.
+
+    Frame 0's regime is the episode's drawn one; each switch draws a new layout regime and gains as
+    at the start, and with task_switch_prob a new goal: a heading uniform on the circle (flocking)
+    or the whole target set shifted by up to target_shift_max per axis (target tasks).
+    """
+    steps = cfg.steps
+    law = np.empty((steps, 5))
+    law[:] = np.append(gains, task_gain)
+    heading = np.zeros(steps)
+    shift = np.zeros((steps, 2))
+    if cfg.regime_switches[1] == 0:
+        return {"law_gains": law, "heading": heading, "target_shift": shift}
+    for frame in _switch_frames(cfg, steps, rng):
+        regime = _draw_layout(cfg, rng)
+        law[frame:] = np.append(_episode_gains(cfg, regime, rng), _task_gain(task_spec, regime, rng))
+        if rng.uniform() < cfg.task_switch_prob:
+            if task_spec.has_targets:
+                shift[frame:] = rng.uniform(-cfg.target_shift_max, cfg.target_shift_max, size=2)
+            else:
+                heading[frame:] = rng.uniform(0.0, 2 * np.pi)
+    return {"law_gains": law, "heading": heading, "target_shift": shift}
+
+
 def draw_episode(cfg: PointMassConfig, task_spec, graph_kind, n: int,
                   rng: np.random.Generator) -> dict[str, np.ndarray]:
     """Every random choice of one episode, drawn from ``rng`` alone (so an episode does not
-    depend on the other episodes of its batch)."""
+    depend on the other episodes of its batch). The regime schedule is drawn last, so a world
+    without switches draws exactly what it drew before they existed."""
     steps = cfg.steps
-    weights = np.asarray(cfg.layout_weights, dtype=np.float64)
-    layout = LAYOUTS[int(rng.choice(len(LAYOUTS), p=weights / weights.sum()))]
+    layout = _draw_layout(cfg, rng)
     pos, vel = _initial_layout(layout, n, task_spec.name, cfg, rng)  # [N, 2] each
-    return {
+    draws = {
         "pos": pos, "vel": vel,
         "targets": task_spec.assign_targets(pos, rng),  # [N, 2]
         "static_adj": (graph_kind.build(n, rng) if not graph_kind.dynamic
                        else np.zeros((n, n), dtype=bool)),  # [N, N]
         "gains": _episode_gains(cfg, layout, rng),  # [4]
-        "task_gain": np.asarray(rng.uniform(*task_spec.task_gain_range)
-                                * LAYOUT_GAIN_SCALES[layout][4]),  # []
+        "task_gain": np.asarray(_task_gain(task_spec, layout, rng)),  # []
         "active": _dropout_schedule(cfg, n, steps, rng),  # [T, N]
         "impulse": _kick_schedule(cfg, n, steps, rng)
                    + rng.normal(0.0, cfg.process_noise, size=(steps, n, 2)),  # [T, N, 2]
     }
+    draws.update(regime_schedule(cfg, task_spec, layout, draws["gains"], float(draws["task_gain"]),
+                                 rng))  # law_gains [T, 5], heading [T], target_shift [T, 2]
+    return draws

@@ -73,7 +73,7 @@ def swarm_acceleration(pos: np.ndarray, vel: np.ndarray, task_vec: np.ndarray,
 
 def integrate(pos: np.ndarray, vel: np.ndarray, acc: np.ndarray, active: np.ndarray,
               active_next: np.ndarray, impulse: np.ndarray,
-              dt: float) -> tuple[np.ndarray, np.ndarray]:
+              dt: float, v_ref: float = V_REF) -> tuple[np.ndarray, np.ndarray]:
     """Apply the law acceleration acc [E, N, 2] plus walls, impulse, limits: (pos', vel').
 
     impulse [E, N, 2] is added to the velocity (kicks + process noise). Robots inactive now or
@@ -84,14 +84,15 @@ def integrate(pos: np.ndarray, vel: np.ndarray, acc: np.ndarray, active: np.ndar
     speed = np.sqrt((vel ** 2).sum(axis=-1, keepdims=True))  # [E, N, 1]
     vel = vel * np.minimum(1.0, V_MAX / np.maximum(speed, 1e-9))
     vel = np.where((active & active_next)[..., None], vel, 0.0)  # dropped robots stop
-    pos = pos + dt * V_REF * vel
+    pos = pos + dt * v_ref * vel
     outside = (pos < 0.0) | (pos > 1.0)  # [E, N, 2]
     return np.clip(pos, 0.0, 1.0), np.where(outside, 0.0, vel)
 
 
 def advance(pos: np.ndarray, vel: np.ndarray, task_vec: np.ndarray, active: np.ndarray,
             active_next: np.ndarray, adjacency: np.ndarray, gains: FlockingGains,
-            impulse: np.ndarray, dt: float, n_avoid: int) -> tuple[np.ndarray, np.ndarray]:
+            impulse: np.ndarray, dt: float, n_avoid: int,
+            v_ref: float = V_REF) -> tuple[np.ndarray, np.ndarray]:
     """One model step of every robot from an adjacency [E, N, N]: returns (pos', vel') [E, N, 2].
 
     Runs the simulator's ``fast_step``; equals ``integrate(swarm_acceleration(...))`` (the
@@ -105,7 +106,7 @@ def advance(pos: np.ndarray, vel: np.ndarray, task_vec: np.ndarray, active: np.n
     pairs = pair_geometry(state[0], state[1], active)
     out = fast_step(state, np.moveaxis(task_vec, -1, 0), active, active_next,
                     neighbour_mean(nbr_flat, mask.reshape(n_ep * n, -1)), pack_gains(gains),
-                    np.moveaxis(impulse, -1, 0), pairs, dt, n_avoid)  # [4, E, N]
+                    np.moveaxis(impulse, -1, 0), pairs, dt, n_avoid, v_ref)  # [4, E, N]
     return np.moveaxis(out[:2], 0, -1), np.moveaxis(out[2:], 0, -1)
 
 
@@ -196,13 +197,14 @@ def neighbour_mean(nbr_flat: np.ndarray, nbr_mask: np.ndarray) -> tuple[csr_matr
 
 def fast_step(state: np.ndarray, q: np.ndarray, act: np.ndarray, act_next: np.ndarray,
               nbr_op: tuple[csr_matrix, np.ndarray], gains: np.ndarray, impulse: np.ndarray, pairs: tuple,
-              dt: float, n_avoid: int) -> np.ndarray:
+              dt: float, n_avoid: int, v_ref: float = V_REF) -> np.ndarray:
     """One model step of every robot (law + walls + integration) on x / y planes: -> state'.
 
     state: [4, E, N] planes (x, y, vx, vy); q: [2, E, N] task vectors; act, act_next: [E, N];
     nbr_op: ``neighbour_mean`` (operator, row sums) of the step's graph; gains: ``pack_gains`` [5, E, 1] (or
     [5, E, N]); impulse: [2, E, N]; pairs: ``pair_geometry`` of the state. Same dynamics as
-    ``integrate(swarm_acceleration(...))`` to float rounding. Why planes: ~50 numpy calls per
+    ``integrate(swarm_acceleration(...))`` to float rounding; v_ref: arena units per second of one
+    velocity unit (the world's speed scale). Why planes: ~50 numpy calls per
     step on contiguous [E, N] arrays instead of generic [..., K, 2] broadcasting and gathers.
     """
     n_ep, n = act.shape
@@ -229,7 +231,7 @@ def fast_step(state: np.ndarray, q: np.ndarray, act: np.ndarray, act_next: np.nd
     limit = np.minimum(1.0, V_MAX / np.maximum(np.sqrt(new_v[0] ** 2 + new_v[1] ** 2), 1e-9))
     new_v *= limit  # speed limit
     np.copyto(new_v, 0.0, where=~(act & act_next))  # dropped robots stop (+0.0, as np.where)
-    np.multiply(new_v, dt * V_REF, out=out[:2])
+    np.multiply(new_v, dt * v_ref, out=out[:2])
     out[:2] += state[:2]
     inside = (out[:2] >= 0.0) & (out[:2] <= 1.0)  # [2, E, N]
     np.minimum(np.maximum(out[:2], 0.0, out=out[:2]), 1.0, out=out[:2])  # clip to the arena

@@ -15,7 +15,8 @@ from typing import Iterator
 import numpy as np
 
 from physics_server.collective import QUANTITY_NAMES
-from physics_server.units import ARENA_SIDE_M, DT, speed_to_mps
+from physics_server.units import ARENA_SIDE_M, DT
+from physics_server.worlds import DEFAULT_WORLD, get_world
 from swarm_runtime.mcap_schemas import FRAME_ID
 
 MODEL_STEP_NS = round(DT * 1e9)
@@ -57,6 +58,9 @@ def run_metadata(cfg, *, episodes: int, frames: int) -> dict[str, str]:
             "config": json.dumps(cfg.to_dict(), sort_keys=True)}
 
 
+_MPS_PER_UNIT = get_world(DEFAULT_WORLD).v_ref * ARENA_SIDE_M  # the engine's default speed scale
+
+
 def active_links(adjacency: np.ndarray, active: np.ndarray) -> np.ndarray:
     """[L, 2] robot pairs (a < b) linked in ``adjacency`` [N, N] with both ends ``active`` [N]."""
     return np.argwhere(np.triu(adjacency & active[:, None] & active[None, :], k=1))
@@ -72,7 +76,7 @@ def frame_messages(episode: int, frame: int, t_ns: int, *, positions: np.ndarray
     # float64 before rounding: a rounded float32 prints as its binary value (3.1234500408...).
     pos = np.round(np.asarray(positions, dtype=np.float64) * ARENA_SIDE_M, DECIMALS)  # [N, 2] m
     alt = np.round(np.asarray(altitude_m, dtype=np.float64), DECIMALS)  # [N] m
-    vel = np.round(np.asarray(velocities, dtype=np.float64) * speed_to_mps(1.0), DECIMALS)  # [N, 2] m/s
+    vel = np.round(np.asarray(velocities, dtype=np.float64) * _MPS_PER_UNIT, DECIMALS)  # [N, 2] m/s
     head = {"timestamp": _stamp(t_ns), "episode": episode, "frame": frame, "sim_time_s": round(frame * DT, 6)}
     poses = [_pose(pos[i], alt[i], vel[i]) for i in range(n)]
     yield "/robots/positions", {"timestamp": head["timestamp"], "frame_id": FRAME_ID, "poses": poses}

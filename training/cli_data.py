@@ -67,7 +67,7 @@ def _key_value(text: str) -> tuple[str, Any]:
 
 
 # ``--set`` keys and the parser of their text; NAME is a split, FIELD a PointMassConfig field.
-TOP_KEYS: dict[str, Callable[[str], Any]] = {"seed": int_value, "tasks": _name_list, "steps": int_value,
+TOP_KEYS: dict[str, Callable[[str], Any]] = {"seed": int_value, "world": str, "tasks": _name_list, "steps": int_value,
                                              "process_noise": float_value, "splits": _name_list}
 SPLIT_KEYS: dict[str, Callable[[str], Any]] = {"episodes": int_value, "sizes": _int_list, "graph": str}
 DATA_KEYS = (*TOP_KEYS, *(f"split.NAME.{k}" for k in SPLIT_KEYS), "pointmass.FIELD")
@@ -91,6 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_verbosity_flags(p)
     add_set_option(p, what=f"a data config field: {', '.join(DATA_KEYS)}", example="split.train.graph=ring")
     add_alias(p, "--seed", key="seed", type=int, metavar="S", help="base seed of every episode seed")
+    add_alias(p, "--world", key="world", metavar="NAME", help="world the episodes are drawn in (physics_server.worlds)")
     add_alias(p, "--tasks", key="tasks", type=_name_list, metavar="A,B", help="comma-separated task names")
     add_alias(p, "--steps", key="steps", type=int, metavar="T", help="frames per episode (>= 20)")
     add_alias(p, "--process-noise", "--noise", key="process_noise", type=float, metavar="X", help="process noise std")

@@ -18,6 +18,9 @@ from swarm_common.strict_keys import checked_fields
 # Fixed split names of the label-efficiency family (docs/contracts.md).
 SPLIT_NAMES: tuple[str, ...] = ("train", "model_selection", "id_test", "ring", "mutual_knn", "size_ood")
 
+# The world of every dataset recorded before DataConfig had a world field.
+LEGACY_WORLD = "v1"
+
 # A 16-frame window predicting t+4 needs at least 16 + 4 frames.
 MIN_STEPS = 20
 
@@ -75,6 +78,7 @@ class DataConfig:
     """The whole dataset family. Defaults are the paper's settings (Table II, Sec. IV-A)."""
 
     seed: int = 0
+    world: str = "v2"  # physics_server.worlds: the world the episodes are drawn in
     tasks: tuple[str, ...] = ("flocking", "formation", "coverage")
     steps: int = 200  # frames per episode (0.1 s model steps)
     process_noise: float = 0.02  # paper: process noise 0.02, no observation noise
@@ -95,6 +99,10 @@ class DataConfig:
         """Raise ConfigError (one line) on any invalid value; return self for chaining."""
         if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
             raise ConfigError(f"seed must be a non-negative integer, got {self.seed!r}")
+        from physics_server.worlds import WORLDS  # lazy: `swarm-data --help` stays light
+
+        if self.world not in WORLDS:
+            raise ConfigError(f"unknown world {self.world!r} (known: {', '.join(WORLDS)})")
         if not self.tasks:
             raise ConfigError("tasks must not be empty")
         if len(set(self.tasks)) != len(self.tasks):
@@ -138,6 +146,7 @@ class DataConfig:
         """JSON-ready dict (tuples become lists); inverse of from_dict."""
         return {
             "seed": self.seed,
+            "world": self.world,
             "tasks": list(self.tasks),
             "steps": self.steps,
             "process_noise": float(self.process_noise),
@@ -150,8 +159,10 @@ class DataConfig:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "DataConfig":
-        """Build and validate a config from a dict; unknown keys are a ConfigError."""
+        """Build and validate a config from a dict; unknown keys are a ConfigError. A recorded
+        config without a world (written before worlds were named) is world v1's."""
         kwargs: dict[str, Any] = checked_fields(cls, data, error=ConfigError)
+        kwargs.setdefault("world", LEGACY_WORLD)
         for key in ("tasks", "splits"):
             if key in kwargs and not isinstance(kwargs[key], (list, tuple)):
                 raise ConfigError(f"{key} must be a list, got {type(kwargs[key]).__name__}")
@@ -196,8 +207,13 @@ def _jsonable(value: Any) -> Any:
 
 
 def paper() -> DataConfig:
-    """The paper's label-efficiency family: 267 episodes of 200 frames."""
+    """The paper's label-efficiency family: 267 episodes of 200 frames, in the default world (v2)."""
     return DataConfig().validate()
+
+
+def paper_v1() -> DataConfig:
+    """The paper's family in world v1, the data of the first replication (results/replication/)."""
+    return DataConfig(world="v1").validate()
 
 
 def smoke() -> DataConfig:
@@ -215,14 +231,18 @@ def smoke() -> DataConfig:
     ).validate()
 
 
-PRESETS = {"paper": paper, "smoke": smoke}
+PRESETS = {"paper": paper, "paper-v1": paper_v1, "smoke": smoke}
 
 
 def preset_of(config: Mapping[str, Any]) -> str | None:
     """The preset whose config a dataset's recorded ``config`` (manifest.json) is, seed aside; None
     for a config with other overrides (what a hint like "pass --preset smoke" is built on)."""
+    try:
+        recorded = DataConfig.from_dict(config).to_dict()
+    except (ConfigError, TypeError):
+        return None
     for name, make in PRESETS.items():
-        if {**make().to_dict(), "seed": config.get("seed")} == dict(config):
+        if {**make().to_dict(), "seed": recorded["seed"]} == recorded:
             return name
     return None
 

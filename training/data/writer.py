@@ -56,14 +56,15 @@ SimulateFn = Callable[..., Any]
 
 
 def resolve_pointmass_config(cfg: DataConfig) -> Any:
-    """The PointMassConfig for `cfg`: defaults, then steps / process noise, then cfg.pointmass.
+    """The PointMassConfig for `cfg`: its world's, then steps / process noise, then cfg.pointmass.
 
     Unknown override names or values of the wrong type are a ConfigError (one line).
     """
     from physics_server.pointmass import PointMassConfig
+    from physics_server.worlds import get_world
 
     known = {f.name: f for f in dataclasses.fields(PointMassConfig)}
-    default = PointMassConfig()
+    default = get_world(cfg.world).pointmass
     overrides: dict[str, Any] = {"steps": cfg.steps, _noise_field(known): float(cfg.process_noise)}
     for key, value in checked_fields(PointMassConfig, cfg.pointmass, error=ConfigError).items():
         overrides[key] = _coerce_like(key, value, getattr(default, key))
