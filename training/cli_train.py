@@ -2,10 +2,10 @@
 
 Usage::
 
-    swarm-train stage0 --preset paper|smoke --data DIR --out RUN [--seed S] [--set KEY=VALUE ...]
+    swarm-train stage0 --preset paper|paper-v1|smoke --data DIR --out RUN [--seed S] [--set KEY=VALUE ...]
     swarm-train stage1 --preset paper|smoke --data DIR --stage0 RUN/stage0.pt \\
                        --method cs-jepa|future-recon --seed S --out RUN [--set KEY=VALUE ...]
-    swarm-train describe
+    swarm-train describe [CKPT]
 
 ``--threads T`` sets torch's intra-op thread count; stage 1 runs each training batch as T
 data-parallel shards, one worker thread each (``training.data_parallel``). ``swarm-experiment
@@ -60,7 +60,11 @@ def build_parser() -> argparse.ArgumentParser:
     p1.add_argument("--method", required=True, choices=METHODS, help="stage-1 objective")
     p1.add_argument("--seed", type=int, required=True, help="outer training seed")
 
-    add_verbosity_flags(sub.add_parser("describe", help="print parameter counts of both methods"))
+    describe = sub.add_parser("describe", help="print parameter counts of both methods, or what a checkpoint is")
+    describe.add_argument("checkpoint", nargs="?", metavar="CKPT",
+                          help="a stage-0, stage-1 or deploy checkpoint: print its kind and, for stage 0, its "
+                               "schedule, stopping reason and criteria figures")
+    add_verbosity_flags(describe)
     return parser
 
 
@@ -136,6 +140,15 @@ def run(argv: Sequence[str] | None) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     if args.command == "describe":
+        if args.checkpoint is not None:
+            from training.checkpointing import CheckpointError
+            from training.describe_checkpoint import describe_checkpoint
+
+            try:
+                print(describe_checkpoint(args.checkpoint))
+            except CheckpointError as exc:
+                raise UsageError(f"swarm-train: error: {exc}") from None
+            return 0
         from training.describe import describe_text
 
         print(describe_text())

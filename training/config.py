@@ -16,7 +16,10 @@ from typing import Any, ClassVar, Union, get_args, get_origin, get_type_hints
 from swarm_common.strict_keys import checked_fields
 
 METHODS = ("cs-jepa", "future-recon")
-PRESETS = ("paper", "smoke")
+# "paper-v1": the first stage-0 schedule (3 epochs, no early stop, last epoch kept); stage 1 is the
+# paper preset under either name.
+PRESETS = ("paper", "paper-v1", "smoke")
+KEEP_EPOCHS = ("best", "last")  # which stage-0 epoch stage0.pt holds
 # How stage-1 training steps run float32 matmuls (training.precision): exactly, or on bfloat16
 # inputs with float32 accumulation. The paper's numbers are float32.
 MATMUL_PRECISIONS = ("float32", "bfloat16")
@@ -118,8 +121,15 @@ class Stage0Config(_Base):
     """
 
     stage: ClassVar[str] = "stage0"
+    # Fields added after configs were written -> the value those configs meant: a saved config
+    # without them loads as what it was (a fixed number of epochs, the last one kept).
+    later_fields: ClassVar[dict[str, Any]] = {"patience": 0, "min_delta": 0.005, "keep_epoch": "last"}
     seed: int = 0
-    epochs: int = 3  # paper does not fix it; 3 passes (~255 batches) fit a laptop (docs/training.md)
+    epochs: int = 40  # the cap; the paper does not fix a stage-0 schedule (docs/training.md)
+    patience: int = 4  # stop after this many epochs without a min_delta relative improvement of the
+    # selection loss (0 = no early stop: run all ``epochs``)
+    min_delta: float = 0.005  # relative improvement of the reference selection loss that resets patience
+    keep_epoch: str = "best"  # stage0.pt holds the lowest-selection-loss epoch ("best") or the last
     batch_size: int = 256  # windows per batch
     lr: float = 5e-4
     weight_decay: float = 1e-6  # Adam L2 (coupled), constant in stage 0
@@ -127,7 +137,7 @@ class Stage0Config(_Base):
     ema_start: float = 0.99  # target momentum, cosine-annealed to ema_end over all steps; faster
     ema_end: float = 0.999  # than I-JEPA's 0.996 -> 1 because stage 0 runs ~1k steps, not 100k
     variance_weight: float = 1.0  # VICReg-style std hinge (guards against complete collapse)
-    variance_floor: float = 1.0  # hinge target for the per-dimension embedding std
+    variance_floor: float = 1.0  # hinge target for the per-dimension embedding std (0: hinge off)
     covariance_weight: float = 0.04  # VICReg off-diagonal covariance (guards against dimensional
     # collapse: without it the hinge is met by scaling up one or two directions); 25:1 as VICReg
     context: int = 16  # frames per window
@@ -141,8 +151,21 @@ class Stage0Config(_Base):
             raise ConfigError(f"weight_decay must be >= 0, got {self.weight_decay}")
         if not 0.0 <= self.ema_start <= self.ema_end <= 1.0:
             raise ConfigError("need 0 <= ema_start <= ema_end <= 1")
-        if self.variance_weight < 0 or self.variance_floor <= 0 or self.covariance_weight < 0:
-            raise ConfigError("variance_weight, covariance_weight must be >= 0 and variance_floor > 0")
+        if self.variance_weight < 0 or self.variance_floor < 0 or self.covariance_weight < 0:
+            raise ConfigError("variance_weight, variance_floor and covariance_weight must be >= 0")
+        if self.patience < 0:
+            raise ConfigError(f"patience must be >= 0 (0 = no early stop), got {self.patience}")
+        if not 0.0 <= self.min_delta < 1.0:
+            raise ConfigError(f"min_delta must be in [0, 1), got {self.min_delta}")
+        if self.keep_epoch not in KEEP_EPOCHS:
+            raise ConfigError(f"keep_epoch must be one of {', '.join(KEEP_EPOCHS)}, got {self.keep_epoch!r}")
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "Stage0Config":
+        """Like ``_Base.from_dict``; a key of ``later_fields`` that ``data`` lacks takes its old value."""
+        if isinstance(data, dict):
+            data = {**cls.later_fields, **data}
+        return super().from_dict(data)
 
 
 @dataclass(frozen=True)
@@ -196,15 +219,17 @@ _SMOKE_COMMON = dict(batch_size=64)
 
 
 def preset(name: str, stage: str) -> StageConfig:
-    """The ``paper`` or ``smoke`` preset for ``stage`` ("stage0" or "stage1")."""
+    """The ``paper``, ``paper-v1`` or ``smoke`` preset for ``stage`` ("stage0" or "stage1")."""
     if name not in PRESETS:
         raise ConfigError(f"unknown preset {name!r} (choose from {', '.join(PRESETS)})")
     if stage == "stage0":
         if name == "paper":
             return Stage0Config()
+        if name == "paper-v1":
+            return Stage0Config(epochs=3, patience=0, keep_epoch="last")
         return Stage0Config(epochs=2, **_SMOKE_COMMON)
     if stage == "stage1":
-        if name == "paper":
+        if name in ("paper", "paper-v1"):
             return Stage1Config()
         return Stage1Config(epochs=3, lr=2e-3, **_SMOKE_COMMON)
     raise ConfigError(f"unknown stage {stage!r}")
@@ -293,6 +318,7 @@ def _parse_text(stage: str, name: str, hint: Any, raw: str) -> Any:
 
 
 __all__ = [
+    "KEEP_EPOCHS",
     "MATMUL_PRECISIONS",
     "MAX_SEED",
     "METHODS",

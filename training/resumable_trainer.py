@@ -18,7 +18,7 @@ A stage is a subclass of :class:`ResumableTrainer` that supplies only what diffe
    ``SWARM_TRAIN_KILL_AT`` test hook); then :meth:`~ResumableTrainer.selection_pass`, one log record
    (``epoch``, :meth:`~ResumableTrainer.epoch_record`, ``windows``, ``threads``, ``seconds``),
    :meth:`~ResumableTrainer.save_best` when the selection loss is a new best (``keeps_best``),
-   the resume file, the log;
+   the resume file, the log; the loop ends early once :meth:`~ResumableTrainer.stopped_early`;
 6. :meth:`~ResumableTrainer.export` the deployed file; :class:`RunOutcome` goes back to the stage,
    which words its summary.
 
@@ -27,7 +27,7 @@ A later stage (e.g. a planner) plugs in the same way: set ``files``, ``resume_ki
 ``run_identity``, ``build``, ``config_record``, ``build_windows``, ``train_step``,
 ``selection_pass``, ``epoch_record``, ``export``) and override the optional ones it needs
 (``check_inputs``, ``epoch_loop_context``, ``training_pass_context``, ``begin_epoch``,
-``save_best``, ``later_fields``).
+``save_best``, ``stopped_early``, ``later_fields``).
 Its config needs ``epochs``, ``seed``, ``batch_size``, ``context``, ``horizons``,
 ``max_train_episodes`` and ``max_selection_episodes``.
 """
@@ -175,6 +175,11 @@ class ResumableTrainer(ABC):
     def save_best(self, epoch: int, record: dict[str, Any]) -> None:
         """Save the new selected epoch (``keeps_best`` stages)."""
 
+    def stopped_early(self, records: list[dict[str, Any]]) -> bool:
+        """True when the completed epochs ``records`` end the run before ``epochs`` (early stopping);
+        a function of the log alone, so a resumed run decides as an uninterrupted one."""
+        return False
+
     # ---- the run ----------------------------------------------------------------------------------
     def run(self) -> RunOutcome:
         """Train, resume, or confirm finished; see the module docstring."""
@@ -188,8 +193,9 @@ class ResumableTrainer(ABC):
                                     resume_path)
             if self.keeps_best:
                 selection = self._saved_selection(resume, resume_path)
-            if resume["epoch"] + 1 >= cfg.epochs and self.path(self.files.deployed).is_file():
-                return RunOutcome(self.run_dir, True, cfg.epochs, 0, list(resume["log"]), selection, 0.0, 0.0)
+            done = resume["epoch"] + 1 >= cfg.epochs or self.stopped_early(list(resume["log"]))
+            if done and self.path(self.files.deployed).is_file():
+                return RunOutcome(self.run_dir, True, len(resume["log"]), 0, list(resume["log"]), selection, 0.0, 0.0)
 
         self.check_inputs()
         check_split_windows(self.dataset, cfg)
@@ -213,13 +219,15 @@ class ResumableTrainer(ABC):
         kill_at = kill_point()
         with self.epoch_loop_context():
             for epoch in range(start_epoch, cfg.epochs):
+                if self.stopped_early(records):
+                    break
                 records.append(self._run_epoch(epoch, kill_at))
                 if selection is not None and selection.update(epoch, records[-1]["selection_loss"]):
                     self.save_best(epoch, records[-1])
                 self._save_resume_state(epoch, records, selection)
                 write_log(self.path(self.files.log), records)
         self.export(records, selection)
-        return RunOutcome(self.run_dir, False, start_epoch, cfg.epochs - start_epoch, records, selection,
+        return RunOutcome(self.run_dir, False, start_epoch, len(records) - start_epoch, records, selection,
                           started, windows_seconds)
 
     def _run_epoch(self, epoch: int, kill_at: tuple[int, int] | None) -> dict[str, Any]:

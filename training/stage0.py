@@ -6,15 +6,21 @@ receiver active at t and each horizon h, the active-set mean of the EMA *target*
 embeddings of o_{t+h}. Labels are never read.
 
 Collapse guard (see ``training.collapse``): (1) the target is an EMA copy of the online encoder
-with a stop-gradient (I-JEPA / BYOL), momentum cosine-annealed ``ema_start -> ema_end`` over all
-steps; (2) a VICReg-style variance hinge keeps each online embedding dimension's std above
-``variance_floor`` (weight ``variance_weight``) and the VICReg covariance term decorrelates the
+with a stop-gradient (I-JEPA / BYOL), momentum cosine-annealed ``ema_start -> ema_end`` over the steps of
+``epochs`` (the cap, whenever the run stops); (2) a VICReg-style variance hinge keeps each online embedding dimension's std above
+``variance_floor`` (weight ``variance_weight``; floor 0 turns the hinge off) and the VICReg covariance term decorrelates the
 dimensions (``covariance_weight``), against complete and dimensional collapse; (3) per epoch the log records the mean
 per-dimension std and the effective rank of online and target embeddings on the model-selection
-split, so a collapse (std -> 0, rank -> 1) is visible.
+split, so a collapse (std -> 0, rank -> 1) is visible, with the mass recovery figures of
+``training.mass_probe``.
 
-Files: ``RUN/stage0.pt`` (kind "stage0": context + target encoder, from the last epoch),
-``RUN/stage0_last.pt`` (resume state), ``RUN/stage0_log.jsonl``, ``RUN/stage0_config.json``.
+Schedule: at most ``epochs`` epochs; with ``patience`` > 0 the run stops on a plateau of the
+selection loss (``training.plateau``). ``keep_epoch`` "best" exports the lowest-selection-loss
+epoch, "last" the last one.
+
+Files: ``RUN/stage0.pt`` (kind "stage0": context + target encoder of the kept epoch, its criteria,
+the stopping reason and the per-epoch log), ``RUN/stage0_best.pt`` (the best epoch so far, "best"
+only), ``RUN/stage0_last.pt`` (resume state), ``RUN/stage0_log.jsonl``, ``RUN/stage0_config.json``.
 """
 
 from __future__ import annotations
@@ -31,16 +37,19 @@ import torch
 from torch import nn
 
 from agents import Agent, AgentConfig, unroll_window_embedded
-from training.checkpointing import atomic_save, check_finite_loss
+from training.checkpointing import CheckpointError, atomic_save, check_finite_loss, load_checkpoint
 from training.collapse import collapse_metrics, ema_update, variance_hinge
 from training.config import Stage0Config, config_to_dict
 from training.heads import MeanTargetHead
+from training.mass_probe import mass_record
 from training.objectives import mean_target_loss
+from training.plateau import plateau_state, stop_reason
 from training.resumable_trainer import ResumableTrainer, RunFiles
 from training.selection import SelectionState, evaluate_split_loss
 from training.windows import WindowSet, build_window_set, split_episodes
 
 STAGE0_FILE, RESUME_FILE, LOG_FILE, CONFIG_FILE = "stage0.pt", "stage0_last.pt", "stage0_log.jsonl", "stage0_config.json"
+BEST_FILE = "stage0_best.pt"
 _COLLAPSE_ROWS = 20_000  # active robot-frames of the selection split used for the collapse metric
 
 
@@ -70,7 +79,8 @@ class Stage0Result:
 
 
 def ema_decay_at(cfg: Stage0Config, step: int, total_steps: int) -> float:
-    """Cosine schedule of the EMA momentum: ``ema_start`` at step 0 -> ``ema_end`` at the end."""
+    """Cosine schedule of the EMA momentum: ``ema_start`` at step 0 -> ``ema_end`` at
+    ``total_steps`` (the steps of ``cfg.epochs``, the cap: an early stop does not change it)."""
     progress = min(1.0, step / max(1, total_steps))
     return cfg.ema_end - (cfg.ema_end - cfg.ema_start) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
@@ -131,18 +141,20 @@ def _collapse_record(model: Stage0Model, windows: WindowSet) -> dict[str, float]
 
 
 class Stage0Trainer(ResumableTrainer):
-    """Stage 0 in the shared run skeleton: EMA target update per step, collapse metrics per epoch,
-    the last epoch exported (no model selection)."""
+    """Stage 0 in the shared run skeleton: EMA target update per step, criteria per epoch, early
+    stop on a selection-loss plateau, the best (or last) epoch exported."""
 
     files = RunFiles(resume=RESUME_FILE, log=LOG_FILE, config=CONFIG_FILE, deployed=STAGE0_FILE,
-                     outputs=(STAGE0_FILE, LOG_FILE, CONFIG_FILE))
+                     outputs=(STAGE0_FILE, BEST_FILE, LOG_FILE, CONFIG_FILE))
     resume_kind = "stage0-epoch"
     progress_label = "stage0"
+    later_fields = Stage0Config.later_fields  # a resume file from before them resumes as it was
 
     def __init__(self, cfg: Stage0Config, dataset, out_dir: str | Path, *, progress: bool,
                  agent_cfg: AgentConfig) -> None:
         super().__init__(cfg, dataset, out_dir, progress=progress)
         self.agent_cfg = agent_cfg
+        self.keeps_best = cfg.keep_epoch == "best"  # "last" runs keep no selection state, as before
 
     def run_identity(self) -> dict[str, Any]:
         return {"config": config_to_dict(self.cfg), "dataset_manifest_sha256": self.manifest_sha256,
@@ -187,7 +199,7 @@ class Stage0Trainer(ResumableTrainer):
 
     def epoch_record(self, epoch: int, train_means: dict[str, float],
                      selection: dict[str, float]) -> dict[str, Any]:
-        """Train and selection losses, then the collapse metrics of the selection split."""
+        """Train and selection losses, the collapse metrics and mass figures of the selection split."""
         return {
             "train_loss": train_means["total"],
             "train_mean_target": train_means["mean_target"],
@@ -195,20 +207,50 @@ class Stage0Trainer(ResumableTrainer):
             "train_covariance": train_means["covariance"],
             "selection_loss": selection["total"],
             "selection_mean_target": selection["mean_target"],
+            "selection_variance_hinge": selection["variance"],
             **_collapse_record(self.model, self.select_windows),
+            **mass_record(self.model.target_encoder, self.select_windows),
         }
 
-    def export(self, records: list[dict[str, Any]], selection: SelectionState | None) -> None:
-        atomic_save({
+    def stopped_early(self, records: list[dict[str, Any]]) -> bool:
+        return self._stop_reason(records) == "plateau"
+
+    def _stop_reason(self, records: list[dict[str, Any]]) -> str | None:
+        cfg = self.cfg
+        return stop_reason([r["selection_loss"] for r in records], cfg.epochs, cfg.patience, cfg.min_delta)
+
+    def _payload(self, epoch: int, record: dict[str, Any]) -> dict[str, Any]:
+        """The stage0.pt contents for the current weights, trained through ``epoch``."""
+        return {
             "kind": "stage0",
             "config": config_to_dict(self.cfg),
             "dataset_manifest_sha256": self.manifest_sha256,
             "agent_config": self.agent_cfg.to_dict(),
-            "epoch": self.cfg.epochs - 1,
-            "collapse": {k: v for k, v in records[-1].items() if "std" in k or "rank" in k},
+            "epoch": epoch,
+            "collapse": {k: v for k, v in record.items() if "std" in k or "rank" in k},
+            "criteria": {k: v for k, v in record.items() if k not in ("windows", "threads", "seconds")},
             "state": {"context_encoder": self.model.agent.encoder.state_dict(),
                       "target_encoder": self.model.target_encoder.state_dict()},
-        }, self.path(STAGE0_FILE))
+        }
+
+    def save_best(self, epoch: int, record: dict[str, Any]) -> None:
+        atomic_save(self._payload(epoch, record), self.path(BEST_FILE))
+
+    def export(self, records: list[dict[str, Any]], selection: SelectionState | None) -> None:
+        if selection is not None:  # keep_epoch "best": the epoch save_best last wrote
+            payload = load_checkpoint(self.path(BEST_FILE), "stage0")
+            if payload.get("epoch") != selection.best_epoch:
+                raise CheckpointError(f"{self.path(BEST_FILE)} holds epoch {payload.get('epoch')}, the run "
+                                      f"selected {selection.best_epoch}: use a new --out")
+        else:
+            payload = self._payload(len(records) - 1, records[-1])
+        payload["stopping"] = {"reason": self._stop_reason(records) or "max_epochs", "epochs_run": len(records),
+                               "max_epochs": self.cfg.epochs, "kept_epoch": payload["epoch"],
+                               "keep_epoch": self.cfg.keep_epoch,
+                               "best_epoch": plateau_state([r["selection_loss"] for r in records],
+                                                           self.cfg.min_delta).best_epoch}
+        payload["log"] = records
+        atomic_save(payload, self.path(STAGE0_FILE))
 
 
 def train_stage0(cfg: Stage0Config, dataset, out_dir: str | Path, *, progress: bool = True,
@@ -218,15 +260,18 @@ def train_stage0(cfg: Stage0Config, dataset, out_dir: str | Path, *, progress: b
     outcome = Stage0Trainer(cfg, dataset, out_dir, progress=progress, agent_cfg=agent_cfg).run()
     run, final_path = outcome.run_dir, outcome.run_dir / STAGE0_FILE
     if outcome.already_finished:
-        return Stage0Result(run, final_path, 0, f"{run}: stage 0 already finished ({cfg.epochs} epochs); "
-                                                 f"nothing to do -> {final_path}")
+        return Stage0Result(run, final_path, 0, f"{run}: stage 0 already finished ({len(outcome.records)} "
+                                                 f"epochs); nothing to do -> {final_path}")
     last = outcome.records[-1]
-    summary = (f"{run}: stage0 seed {cfg.seed}: {outcome.epochs_run} epoch(s) run, final train loss "
-               f"{last['train_loss']:.5f}, selection loss {last['selection_loss']:.5f}, online std "
+    kept = outcome.selection.best_epoch if outcome.selection is not None else len(outcome.records) - 1
+    reason = stop_reason([r["selection_loss"] for r in outcome.records], cfg.epochs, cfg.patience, cfg.min_delta)
+    summary = (f"{run}: stage0 seed {cfg.seed}: {outcome.epochs_run} epoch(s) run ({reason or 'max_epochs'} "
+               f"after {len(outcome.records)}), kept epoch {kept} (selection loss "
+               f"{outcome.records[kept]['selection_loss']:.5f}), final train loss {last['train_loss']:.5f}, online std "
                f"{last['online_std']:.3f}, effective rank {last['online_effective_rank']:.1f}/"
                f"{agent_cfg.latent}, {time.perf_counter() - outcome.started:.1f}s -> {final_path}")
     return Stage0Result(run, final_path, outcome.epochs_run, summary)
 
 
 __all__ = ["Stage0Model", "Stage0Result", "Stage0Trainer", "train_stage0", "ema_decay_at", "batch_losses",
-           "covariance_penalty", "STAGE0_FILE", "RESUME_FILE", "LOG_FILE", "CONFIG_FILE"]
+           "covariance_penalty", "STAGE0_FILE", "BEST_FILE", "RESUME_FILE", "LOG_FILE", "CONFIG_FILE"]
