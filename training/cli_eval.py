@@ -2,6 +2,8 @@
 
     swarm-eval --data DIR --runs RUN [RUN ...] --out OUT [--preset paper|smoke] [--stride S]
                [--set KEY=VALUE ...] [--no-cache] [--no-progress] [-v | -q]
+    swarm-eval oracle --data DIR [--stage0 STAGE0.pt] --out OUT [--preset paper|smoke]
+               [--set KEY=VALUE ...] [--families SPLIT ...] [--rows ROW ...] [-v | -q]
 
 Method and seed come from each ``RUN/config.json``; runs are paired by seed.  Writes
 ``OUT/results.json`` (everything), ``OUT/table.md`` (paper Table III layout) and three PNG figures;
@@ -11,6 +13,9 @@ recomputed).  When done it prints the headline (per probe, the equal-weighted ac
 AUC deltas with intervals and p) on stdout.  Refusals (unknown or corrupt run, a run whose ``config.json`` and ``deploy.pt`` disagree
 on method or seed, dataset mismatch or a dataset file that fails its manifest sha256, pair without a
 shared stage-0 encoder, bad config value, ``--out`` not a folder) are one line and exit code 2.
+
+``swarm-eval oracle`` needs no run: it scores the same probes on the dataset's true targets
+(``training.eval.oracle``; docs/oracle.md).
 """
 
 from __future__ import annotations
@@ -34,7 +39,8 @@ log = logging.getLogger("training.cli_eval")  # not __name__: that is "__main__"
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``swarm-eval`` argument parser."""
-    p = OneLineParser(prog="swarm-eval", description="label-efficiency evaluation of paired stage-1 runs")
+    p = OneLineParser(prog="swarm-eval", description="label-efficiency evaluation of paired stage-1 runs",
+                      epilog="swarm-eval oracle --help: probes on a dataset's true targets, no run needed")
     p.add_argument("--data", required=True, help="dataset folder (swarm-data --out)")
     p.add_argument("--runs", required=True, nargs="+", help="stage-1 run folders of both methods")
     p.add_argument("--out", required=True, help="output folder")
@@ -90,8 +96,55 @@ def _item_type(key: str) -> type:
     raise EvalConfigError(f"--set {key}: not a list field")
 
 
+def build_oracle_parser() -> argparse.ArgumentParser:
+    """The ``swarm-eval oracle`` argument parser (``training.eval.oracle``)."""
+    from training.eval.oracle_config import ROWS
+
+    p = OneLineParser(prog="swarm-eval oracle",
+                      description="what a dataset allows a probe: probes on the true targets, the constant, "
+                                  "persistence and label statistics, with pass/fail criteria")
+    p.add_argument("--data", required=True, help="dataset folder (swarm-data --out)")
+    p.add_argument("--stage0", help="stage-0 checkpoint: its target encoder gives the true Z(t+4) rows")
+    p.add_argument("--out", required=True, help="output folder (oracle.json, oracle.md, oracle.png)")
+    p.add_argument("--preset", choices=("paper", "smoke"), default="paper",
+                   help="oracle preset (smoke for a swarm-data --preset smoke dataset)")
+    add_set_option(p, what="an oracle or eval config field (lists comma-separated)", example="c1_ratio=3")
+    p.add_argument("--families", nargs="+", metavar="SPLIT", help="scored splits (default: model_selection "
+                   "and the four test families)")
+    p.add_argument("--rows", nargs="+", choices=ROWS, metavar="ROW",
+                   help=f"rows to compute (default: all; the constant always): {', '.join(ROWS)}")
+    add_verbosity_flags(p)
+    return p
+
+
+def run_oracle_command(argv: Sequence[str]) -> int:
+    """``swarm-eval oracle ARGS``: compute and write the oracle report, print its criteria."""
+    from training.eval.oracle import run_oracle
+    from training.eval.oracle_config import resolve_oracle_config
+
+    args = build_oracle_parser().parse_args(argv)
+    with configure_logging("swarm-eval", args, ("training",)):
+        overrides = [(item.key, str(item.value)) for item in args.overrides]
+        if args.families:
+            overrides.append(("families", ",".join(args.families)))
+        cfg = resolve_oracle_config(args.preset, overrides)
+        log.debug("resolved oracle config: %s", json.dumps(cfg.to_dict()))
+        report = run_oracle(args.data, args.out, cfg, stage0=args.stage0, rows=args.rows,
+                            progress=verbosity(args) <= logging.INFO)
+        for group, judged in report["criteria"].items():  # the result, on stdout like the headline
+            verdicts = ", ".join(f"{name} {'-' if v is None else ('pass' if v['pass'] else 'fail')}"
+                                 for name, v in judged.items())
+            print(f"{group}: {verdicts}")
+        log.info("wrote %s", Path(args.out) / "oracle.json")
+    return 0
+
+
 def run(argv: Sequence[str] | None) -> int:
-    """Parse ``argv`` and evaluate (raises ``UsageError`` / ``EvalConfigError`` on user error)."""
+    """Parse ``argv`` and evaluate (raises ``UsageError`` / ``EvalConfigError`` on user error);
+    ``oracle ...`` runs ``swarm-eval oracle``."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["oracle"]:
+        return run_oracle_command(argv[1:])
     args = build_parser().parse_args(argv)
     with configure_logging("swarm-eval", args, ("training",)):
         return _run(args)

@@ -31,6 +31,7 @@ from training.eval.endpoints import label_variance_weights
 from training.eval.pipeline import EvalConfig, EvalConfigError, make_draws, score_run
 from training.eval.reports import REPORT_FILES, write_reports
 from training.eval.runs import check_runs, load_agent, read_run, training_deviations
+from training.eval.scales import fixed_scales
 from training.eval.score_cache import cache_key, load_scores, save_scores
 
 log = logging.getLogger(__name__)
@@ -124,7 +125,7 @@ def label_spread(labels: LabelSource, families: Sequence[str], scales: np.ndarra
 
 def evaluate_runs(request: EvalRequest) -> EvalOutcome:
     """Check, score (or read from the cache) and report ``request.runs``; see the module docstring."""
-    from physics_server.collective import QUANTITY_NAMES, QUANTITY_SCALES
+    from physics_server.collective import QUANTITY_NAMES
     from training.data import open_dataset
 
     cfg, out = request.cfg, request.out
@@ -142,7 +143,7 @@ def evaluate_runs(request: EvalRequest) -> EvalOutcome:
     except Exception as exc:
         raise UsageError(f"swarm-eval: error: dataset {request.data} does not match its manifest: "
                          f"{first_line(exc)}") from None
-    scales = np.asarray(QUANTITY_SCALES, dtype=np.float64)  # [10]
+    scales = fixed_scales(dataset.manifest.get("config") or {})  # [10]
     say = progress_lines(request.progress)
     missing = [name for name in (cfg.label_split, *cfg.families) if name not in dataset.splits]
     if missing:
