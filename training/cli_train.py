@@ -40,7 +40,8 @@ def build_parser() -> argparse.ArgumentParser:
                                 help="stage0, stage1 or describe (each has its own --help)")
 
     def common(p: argparse.ArgumentParser) -> None:
-        p.add_argument("--preset", choices=PRESETS, default="paper", help="config preset")
+        p.add_argument("--preset", choices=PRESETS, default="paper",
+                       help="config preset (paper-v1: stage 0's first schedule, 3 epochs, no early stop)")
         p.add_argument("--data", required=True, help="dataset folder written by swarm-data")
         p.add_argument("--out", required=True, help="run folder (created; resumed if it holds a run)")
         add_set_option(p, what="a field of the stage's config (an unknown key lists them all)", example="epochs=3")

@@ -1,8 +1,9 @@
 """Typed training configurations for stage 0 and stage 1, with the paper and smoke presets.
 
 Every field has the paper's default (``Stage1Config``) or our documented reading of it
-(``Stage0Config``; the paper does not give a stage-0 schedule, so the paper preset is sized to
-train in a few minutes on a laptop CPU). ``from_dict`` is strict: an unknown key or a value of
+(``Stage0Config``; the paper does not give a stage-0 schedule, so the paper preset trains up to a
+cap of epochs and stops on a plateau of stage 0's own selection loss; ``paper-v1`` is the first,
+fixed 3-epoch schedule). ``from_dict`` is strict: an unknown key or a value of
 the wrong type is a ``ConfigError`` with a one-line message, which the CLI turns into exit 2.
 """
 
