@@ -58,6 +58,7 @@ ARTEFACT_TESTS = {
     "test_agent_load_hardening.py::test_a_committed_deploy_checkpoint_still_loads_bitwise",
     "test_eval_reports.py::test_runs_trained_off_the_paper_preset_are_named_in_the_protocol_line",
     "test_eval_run_provenance.py::test_the_committed_replication_runs_still_read",
+    "test_stage0_schedule.py::test_the_committed_stage0_is_the_paper_v1_schedule",
 }
 # Mention results/ without reading committed results: file -> why.
 ARTEFACT_EXEMPT = {

@@ -146,3 +146,20 @@ def test_describe_names_a_stage0_checkpoint_and_its_figures(smoke_data_dir, tmp_
         assert main(["describe", str(path)]) == 2
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and err.startswith("swarm-train: error:"), err
+
+
+def test_the_committed_stage0_is_the_paper_v1_schedule(capsys):
+    """results/replication/stage0 predates the plateau schedule: its config loads as paper-v1 and
+    describe reads it as a fixed 3-epoch run with its logged figures."""
+    from pathlib import Path
+
+    from training.cli_train import main
+    from training.config import config_from_dict, preset
+
+    run = Path(__file__).resolve().parents[1] / "results" / "replication" / "stage0"
+    recorded = json.loads((run / "stage0_config.json").read_text())["config"]
+    assert config_from_dict(recorded) == preset("paper-v1", "stage0")
+    assert main(["describe", str(run / "stage0.pt")]) == 0
+    out = capsys.readouterr().out
+    assert "3 epochs, no early stop, last epoch kept" in out and "kept epoch 2" in out
+    assert "selection loss 0.59962" in out and "mass recovery R^2 not recorded" in out
