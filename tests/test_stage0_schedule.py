@@ -163,3 +163,31 @@ def test_the_committed_stage0_is_the_paper_v1_schedule(capsys):
     out = capsys.readouterr().out
     assert "3 epochs, no early stop, last epoch kept" in out and "kept epoch 2" in out
     assert "selection loss 0.59962" in out and "mass recovery R^2 not recorded" in out
+
+
+def test_a_resume_file_from_before_the_schedule_fields_resumes_as_paper_v1(smoke_data_dir, tmp_path, monkeypatch):
+    import training.checkpointing as checkpointing
+    from training.config import Stage0Config
+
+    v1 = dict(epochs=2, patience=0, keep_epoch="last")
+
+    class Killed(Exception):
+        pass
+
+    def kill(kill_at, epoch, batch):
+        if (epoch, batch) == (1, 1):
+            raise Killed
+
+    with monkeypatch.context() as patch:
+        patch.setattr(checkpointing, "maybe_kill", kill)
+        with pytest.raises(Killed):
+            _run(smoke_data_dir, tmp_path / "old", **v1)
+    resume_path = tmp_path / "old" / "stage0_last.pt"
+    resume = torch.load(resume_path, weights_only=False)
+    assert "selection" not in resume  # keep_epoch "last" keeps no selection state, as before
+    for name in Stage0Config.later_fields:
+        del resume["config"][name]
+    torch.save(resume, resume_path)
+    _, resumed = _run(smoke_data_dir, tmp_path / "old", **v1)
+    assert resumed.epochs_run == 1 and torch.load(resumed.checkpoint, weights_only=False)["epoch"] == 1
+    assert not (tmp_path / "old" / "stage0_best.pt").exists()
