@@ -92,8 +92,10 @@ def describe_checkpoint(path: str | Path) -> str:
         lines += stage0_lines(data, source)
     else:
         config = data.get("config") if isinstance(data.get("config"), dict) else {}
-        run = f"seed {config.get('seed', '?')}, last completed epoch {data.get('epoch', '?')}"
-        lines.append(run if kind == "stage0-epoch" else f"method {config.get('method', '?')}, {run}")
+        epoch = (f"selected epoch {data.get('epoch', '?')}, selection loss {_figure(data.get('selection_loss'), '.5f')}"
+                 if kind == "stage1" else f"last completed epoch {data.get('epoch', '?')}")
+        method = "" if kind == "stage0-epoch" else f"method {config.get('method', '?')}, "
+        lines.append(f"{method}seed {config.get('seed', '?')}, {epoch}")
     return "\n".join(lines)
 
 
