@@ -1,7 +1,7 @@
 """``swarm-eval``: label-efficiency evaluation of paired stage-1 runs.
 
     swarm-eval --data DIR --runs RUN [RUN ...] --out OUT [--preset paper|smoke] [--stride S]
-               [--set KEY=VALUE ...] [--no-cache] [--no-progress] [-v | -q]
+               [--set KEY=VALUE ...] [--no-cache] [--no-oracle] [--no-progress] [-v | -q]
     swarm-eval oracle --data DIR [--stage0 STAGE0.pt] --out OUT [--preset paper|smoke]
                [--set KEY=VALUE ...] [--families SPLIT ...] [--rows ROW ...] [-v | -q]
 
@@ -9,7 +9,8 @@ Method and seed come from each ``RUN/config.json``; runs are paired by seed.  Wr
 ``OUT/results.json`` (everything), ``OUT/table.md`` (paper Table III layout) and three PNG figures;
 per-run probe scores are cached in ``OUT/cache/<run>.npz`` keyed by the run's ``deploy.pt`` sha256,
 the dataset manifest sha256 and the score-relevant eval config (a damaged cache file is noted and
-recomputed).  When done it prints the headline (per probe, the equal-weighted accuracy and agreement
+recomputed); the oracle rows beside them (``training.eval.eval_oracle``) in ``OUT/oracle/``, reused
+while the dataset and config are the same (``--no-oracle``: none).  When done it prints the headline (per probe, the equal-weighted accuracy and agreement
 AUC deltas with intervals and p) on stdout.  Refusals (unknown or corrupt run, a run whose ``config.json`` and ``deploy.pt`` disagree
 on method or seed, dataset mismatch or a dataset file that fails its manifest sha256, pair without a
 shared stage-0 encoder, bad config value, ``--out`` not a folder) are one line and exit code 2.
@@ -50,6 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
                    example="budgets=2,4,8")
     add_alias(p, "--stride", key="window_stride", type=int, metavar="S", help="evaluate every S-th window")
     p.add_argument("--no-cache", action="store_true", help="recompute every run even if cached")
+    p.add_argument("--no-oracle", action="store_true",
+                   help="no oracle rows (persistence, probes on the true targets) beside the methods")
     p.add_argument("--no-progress", action="store_true", help="no progress lines on stderr")
     add_verbosity_flags(p)
     p.add_argument("--score-only", action="store_true",
@@ -157,7 +160,8 @@ def _run(args: argparse.Namespace) -> int:
               ", ".join(str(Path(r).absolute()) for r in args.runs))
     request = EvalRequest(data=args.data, runs=args.runs, out=Path(args.out), cfg=cfg, use_cache=not args.no_cache,
                           score_only=args.score_only,
-                          progress=not args.no_progress and verbosity(args) <= logging.INFO, preset=args.preset)
+                          progress=not args.no_progress and verbosity(args) <= logging.INFO, preset=args.preset,
+                          oracle=not args.no_oracle)
     outcome = evaluate_runs(request)
     say = progress_lines(request.progress)
     if args.score_only:

@@ -224,7 +224,8 @@ def _log_timing(root: Path, row: dict) -> None:
 
 
 def _eval_up_to_date(eval_dir: Path, runs: Sequence[Path], preset_name: str) -> bool:
-    """True when ``results.json`` covers exactly these runs (current ``deploy.pt``) under this preset."""
+    """True when ``results.json`` covers exactly these runs (current ``deploy.pt``) under this preset
+    and has the quantity views and oracle rows (older reports are rewritten from the score cache)."""
     from training.checkpointing import file_sha256
     from training.eval.pipeline import EvalConfig, preset
 
@@ -233,6 +234,7 @@ def _eval_up_to_date(eval_dir: Path, runs: Sequence[Path], preset_name: str) -> 
         recorded = {meta["path"]: meta["deploy_sha256"] for meta in results["runs"].values()}
         # via the config class: a field added since reads as its default (the report stays valid)
         same_config = EvalConfig.from_dict(results["config"]) == preset(preset_name)
+        same_config &= "quantity_views" in results and "oracle" in results
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return False
     current = {str(p.resolve()): file_sha256(p / "deploy.pt") for p in runs}

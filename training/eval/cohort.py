@@ -151,3 +151,35 @@ def summarise_runs(runs: Sequence[ScoredRun], cfg: EvalConfig, quantity_names: S
         "learning_curves": curves,
         "relative_auc_reduction_pct": reductions,
     }
+
+
+def summarise_views(runs: Sequence[ScoredRun], cfg: EvalConfig, views: dict[str, dict[str, np.ndarray]],
+                    quantity_names: Sequence[str] | None = None) -> dict[str, Any]:
+    """``view -> {acc_weights, per_run, method_mean, effects}``: the accuracy AUCs of every run (per
+    kind and family|'equal_weighted'), their seed means per method and the paired effects, with each
+    kept quantity's fixed-scale terms weighed by ``views[view]`` (``metric -> [Q_kept]``,
+    ``training.eval.quantity_views.view_weights``): cached scores reweighted, no model rerun."""
+    from training.eval.statistics import paired_effect
+
+    pairs = pair_runs(runs)
+    kept = cfg.kept_quantities(quantity_names) if cfg.exclude_quantities else None
+    stat_kw = dict(n_resamples=cfg.n_bootstrap, confidence=cfg.confidence, seed=cfg.stats_seed)
+    groups = list(cfg.families) + ["equal_weighted"]
+    out: dict[str, Any] = {}
+    for view, weights in views.items():
+        per_run = {}
+        for run in runs:
+            summary = run_summary(run.scores, cfg, kept, weights)
+            per_run[run.run_id] = {kind: {g: summary[kind]["acc"][g]["auc"] for g in groups} for kind in FEATURE_KINDS}
+        effects: dict[str, Any] = {}
+        means: dict[str, Any] = {}
+        for kind in FEATURE_KINDS:
+            columns = {method: {g: np.array([per_run[p[column].run_id][kind][g] for p in pairs]) for g in groups}
+                       for column, method in ((1, REFERENCE_METHOD), (2, CANDIDATE_METHOD))}  # [S] each
+            means[kind] = {method: {g: float(v.mean()) for g, v in by_group.items()}
+                           for method, by_group in columns.items()}
+            effects[kind] = {g: paired_effect(columns[REFERENCE_METHOD][g], columns[CANDIDATE_METHOD][g],
+                                              **stat_kw).to_dict() for g in groups}
+        out[view] = {"acc_weights": np.asarray(weights["acc"]).tolist(), "per_run": per_run,
+                     "method_mean": means, "effects": effects}
+    return out

@@ -18,6 +18,7 @@ from typing import Sequence
 
 import numpy as np
 
+from training.eval.quantity_views import label_variance_weights  # noqa: F401 (its former home)
 
 
 def window_endpoints(
@@ -75,24 +76,6 @@ def scaled_label_variance(labels: np.ndarray, scales: np.ndarray) -> np.ndarray:
     if labels.ndim != 2 or labels.shape[0] == 0:
         raise ValueError(f"need labels [W, Q] with W > 0, got shape {labels.shape}")
     return (labels / np.asarray(scales, dtype=np.float64)).var(axis=0)
-
-
-def label_variance_weights(variance_in_scale_units: np.ndarray, scales: np.ndarray,
-                           names: Sequence[str] | None = None) -> dict[str, np.ndarray]:
-    """Per-quantity factors that turn the fixed-scale endpoints into label-variance-scaled ones:
-    ``{"acc": [Q], "agr": [Q]}``. E_acc terms are in units of s_d^2 and E_agr terms in raw units
-    (equation 8), so dividing both by the label variance sigma_d^2 takes ``1 / v_d`` for E_acc and
-    ``1 / (v_d s_d^2)`` for E_agr, where ``v_d = sigma_d^2 / s_d^2`` (``scaled_label_variance``).
-    A quantity whose scored labels do not vary cannot be scaled by its spread: ``ValueError``."""
-    variance = np.asarray(variance_in_scale_units, dtype=np.float64)  # [Q]
-    scales = np.asarray(scales, dtype=np.float64)  # [Q]
-    if variance.shape != scales.shape or variance.ndim != 1:
-        raise ValueError(f"need one label variance per scale, got {variance.shape} and {scales.shape}")
-    flat = ~(np.isfinite(variance) & (variance > 1e-12))
-    if flat.any():
-        which = [names[i] if names is not None else str(i) for i in np.flatnonzero(flat)]
-        raise ValueError(f"quantity_scaling label_variance: no label variance for {', '.join(which)}")
-    return {"acc": 1.0 / variance, "agr": 1.0 / (variance * scales**2)}
 
 
 def log_budget_weights(budgets: Sequence[int]) -> tuple[float, ...]:

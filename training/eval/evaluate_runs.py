@@ -3,7 +3,9 @@
 Checks every input before any compute (dataset, runs, budgets, the ``--out`` folder), scores each
 run or reads its cached scores (``OUT/cache/<run>.npz``, keyed by the run's ``deploy.pt`` sha256,
 the dataset manifest sha256 and the score-relevant eval config), scores the constant probe, and
-publishes ``results.json`` and the reports through ``OUT/.staging``. A refusal is a one-line
+computes (or reads, ``OUT/oracle/``) the oracle rows (``training.eval.eval_oracle``), reweights every
+accuracy score into the three quantity views (``training.eval.quantity_views``) and publishes
+``results.json`` and the reports through ``OUT/.staging``. A refusal is a one-line
 ``UsageError`` (exit code 2), like those of ``training.eval.runs``.
 """
 
@@ -25,10 +27,11 @@ from tqdm import tqdm
 from swarm_common.cli import UsageError
 from swarm_common.one_line import first_line
 from training.eval.budgets import union_of_draws
-from training.eval.cohort import ScoredRun, summarise_runs
+from training.eval.cohort import ScoredRun, summarise_runs, summarise_views
 from training.eval.constant_probe import constant_probe_scores, constant_probe_summary
-from training.eval.endpoints import label_variance_weights
-from training.eval.pipeline import EvalConfig, EvalConfigError, make_draws, score_run
+from training.eval.eval_oracle import ORACLE_DIR, checked_oracle_config, oracle_report, oracle_view_scores
+from training.eval.pipeline import EvalConfig, EvalConfigError, RunScores, make_draws, score_run
+from training.eval.quantity_views import VIEWS, label_variance_weights, view_weights
 from training.eval.reports import REPORT_FILES, write_reports
 from training.eval.runs import check_runs, load_agent, read_run, training_deviations
 from training.eval.scales import fixed_scales
@@ -50,6 +53,7 @@ class EvalRequest:
     score_only: bool = False  # score and cache the runs; no pairing, no report
     progress: bool = True  # progress lines and bars on stderr
     preset: str | None = None  # the --preset the config started from (results.json's eval_preset)
+    oracle: bool = True  # compute (or reuse) the oracle rows beside the methods (--no-oracle: not)
 
 
 @dataclass
@@ -203,10 +207,10 @@ def evaluate_runs(request: EvalRequest) -> EvalOutcome:
     if request.score_only:
         return EvalOutcome([], len(records))
     start = time.perf_counter()  # the floor of every probe: the labels only, no model (seconds)
-    constant = constant_probe_summary(
-        constant_probe_scores(labels, cfg, scales),
-        cfg, kept if cfg.exclude_quantities else None, weights)
+    constant_scores = constant_probe_scores(labels, cfg, scales)
+    constant = constant_probe_summary(constant_scores, cfg, kept if cfg.exclude_quantities else None, weights)
     say(f"constant probe scored in {time.perf_counter() - start:.1f} s")
+    oracle, oracle_rows = oracle_section(request, manifest_sha, records, kept, say)
     results = {
         "config": cfg.to_dict(),
         **({"eval_preset": request.preset} if request.preset else {}),
@@ -219,10 +223,56 @@ def evaluate_runs(request: EvalRequest) -> EvalOutcome:
         "runs": run_meta,
         **summarise_runs(scored, cfg, QUANTITY_NAMES, weights),
         "constant_probe": {"acc": constant},
+        "quantity_views": quantity_view_results(scored, cfg, scales, kept, spread, constant_scores, oracle_rows),
+        "oracle": oracle,
         **({"selected_ridge_alpha": {run.run_id: {kind: a.tolist() for kind, a in run.scores.alphas.items()}
                                      for run in scored}} if cfg.ridge_alpha_grid else {}),
     }
     return EvalOutcome(publish(results, out), len(records), results)
+
+
+def oracle_section(request: EvalRequest, manifest_sha: str, records: Sequence[Any], kept: Sequence[int],
+                   say: Callable[[str], None]) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """``(results["oracle"], report)``: where the oracle rows come from and why any are missing, and
+    the oracle report (None with ``--no-oracle`` or when the oracle cannot run)."""
+    if not request.oracle:
+        return {"skipped": "--no-oracle", "notes": []}, None
+    note = checked_oracle_config(request.cfg)
+    if note:
+        log.warning("%s", note)
+        return {"skipped": note, "notes": [note]}, None
+    start = time.perf_counter()
+    try:
+        report, cached, notes = oracle_report(request.data, request.out, request.cfg, manifest_sha, records,
+                                              request.progress, say)
+    except UsageError as exc:  # e.g. an unreadable stage-0 file: the methods' evaluation still stands
+        note = f"no oracle rows: {first_line(exc).removeprefix('swarm-eval: error: ')}"
+        log.warning("%s", note)
+        return {"skipped": note, "notes": [note]}, None
+    say(f"oracle rows {'read' if cached else 'computed'} in {time.perf_counter() - start:.1f} s")
+    return {"folder": ORACLE_DIR, "from_cache": cached, "rows": [r for r in report["rows"] if r != "constant"],
+            "stage0": report["stage0"], "notes": notes, "seconds": report.get("seconds")}, report
+
+
+def quantity_view_results(scored: Sequence[ScoredRun], cfg: EvalConfig, scales: np.ndarray, kept: Sequence[int],
+                          spread: dict[str, list], constant: RunScores,
+                          oracle: dict[str, Any] | None) -> dict[str, Any]:
+    """``results["quantity_views"]``: per view (``VIEWS``), the kept quantities' accuracy weights, every
+    run's AUCs, the methods' seed means, the paired effects, the constant probe's and the oracle
+    rows' AUCs, all from the fixed-scale scores already computed."""
+    from physics_server.collective import QUANTITY_NAMES
+
+    names = [QUANTITY_NAMES[i] for i in kept]
+    variance = np.asarray(spread["equal_weighted"])  # [Q_kept]
+    views = {view: view_weights(view, scales[kept], variance, names) for view in VIEWS}
+    out = summarise_views(scored, cfg, views, QUANTITY_NAMES)
+    oracle_scores = None if oracle is None else oracle_view_scores(oracle, cfg, kept, views)
+    for view, weights in views.items():
+        floor = constant_probe_summary(constant, cfg, kept if cfg.exclude_quantities else None, weights)
+        out[view]["constant"] = {group: entry["auc"] for group, entry in floor.items()}
+        out[view]["oracle"] = {} if oracle_scores is None else oracle_scores[view]
+    flat = [n for n, w in zip(names, views["label_variance"]["acc"]) if w == 0.0]
+    return {"primary": cfg.quantity_scaling, "quantity_names": names, "flat_quantities": flat, "views": out}
 
 
 def preset_hint(data_config: Any, cfg: EvalConfig) -> str:

@@ -17,8 +17,9 @@ import scipy.linalg
 
 from training.eval.endpoints import budget_auc, episode_endpoints, task_balanced_mean
 
-VIEWS = ("fixed", "unit", "label_variance")
-FLAT_VARIANCE = 1e-12  # scaled label variance below this: the quantity does not vary
+# One implementation of the views for the oracle and swarm-eval (oracle.py imports them from here).
+from training.eval.quantity_views import FLAT_VARIANCE, VIEWS  # noqa: F401
+from training.eval.quantity_views import accuracy_view_weights as view_weights  # noqa: F401
 
 
 def persistence_errors(table: Any, family: str, scales: np.ndarray, short: bool) -> np.ndarray:
@@ -90,12 +91,6 @@ def scaled_variance(table: Any, family: str, scales: np.ndarray) -> np.ndarray:
         win = table.windows(family, pos)
         parts.append(win.labels[win.active.any(axis=1)])
     return (np.concatenate(parts) / scales).var(axis=0)
-
-
-def view_weights(scales: np.ndarray, variance: np.ndarray) -> dict[str, np.ndarray]:
-    """``view -> [Q]`` factors on the fixed-scale accuracy terms (module docstring)."""
-    lv = np.divide(1.0, variance, out=np.zeros_like(variance), where=variance > FLAT_VARIANCE)
-    return {"fixed": np.ones_like(scales), "unit": scales ** 2, "label_variance": lv}
 
 
 def reduce_errors(per_quantity: np.ndarray, weights: np.ndarray, auc_weights: Sequence[float]) -> dict[str, Any]:

@@ -13,7 +13,8 @@ from training.eval.labels import FAMILY_LABELS, KIND_LABELS, METHOD_LABELS, p_te
 from training.eval.statistics import EXACT_MAX_SEEDS
 
 __all__ = ["FAMILY_LABELS", "KIND_LABELS", "METHOD_LABELS", "p_text", "effect_cell", "effects_table",
-           "curve_table", "constant_table", "quantity_table", "alpha_table", "markdown_report",
+           "curve_table", "constant_table", "quantity_table", "alpha_table", "view_table", "views_section",
+           "markdown_report",
            "REPORT_FILES", "write_reports", "plot_learning_curve", "plot_auc_reduction", "plot_seed_effects"]
 
 
@@ -141,6 +142,56 @@ def alpha_table(results: dict[str, Any], kind: str) -> str:
     return "\n".join(lines)
 
 
+VIEW_TITLES = {"fixed": "fixed scales s_d (the paper's protocol)", "unit": "unit scales (every s_d = 1)",
+               "label_variance": "label-variance scaling (each term divided by its labels' variance)"}
+
+
+def view_table(results: dict[str, Any], view: str) -> str:
+    """Accuracy AUC per family in one quantity view: both methods (seed means) and their paired delta
+    per probe kind, the constant probe and the oracle rows (``results["quantity_views"]``)."""
+    from training.eval.oracle_report import ROW_LABELS
+
+    entry = results["quantity_views"]["views"][view]
+    groups = list(results["config"]["families"]) + ["equal_weighted"]
+    lines = ["| Row | " + " | ".join(FAMILY_LABELS.get(g, g) for g in groups) + " |", "|---|" + "---|" * len(groups)]
+    for kind in ("z", "h"):
+        label = KIND_LABELS[kind].split(" (")[0]
+        for method in ("cs-jepa", "future-recon"):
+            cells = [_num(entry["method_mean"][kind][method][g]) for g in groups]
+            lines.append(f"| {METHOD_LABELS[method]}, {label} | " + " | ".join(cells) + " |")
+        effects = entry["effects"][kind]
+        lines.append(f"| Δ {label} [{_ci_label(results)}] | " + " | ".join(effect_cell(effects[g]) for g in groups) + " |")
+        lines.append(f"| p of Δ {label} | " + " | ".join(p_text(effects[g]["p_value"]) for g in groups) + " |")
+    lines.append("| Constant probe (label mean) | " + " | ".join(_num(entry["constant"][g]) for g in groups) + " |")
+    for row, values in entry["oracle"].items():
+        lines.append(f"| Oracle: {ROW_LABELS.get(row, row)} | " + " | ".join(_num(values[g]) for g in groups) + " |")
+    return "\n".join(lines)
+
+
+def views_section(results: dict[str, Any]) -> list[str]:
+    """The ``Quantity views`` part of ``table.md``: one ``view_table`` per view, the primary first."""
+    views = results["quantity_views"]
+    order = [views["primary"], *(v for v in views["views"] if v != views["primary"])]
+    parts = ["## Quantity views", "",
+             "Accuracy error AUC per family in three weightings of the collective quantities, all from the same "
+             "fixed-scale scores (no model rerun): the fixed scales (the paper's), unit scales and label-variance "
+             "scaling. Methods are seed means; Δ is Future-Recon minus CS-JEPA (positive favours CS-JEPA). "
+             "Beside them the constant probe and the oracle rows: what the dataset allows a probe on the true "
+             "targets (persistence predicts y(t) for y(t+4)).", ""]
+    if views.get("flat_quantities"):
+        parts += [f"Quantities whose labels do not vary weigh 0 under label-variance scaling: "
+                  f"{', '.join(views['flat_quantities'])}.", ""]
+    oracle = results.get("oracle") or {}
+    notes = list(oracle.get("notes") or []) + ([oracle["skipped"]] if oracle.get("skipped") and
+                                                not oracle.get("notes") else [])
+    if notes:
+        parts += [f"Oracle: {'; '.join(notes)}.", ""]
+    for view in order:
+        title = VIEW_TITLES.get(view, view) + (" — primary" if view == views["primary"] else "")
+        parts += [f"### {title}", "", view_table(results, view), ""]
+    return parts
+
+
 def _unshared_note(results: dict[str, Any], kind: str) -> str:
     """The caption's note when ``quantity_table`` leaves the shares out (the delta may be zero)."""
     overall = results["effects"][kind]["acc"]["equal_weighted"]["auc"]
@@ -196,6 +247,8 @@ def markdown_report(results: dict[str, Any]) -> str:
             parts += [f"Ridge alpha chosen per quantity by {results['config']['cv_folds']}-fold cross-validation "
                       f"over each probe's labelled episodes, grouped by episode (grid {grid}; lower median over the "
                       "draws and seeds):", "", alpha_table(results, kind), ""]
+    if results.get("quantity_views"):  # results written before the views existed render as they were
+        parts += views_section(results)
     parts += [f"Dataset manifest sha256: `{results['dataset_manifest_sha256']}`", ""]
     return "\n".join(parts)
 
