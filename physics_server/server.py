@@ -26,8 +26,8 @@ from physics_server.engine_config import EngineConfig
 from physics_server.engine_record import RECORD_FIELDS, EngineRecord, EngineView
 from physics_server.flocking import arena_containment_acceleration
 from physics_server.observation import build_observation
-from physics_server.pointmass_config import PointMassConfig
 from physics_server.tasks import get_task
+from physics_server.worlds import DEFAULT_WORLD, get_world
 
 __all__ = [  # the engine and its helpers, plus the config and record types re-exported from here
     "SwarmEngine", "spread_layout", "nearest_active", "EngineConfig", "EngineRecord", "EngineView",
@@ -41,9 +41,9 @@ Without it rotor drag leaves a ~3 % steady speed lag; 0.1 removes it (to ~1 %) f
 on a set-point step (22 % instead of 17 %, docs/physics.md)."""
 VEL_INTEGRAL_LEASH_M = 0.2
 """Bound of the integrated planar velocity error (m), so a blocked drone does not wind up."""
-LAYOUT_SPACING = PointMassConfig().layout_spacing
-"""Start grid pitch, arena units (0.07 = 0.7 m, the point-mass layout spacing)."""
-N_SENSED = PointMassConfig().n_avoid
+LAYOUT_SPACING = get_world(DEFAULT_WORLD).pointmass.layout_spacing
+"""Start grid pitch, arena units: the default world's point-mass layout spacing (v2: 0.16 = 1.6 m)."""
+N_SENSED = get_world(DEFAULT_WORLD).pointmass.n_avoid
 """Nearest active robots each robot senses for separation (as in the point-mass episodes)."""
 LAYOUT_JITTER = 0.2
 """Uniform start jitter per axis, as a fraction of the pitch (pairs stay >= 0.6 pitch apart)."""

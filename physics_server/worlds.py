@@ -7,8 +7,8 @@ takes its speed scale from it (``EngineConfig.v_ref``), evaluation its scales. S
 
 - ``v1``: the world of the first replication (results/replication/): cruise 0.30 m/s, one regime
   per episode. Its future is almost its present and its labels vary mostly between episodes.
-- ``v2``: cruise 1.5 m/s and two to four regime switches per episode (new gains, often a new
-  heading or target set), chosen by the method-free criteria of docs/world.md; the default.
+- ``v2``: cruise 1.5 m/s, two to four regime switches per episode (a new layout regime's gains)
+  and compact layouts 0.16 apart, chosen by the method-free criteria of docs/worlds.md; the default.
 """
 
 from __future__ import annotations
@@ -62,8 +62,8 @@ V1 = World(
 
 V2 = World(
     name="v2",
-    pointmass=replace(PointMassConfig(), v_ref=0.15, regime_switches=(2, 4), task_switch_prob=0.7),
-    quantity_scales=(0.26, 0.27, 0.13, 0.058, 0.2, 0.2, 0.13, 0.041, 0.11, 0.28),
+    pointmass=replace(PointMassConfig(), v_ref=0.15, regime_switches=(2, 4), layout_spacing=0.16),
+    quantity_scales=(0.28, 0.27, 0.14, 0.063, 0.22, 0.22, 0.15, 0.035, 0.12, 0.29),
     scale_rule="label standard deviation over the frames of the paper train split, 2 significant digits",
 )
 

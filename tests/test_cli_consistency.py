@@ -84,7 +84,7 @@ def test_set_and_aliases_apply_in_command_line_order(capsys):
 
 
 @pytest.mark.parametrize("args, fragment", [
-    (["--set", "warp=9"], "unknown data config key 'warp' (known: seed, tasks, steps, process_noise, splits, "
+    (["--set", "warp=9"], "unknown data config key 'warp' (known: seed, world, tasks, steps, process_noise, splits, "
                           "split.NAME.episodes"),
     (["--set", "split.test.graph=ring"], "--set split.test.graph: unknown split 'test' (known: train,"),
     (["--set", "split.ring.colour=red"], "unknown data config key 'split.ring.colour'"),

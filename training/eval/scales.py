@@ -8,10 +8,11 @@ import numpy as np
 
 
 def fixed_scales(manifest_config: dict[str, Any]) -> np.ndarray:
-    """``[10]`` float64: the scale of each collective quantity for the world that a dataset
-    manifest's ``config`` describes. Every world uses ``physics_server.collective.QUANTITY_SCALES``."""
-    from physics_server.collective import QUANTITY_SCALES
+    """``[10]`` float64: the scale of each collective quantity in the world that a dataset
+    manifest's ``config`` names (``physics_server.worlds``; a config without a world is v1's)."""
+    from physics_server.worlds import get_world
+    from training.data.config import LEGACY_WORLD
 
     if not isinstance(manifest_config, dict):
         raise TypeError(f"fixed_scales needs the manifest's config mapping, got {type(manifest_config).__name__}")
-    return np.array(QUANTITY_SCALES, dtype=np.float64)  # a copy: callers may not edit the shared table
+    return get_world(manifest_config.get("world", LEGACY_WORLD)).scales()  # a fresh copy
