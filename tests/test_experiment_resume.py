@@ -20,11 +20,14 @@ def test_evaluation_is_redone_when_a_run_or_the_config_changed(tmp_path):
     for name in ("table.md", "learning_curve.png", "auc_reduction.png", "seed_effects.png"):
         (eval_dir / name).write_bytes(b"x")
 
-    def write_results(config):
+    def write_results(config, views=True):
         (eval_dir / "results.json").write_text(json.dumps({
             "config": config, "runs": {run.name: {"path": str(run.resolve()),
-                                                  "deploy_sha256": file_sha256(run / "deploy.pt")}}}))
+                                                  "deploy_sha256": file_sha256(run / "deploy.pt")}},
+            **({"quantity_views": {}, "oracle": {}} if views else {})}))
 
+    write_results(preset("smoke").to_dict(), views=False)  # written before the views and oracle rows
+    assert not _eval_up_to_date(eval_dir, [run], "smoke")
     write_results(preset("smoke").to_dict())
     assert _eval_up_to_date(eval_dir, [run], "smoke")
     (run / "deploy.pt").write_bytes(b"retrained")

@@ -99,7 +99,14 @@ def oracle_report(data: str, out: Path, cfg: EvalConfig, manifest_sha: str, reco
         say(f"oracle rows: cached in {folder}")
         return cached, True, notes
     say(f"oracle rows: computing {', '.join(rows)} into {folder}")
-    return run_oracle(data, folder, ocfg, stage0=stage0, rows=rows, progress=progress), False, notes
+    oracle_log = logging.getLogger("training.eval.oracle")  # its per-row timings are progress lines
+    level = oracle_log.level
+    if not progress:
+        oracle_log.setLevel(max(level, logging.WARNING))
+    try:
+        return run_oracle(data, folder, ocfg, stage0=stage0, rows=rows, progress=progress), False, notes
+    finally:
+        oracle_log.setLevel(level)
 
 
 def oracle_view_scores(report: dict[str, Any], cfg: EvalConfig, kept: Sequence[int],
