@@ -52,6 +52,10 @@ def test_smoke_experiment_runs_end_to_end_and_resumes(experiment):
     assert all(len(d["subsets"]["8"]) == 8 for d in results["draws"])
     table = (eval_dir / "table.md").read_text()
     assert "| Equal-weighted |" in table
+    # the three quantity views, and the oracle rows with the experiment's own stage 0 (ROOT/stage0)
+    assert list(results["quantity_views"]["views"]) == ["fixed", "unit", "label_variance"]
+    assert results["oracle"]["rows"] == ["persistence_t4", "paper_R", "paper_Z", "paper_y_t"]
+    assert "## Quantity views" in table and "| Oracle: paper probe on true Z(t+4) |" in table
     for name in ("learning_curve.png", "auc_reduction.png", "seed_effects.png"):
         assert (eval_dir / name).stat().st_size > 5000
     stamps = {p: p.stat().st_mtime_ns for p in root.rglob("*") if p.is_file() and p.name != "timings.jsonl"}
