@@ -76,13 +76,16 @@ def excluded_eval(smoke_data_dir, tmp_path_factory):
     return json.loads((out / "results.json").read_text())
 
 
-def test_reported_scales_follow_the_excluded_quantities(excluded_eval):
+def test_reported_scales_follow_the_excluded_quantities(excluded_eval, smoke_data_dir):
     """results.json lists the scales of exactly the quantities it scores."""
-    from physics_server.collective import QUANTITY_NAMES, QUANTITY_SCALES
+    from physics_server.collective import QUANTITY_NAMES
+    from training.data import open_dataset
+    from training.eval.scales import fixed_scales
 
+    scales = fixed_scales(open_dataset(smoke_data_dir).manifest["config"])  # the dataset's world's
     kept = [i for i, name in enumerate(QUANTITY_NAMES) if name != "cluster_count"]
     assert excluded_eval["quantity_names"] == [QUANTITY_NAMES[i] for i in kept]
-    assert excluded_eval["quantity_scales"] == pytest.approx([float(QUANTITY_SCALES[i]) for i in kept])
+    assert excluded_eval["quantity_scales"] == pytest.approx([float(scales[i]) for i in kept])
     assert len(excluded_eval["label_variance_in_scale_units"]["id_test"]) == len(kept)
     assert "exclude_quantities = cluster_count (paper: none)" in excluded_eval["protocol_deviations"]
 
@@ -97,7 +100,8 @@ def test_label_variance_scaling_reuses_the_cache_and_divides_by_the_reported_var
 
     runs = _untrained_pair(tmp_path, smoke_data_dir)
     common = ["--data", str(smoke_data_dir), "--runs", *runs, "--preset", "smoke", "--no-progress",
-              "--set", "families=id_test,ring"]
+              "--set", "families=id_test,ring",
+              "--set", "exclude_quantities=collision_fraction"]  # no collision in the smoke families: flat
     assert cli_eval.main([*common, "--out", str(tmp_path / "fixed")]) == 0
     shutil.copytree(tmp_path / "fixed" / "cache", tmp_path / "scaled" / "cache")
     assert cli_eval.main([*common, "--out", str(tmp_path / "scaled"), "--set", "quantity_scaling=label_variance"]) == 0

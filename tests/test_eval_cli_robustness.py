@@ -326,8 +326,8 @@ def test_label_variance_uses_only_the_scored_target_frames():
 
 
 def test_reported_label_variance_matches_the_scored_frames_of_the_dataset(cohort):
-    from physics_server.collective import QUANTITY_SCALES
     from training.data import open_dataset
+    from training.eval.scales import fixed_scales
 
     data, _, scored = cohort
     results = json.loads((scored / "results.json").read_text())
@@ -338,20 +338,20 @@ def test_reported_label_variance_matches_the_scored_frames_of_the_dataset(cohort
         ends = np.arange(15, episode.n_steps - 4, 4)  # smoke preset: stride 4; horizons (2, 4)
         ends = ends[np.asarray(episode.active)[ends].any(axis=1)]
         rows.append(np.asarray(episode.labels, dtype=np.float64)[ends + 4])
-    expected = (np.concatenate(rows) / np.asarray(QUANTITY_SCALES)).var(axis=0)
+    expected = (np.concatenate(rows) / fixed_scales(open_dataset(data).manifest["config"])).var(axis=0)
     np.testing.assert_allclose(results["label_variance_in_scale_units"]["id_test"], expected, rtol=1e-12)
 
 
 def test_reported_constant_probe_is_the_label_mean_of_the_recorded_draws(cohort):
     """The constant probe of ``results.json``, re-derived from the dataset files, the recorded draws
     and the smoke protocol (stride 4, windows t = 15 .. T-5, labels of t+4)."""
-    from physics_server.collective import QUANTITY_SCALES
     from training.data import open_dataset
+    from training.eval.scales import fixed_scales
 
     data, _, scored = cohort
     results = json.loads((scored / "results.json").read_text())
     dataset = open_dataset(data)
-    scales = np.asarray(QUANTITY_SCALES)
+    scales = fixed_scales(dataset.manifest["config"])  # the dataset's world's
 
     def scored_windows(episode):
         ends = np.arange(15, episode.n_steps - 4, 4)

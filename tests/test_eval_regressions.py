@@ -74,7 +74,7 @@ def test_table_ci_headers_follow_the_configured_confidence():
 
 
 def test_cached_scores_are_not_reused_after_a_change_of_the_fixed_scales(tmp_path, monkeypatch):
-    import physics_server.collective as collective
+    import training.eval.evaluate_runs as evaluate_module
     from agents import Agent
     from training import cli_data, cli_eval
     from training.data import open_dataset
@@ -103,7 +103,8 @@ def test_cached_scores_are_not_reused_after_a_change_of_the_fixed_scales(tmp_pat
         return results["per_run"]["cs-jepa-seed0"]["z"]["acc"]["equal_weighted"]["auc"]
 
     before = evaluate(tmp_path / "eval")
-    monkeypatch.setattr(collective, "QUANTITY_SCALES", collective.QUANTITY_SCALES * 2.0)
+    world_scales = evaluate_module.fixed_scales
+    monkeypatch.setattr(evaluate_module, "fixed_scales", lambda config: world_scales(config) * 2.0)
     rerun = evaluate(tmp_path / "eval")  # same --out: the cache is consulted
     fresh = evaluate(tmp_path / "eval_fresh")  # no cache
     assert fresh["quantity_scales"] == rerun["quantity_scales"] == [2 * s for s in before["quantity_scales"]]
