@@ -94,7 +94,7 @@ def summarise_runs(runs: Sequence[ScoredRun], cfg: EvalConfig, quantity_names: S
 
     ``quantity_names`` (the scores' Q axis) is needed only when ``cfg.exclude_quantities`` is set;
     the result's ``quantity_names`` are the quantities it averaged over. ``quantity_weights``
-    (``metric -> [Q_kept]``, ``training.eval.endpoints.label_variance_weights``) is needed, and
+    (``metric -> [Q_kept]``, ``training.eval.quantity_views.label_variance_weights``) is needed, and
     only allowed, when ``cfg.quantity_scaling`` is ``label_variance``."""
     from training.eval.statistics import mean_ci, paired_effect
 
