@@ -59,6 +59,7 @@ ARTEFACT_TESTS = {
     "test_eval_reports.py::test_runs_trained_off_the_paper_preset_are_named_in_the_protocol_line",
     "test_eval_run_provenance.py::test_the_committed_replication_runs_still_read",
     "test_stage0_schedule.py::test_the_committed_stage0_is_the_paper_v1_schedule",
+    "test_worlds.py::test_the_committed_v1_cohort_continues_under_the_paper_v1_experiment_preset",
 }
 # Mention results/ without reading committed results: file -> why.
 ARTEFACT_EXEMPT = {

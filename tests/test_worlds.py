@@ -112,3 +112,24 @@ def test_the_crazyflie_engine_reads_the_default_worlds_units():
         np.testing.assert_allclose(step, np.tile(DT * cfg.v_ref * v, (3, 1)), rtol=0.1)
     finally:
         eng.close()
+
+
+def test_the_committed_v1_cohort_continues_under_the_paper_v1_experiment_preset(tmp_path):
+    # What COMMANDS.md says: copy stage0/ into a root, regenerate the data, rerun with --preset paper-v1.
+    import shutil
+    from pathlib import Path
+
+    from swarm_common.cli import UsageError
+    from training.label_efficiency import _check_settings, _infer_settings
+    committed = Path(__file__).resolve().parents[1] / "results" / "replication"
+    root = tmp_path / "replication"
+    shutil.copytree(committed / "stage0", root / "stage0")
+    (root / "data").mkdir()
+    shutil.copy(committed / "data_manifest.json", root / "data" / "manifest.json")
+    assert _infer_settings(root) == {"data_seed": 0, "preset": "paper-v1", "stage0_seed": 0,
+                                     "stage0_preset": "paper-v1"}
+    settings = {"experiment": "label-efficiency", "preset": "paper", "data_seed": 0, "stage0_seed": 0,
+                "stage0_overrides": {}, "stage1_overrides": {}}
+    with pytest.raises(UsageError, match="made with --preset paper-v1, not --preset paper"):
+        _check_settings(root, settings, [0])
+    _check_settings(root, {**settings, "preset": "paper-v1"}, [0])

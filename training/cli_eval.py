@@ -45,8 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, help="dataset folder (swarm-data --out)")
     p.add_argument("--runs", required=True, nargs="+", help="stage-1 run folders of both methods")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--preset", choices=("paper", "smoke"), default="paper",
-                   help="eval preset (smoke for a swarm-data --preset smoke dataset)")
+    p.add_argument("--preset", choices=("paper", "paper-v1", "smoke"), default="paper",
+                   help="eval preset (paper-v1 is paper's protocol; smoke for a swarm-data --preset smoke dataset)")
     add_set_option(p, what="an eval config field (lists comma-separated; an unknown key lists them all)",
                    example="budgets=2,4,8")
     add_alias(p, "--stride", key="window_stride", type=int, metavar="S", help="evaluate every S-th window")

@@ -1,6 +1,6 @@
 """``swarm-experiment``: the whole label-efficiency replication, resumable.
 
-    swarm-experiment label-efficiency --seeds K --preset paper|smoke --out ROOT
+    swarm-experiment label-efficiency --seeds K --preset paper|paper-v1|smoke --out ROOT
                      [--seed-offset S] [--stage0-seed S0] [--data-seed D] [--jobs J] [--no-progress]
                      [--set stage0.KEY=VALUE ...] [--set stage1.KEY=VALUE ...] [-v | -q]
 
@@ -41,7 +41,8 @@ def build_parser() -> argparse.ArgumentParser:
     le = sub.add_parser("label-efficiency", help="data -> stage 0 -> stage 1 (both methods) -> eval")
     le.add_argument("--seeds", type=int, required=True, help="number of stage-1 outer seeds K")
     le.add_argument("--seed-offset", type=int, default=0, help="first stage-1 seed (seeds offset..offset+K-1)")
-    le.add_argument("--preset", choices=("paper", "smoke"), default="paper", help="preset of every step")
+    le.add_argument("--preset", choices=("paper", "paper-v1", "smoke"), default="paper",
+                    help="preset of every step (paper-v1: world v1's data and 3-epoch stage 0, the committed cohort)")
     le.add_argument("--out", required=True, help="experiment root folder")
     le.add_argument("--stage0-seed", type=int, default=0, help="seed of the shared stage-0 encoder")
     le.add_argument("--data-seed", type=int, default=0, help="dataset base seed")

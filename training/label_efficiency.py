@@ -104,20 +104,19 @@ def _infer_settings(root: Path) -> dict:
     """What the artefacts of a ROOT without ``experiment.json`` (made before it existed) say about
     the locked settings; a setting they do not reveal is left out."""
     from training.config import config_to_dict, preset as train_preset
-    from training.data.config import preset as data_preset
+    from training.data.config import preset_of
 
     found: dict = {}
     data_cfg = _read_config(root / "data" / "manifest.json")
     if isinstance(data_cfg, dict) and isinstance(data_cfg.get("seed"), int):
         found["data_seed"] = data_cfg["seed"]
-        for name in ("paper", "smoke"):
-            if {**data_preset(name).to_dict(), "seed": data_cfg["seed"]} == data_cfg:
-                found["preset"] = name
+        if (name := preset_of(data_cfg)) is not None:
+            found["preset"] = name
     stage0_cfg = _read_config(root / "stage0" / "stage0_config.json")
     if isinstance(stage0_cfg, dict) and isinstance(stage0_cfg.get("seed"), int):
         found["stage0_seed"] = stage0_cfg["seed"]
         # Older checkpoints may lack newer fields: compare the fields both know.
-        for name in ("paper", "smoke"):
+        for name in ("paper", "paper-v1", "smoke"):
             expected = config_to_dict(train_preset(name, "stage0"))
             if all(expected[k] == v for k, v in stage0_cfg.items() if k in expected and k != "seed"):
                 found.setdefault("stage0_preset", name)

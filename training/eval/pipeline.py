@@ -219,12 +219,13 @@ def _setting(value: Any) -> str:
 
 
 def preset(name: str) -> EvalConfig:
-    """``paper`` (defaults) or ``smoke`` (12-episode smoke pool: budgets 2/4/8, 3 draws, stride 4)."""
-    if name == "paper":
+    """``paper`` (defaults; ``paper-v1``, the protocol for world v1's data, is the same) or ``smoke``
+    (12-episode smoke pool: budgets 2/4/8, 3 draws, stride 4)."""
+    if name in ("paper", "paper-v1"):
         return EvalConfig()
     if name == "smoke":
         return EvalConfig(budgets=(2, 4, 8), n_draws=3, window_stride=4, n_bootstrap=2000)
-    raise EvalConfigError(f"unknown eval preset {name!r} (choose from paper, smoke)")
+    raise EvalConfigError(f"unknown eval preset {name!r} (choose from paper, paper-v1, smoke)")
 
 
 class WindowPredictionsLike(Protocol):
