@@ -47,8 +47,11 @@ def stage0_lines(data: dict[str, Any], source: Path) -> list[str]:
     log = data.get("log") if isinstance(data.get("log"), list) else []
     kept = data.get("epoch")
     criteria = data.get("criteria") or {**_logged_record(source, kept), **(data.get("collapse") or {})}
-    stopping = data.get("stopping") or {"reason": "max_epochs (fixed schedule)", "epochs_run": (kept or 0) + 1,
-                                        "best_epoch": None}
+    # No stopping record: a stage0_best.pt of an unfinished run (it has criteria), or a file from
+    # before early stopping (a fixed schedule, the last epoch kept).
+    stopping = data.get("stopping") or (
+        {"reason": "not yet (best epoch so far of an unfinished run)", "epochs_run": (kept or 0) + 1, "best_epoch": None}
+        if "criteria" in data else {"reason": "max_epochs (fixed schedule)", "epochs_run": (kept or 0) + 1, "best_epoch": None})
     latent = (data.get("agent_config") or {}).get("latent", "?")
     lines = [
         f"schedule: {_schedule(cfg)}",
