@@ -16,7 +16,7 @@ FAMILIES = ("model_selection", "id_test", "ring", "mutual_knn", "size_ood")
 
 
 def _passes(criteria: dict, key: str) -> str:
-    marks = [criteria[f][key]["pass"] for f in FAMILIES if key in criteria.get(f, {})]
+    marks = [criteria[f][key]["pass"] for f in FAMILIES if (criteria.get(f, {}).get(key) or {}).get("pass") is not None]
     return f"{sum(bool(m) for m in marks)}/{len(marks)}" if marks else "-"
 
 
@@ -25,7 +25,7 @@ def row(name: str, folder: Path) -> str:
     crit = report["criteria"]
     eq = crit["equal_weighted"]
     c1 = lambda k: (f"{eq[k]['auc_ratio']:.2f}x, {eq[k]['quantities_beaten']} q [{_passes(crit, k)}]"
-                    if k in eq and eq[k].get("auc_ratio") is not None else "-")
+                    if (eq.get(k) or {}).get("auc_ratio") is not None else "-")
     b = eq["C1b_R"]["by_budget"]
     c1b = " / ".join(f"{b[k]['probe'] / b[k]['constant']:.1f}x" for k in sorted(b, key=int))
     c2 = min(crit[f]["C2"]["quantities_within"] for f in FAMILIES)
