@@ -47,6 +47,22 @@ def _run(smoke_data_dir, out, **changes):
     return cfg, train_stage0(cfg, open_dataset(smoke_data_dir), out, progress=False)
 
 
+def _run_killed_at(monkeypatch, at: tuple[int, int], data, out, **changes) -> None:
+    """Start a stage-0 run that dies at (epoch, batch), as SWARM_TRAIN_KILL_AT=E:B does, without a process."""
+    import training.checkpointing as checkpointing
+
+    class Killed(Exception):
+        pass
+
+    def kill(kill_at, epoch, batch):
+        if (epoch, batch) == at:
+            raise Killed
+
+    with monkeypatch.context() as patch:
+        patch.setattr(checkpointing, "maybe_kill", kill)
+        with pytest.raises(Killed):
+            _run(data, out, **changes)
+
 def _log(run) -> list[dict]:
     return [{k: v for k, v in json.loads(line).items() if k != "seconds"}
             for line in (run / "stage0_log.jsonl").read_text().splitlines()]
@@ -59,8 +75,6 @@ _PLATEAU = dict(epochs=8, patience=2, min_delta=0.5)
 def test_a_killed_run_resumes_to_the_uninterrupted_result(smoke_data_dir, tmp_path, monkeypatch):
     """Killed inside the epoch that ends the plateau, the rerun restores the patience state from
     its log, trains that epoch, stops there and keeps the same best epoch, bitwise."""
-    import training.checkpointing as checkpointing
-
     _, straight = _run(smoke_data_dir, tmp_path / "straight", **_PLATEAU)
     records = _log(straight.run_dir)
     assert len(records) == 3 and straight.epochs_run == 3
@@ -70,17 +84,7 @@ def test_a_killed_run_resumes_to_the_uninterrupted_result(smoke_data_dir, tmp_pa
                                  "keep_epoch": "best", "best_epoch": best}
     assert saved["epoch"] == best and saved["criteria"]["selection_loss"] == records[best]["selection_loss"]
 
-    class Killed(Exception):
-        pass
-
-    def kill(kill_at, epoch, batch):  # what SWARM_TRAIN_KILL_AT=2:1 does, without a process
-        if (epoch, batch) == (2, 1):
-            raise Killed
-
-    with monkeypatch.context() as patch:
-        patch.setattr(checkpointing, "maybe_kill", kill)
-        with pytest.raises(Killed):
-            _run(smoke_data_dir, tmp_path / "killed", **_PLATEAU)
+    _run_killed_at(monkeypatch, (2, 1), smoke_data_dir, tmp_path / "killed", **_PLATEAU)
     assert not (tmp_path / "killed" / "stage0.pt").exists() and len(_log(tmp_path / "killed")) == 2
     _, resumed = _run(smoke_data_dir, tmp_path / "killed", **_PLATEAU)
     assert resumed.epochs_run == 1 and _log(resumed.run_dir) == records
@@ -166,22 +170,11 @@ def test_the_committed_stage0_is_the_paper_v1_schedule(capsys):
 
 
 def test_a_resume_file_from_before_the_schedule_fields_resumes_as_paper_v1(smoke_data_dir, tmp_path, monkeypatch):
-    import training.checkpointing as checkpointing
     from training.config import Stage0Config
 
     v1 = dict(epochs=2, patience=0, keep_epoch="last")
 
-    class Killed(Exception):
-        pass
-
-    def kill(kill_at, epoch, batch):
-        if (epoch, batch) == (1, 1):
-            raise Killed
-
-    with monkeypatch.context() as patch:
-        patch.setattr(checkpointing, "maybe_kill", kill)
-        with pytest.raises(Killed):
-            _run(smoke_data_dir, tmp_path / "old", **v1)
+    _run_killed_at(monkeypatch, (1, 1), smoke_data_dir, tmp_path / "old", **v1)
     resume_path = tmp_path / "old" / "stage0_last.pt"
     resume = torch.load(resume_path, weights_only=False)
     assert "selection" not in resume  # keep_epoch "last" keeps no selection state, as before
