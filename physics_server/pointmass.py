@@ -5,15 +5,16 @@ Dynamics per model step (dt = 0.1 s), for every active robot, in the normalised 
     a    = flocking_acceleration(neighbours from the communication graph, separation from the
            n_avoid nearest sensed robots, task vector, episode gains) + wall containment
     v'   = clip_norm(v + dt a + kick + process_noise * xi,  V_MAX),   xi ~ N(0, I)
-    p'   = p + dt V_REF v',   then clipped to [0, 1]^2 (the outward velocity component is zeroed)
+    p'   = p + dt v_ref v',   then clipped to [0, 1]^2 (the outward velocity component is zeroed)
 
 Inactive robots are frozen (v = 0), have no edges, are not sensed and are excluded from labels.
 Frame t of an episode stores the state before step t; labels[t] = collective_state(frame t).
 Randomised per episode (all from the caller's Generator, episode after episode; or one Generator
 per episode with ``simulate_episodes``): initial layout (flock / mill / split / scatter) with its
 gain scales, gains (uniform in the configured ranges, or exactly nominal with nominal_gain_prob),
-task gain (task's range), targets, the small-world graph, robot dropouts (and rejoins) and
-velocity kicks to a random subset of robots. See docs/world.md.
+task gain (task's range), targets, the small-world graph, robot dropouts (and rejoins),
+velocity kicks to a random subset of robots and within-episode regime switches (the world's
+``regime_switches``). Positions advance by dt * cfg.v_ref * v. See docs/world.md.
 
 This module holds the episode batch and the simulator loop; the configuration is in
 ``pointmass_config``, the per-episode draws in ``pointmass_draws`` and the model step (reference
