@@ -16,10 +16,10 @@ Frames are a seeded sample, so the figure is cheap and repeatable.
 from __future__ import annotations
 
 import numpy as np
-import scipy.linalg
 import torch
 from torch import nn
 
+from training.eval.probes import RidgeStats, fit_ridge
 from training.tokenizer import N_TOKENS, tokenize
 from training.windows import WindowSet
 
@@ -61,16 +61,12 @@ def selection_tokens(encoder: nn.Module, windows: WindowSet, frames: int = FRAME
 
 def _ridge_r2(x_fit: np.ndarray, y_fit: np.ndarray, x_score: np.ndarray, y_score: np.ndarray,
               alpha: float) -> float | None:
-    """Pooled R^2 on the score half of ridge y ~ x fitted on the fit half (None if undefined)."""
+    """Pooled R^2 on the score half of the evaluation's ridge probe (``training.eval.probes``:
+    standardised features, unpenalised intercept) fitted on the fit half (None if undefined)."""
     if len(x_fit) < 2 or len(x_score) < 2:
         return None
-    mean, std = x_fit.mean(axis=0), x_fit.std(axis=0)
-    std[std == 0] = 1.0
-    fit, score = (x_fit - mean) / std, (x_score - mean) / std  # [F, P]
-    y_mean = y_fit.mean(axis=0)  # [K]
-    weights = scipy.linalg.solve(fit.T @ fit + alpha * np.eye(fit.shape[1]), fit.T @ (y_fit - y_mean),
-                                 assume_a="pos")  # [P, K]
-    residual = y_score - (score @ weights + y_mean)
+    probe = fit_ridge(RidgeStats.from_rows(x_fit, y_fit), alpha)
+    residual = y_score - probe.predict(x_score)  # [S, K]
     total = ((y_score - y_score.mean(axis=0)) ** 2).sum()
     return float(1.0 - (residual ** 2).sum() / total) if total > 0 else None
 
