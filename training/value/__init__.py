@@ -1,0 +1,1 @@
+"""The action-conditioned value study: conditioning on branches, ridge readout, endpoints, report."""
