@@ -8,6 +8,11 @@ The family is two segments of S / 2 steps, each at one of five levels: 25 plans,
 among them.
 
 The score adds the plan's known costs to u: s(a) = u(a) - 0.01 mean_tau(alpha_tau^2) - 0.02 |alpha_1|.
+
+A branch (``simulate_branches``) is one plan rolled out for S steps from the exact simulator state
+at a context frame of an episode, with that episode's own draws (noise, kicks, drop-outs, graph,
+regime schedule): the branches of one context share common random numbers and differ only by the
+plan, and the zero plan's branch is the episode itself. See docs/branches.md.
 """
 
 from __future__ import annotations
@@ -16,6 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from physics_server.collective import collective_state, utility
+from physics_server.pointmass import EpisodeBatch, PointMassConfig, draw_rows, run_rows
 from swarm_common.strict_keys import checked_fields
 
 # Law gains in the simulator's packed order (physics_server.pointmass_step.pack_gains).
@@ -25,6 +32,9 @@ EFFORT_COST = 0.01
 """Weight of mean_tau(alpha_tau^2) in the score."""
 FIRST_ACTION_COST = 0.02
 """Weight of |alpha_1| in the score."""
+HISTORY_FRAMES = 16
+"""Frames of history a robot has seen at a context frame (the model's window): the first usable
+context frame is HISTORY_FRAMES - 1."""
 
 
 @dataclass(frozen=True)
@@ -100,3 +110,80 @@ def plan_costs(alphas: np.ndarray) -> np.ndarray:
 def plan_scores(utility: np.ndarray, alphas: np.ndarray) -> np.ndarray:
     """s(a) = u(a) - plan_costs(a): utility [..., P], alphas [P, S] (or [..., P, S]) -> [..., P]."""
     return np.asarray(utility, dtype=np.float64) - plan_costs(alphas)
+
+
+@dataclass
+class Branches:
+    """Every plan's branch at each context frame of one episode: C contexts, P plans, S steps.
+
+    Frames are stored as in EpisodeBatch (frame t = the state before step t): branch step s holds
+    frame t_c + 1 + s, the state after the plan's first s + 1 steps.
+    """
+
+    context_frames: np.ndarray  # [C] int64, t_c: the last frame a robot has observed
+    alphas: np.ndarray          # [P, S] float64, PlanFamily.alphas()
+    positions: np.ndarray       # [C, P, S, N, 2] float32
+    velocities: np.ndarray      # [C, P, S, N, 2] float32
+    task_vectors: np.ndarray    # [C, P, S, N, 2] float32 (0 for inactive robots)
+    active: np.ndarray          # [C, P, S, N] bool
+    adjacency: np.ndarray       # [C, P, S, N, N] bool
+    labels: np.ndarray          # [C, P, S, 10] float32, collective_state of each branch frame
+    utility: np.ndarray         # [C, P] float64, utility of the last frame t_c + S
+    score: np.ndarray           # [C, P] float64, plan_scores(utility, alphas)
+
+
+def check_context_frames(context_frames, *, steps: int, horizon: int,
+                         context: int = HISTORY_FRAMES) -> np.ndarray:
+    """The context frames as int64 [C]; ValueError (one line) unless each t_c satisfies
+    context - 1 <= t_c <= steps - 1 - horizon (a full history before, a full plan after)."""
+    frames = np.asarray(context_frames)
+    if frames.ndim != 1 or frames.size == 0 or not np.issubdtype(frames.dtype, np.integer):
+        raise ValueError(f"context_frames must be a non-empty 1-D array of integers, got {context_frames!r}")
+    lo, hi = context - 1, steps - 1 - horizon
+    bad = frames[(frames < lo) | (frames > hi)]
+    if bad.size:
+        raise ValueError(f"context frame {int(bad[0])} does not fit: need {lo} <= t_c <= {hi} "
+                         f"({context} frames of history, {horizon}-step plans, {steps}-frame episodes)")
+    return frames.astype(np.int64)
+
+
+def simulate_branches(cfg: PointMassConfig, *, task: str, n_robots: int, graph: str,
+                      rng: np.random.Generator, context_frames, family: PlanFamily,
+                      context: int = HISTORY_FRAMES) -> tuple[EpisodeBatch, Branches]:
+    """One episode (exactly ``simulate(cfg, ..., n_episodes=1, rng=rng)``) and its branches.
+
+    At each context frame t_c, all P plans run as one batch of P rows from the episode's exact
+    float64 state before step t_c, with the episode's draws, the law gains of frames
+    t_c .. t_c + S - 1 multiplied by ``plan_law_multipliers``.
+    """
+    horizon = family.horizon
+    frames = check_context_frames(context_frames, steps=cfg.steps, horizon=horizon, context=context)
+    rows = draw_rows(cfg, task=task, n_robots=n_robots, graph=graph, rngs=[rng])
+    run = run_rows(rows, rows.initial_state(), 0, cfg.steps, rows.law_schedule,
+                   snapshot_frames=tuple(int(t) for t in frames))
+    base = rows.episode_batch(run)
+    alphas = family.alphas()  # [P, S]
+    n_plans, n_ctx, n = len(alphas), len(frames), n_robots
+    plan_rows = rows.repeat(0, n_plans)  # P rows with the episode's draws
+    multipliers = plan_law_multipliers(alphas).transpose(1, 2, 0)[..., None]  # [S, 5, P, 1]
+    state = np.empty((n_ctx, n_plans, horizon, n, 4), dtype=np.float32)
+    task_vectors = np.empty((n_ctx, n_plans, horizon, n, 2), dtype=np.float32)
+    active = np.empty((n_ctx, n_plans, horizon, n), dtype=bool)
+    adjacency = np.empty((n_ctx, n_plans, horizon, n, n), dtype=bool)
+    for c, t_c in enumerate(int(t) for t in frames):
+        law = plan_rows.law_schedule.copy()  # [T, 5, P, 1]
+        law[t_c:t_c + horizon] *= multipliers
+        start = np.ascontiguousarray(np.repeat(run.snapshots[t_c], n_plans, axis=1))  # [4, P, N]
+        branch = run_rows(plan_rows, start, t_c, t_c + horizon + 1, law)  # frames t_c .. t_c + S
+        after = slice(t_c + 1, t_c + horizon + 1)
+        state[c], task_vectors[c] = branch.state[:, 1:], branch.task_vectors[:, 1:]
+        active[c] = plan_rows.active[:, after]
+        adjacency[c] = (branch.adjacency[:, 1:] if branch.adjacency is not None
+                        else plan_rows.static_adjacency(after))
+    positions, velocities = np.ascontiguousarray(state[..., :2]), np.ascontiguousarray(state[..., 2:])
+    labels = collective_state(positions, velocities, active, task_vectors, task)  # [C, P, S, 10]
+    last_utility = utility(labels[:, :, -1].astype(np.float64))  # [C, P]
+    return base, Branches(context_frames=frames, alphas=alphas, positions=positions,
+                          velocities=velocities, task_vectors=task_vectors, active=active,
+                          adjacency=adjacency, labels=labels, utility=last_utility,
+                          score=plan_scores(last_utility, alphas))
