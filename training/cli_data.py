@@ -80,7 +80,8 @@ def _flag(split: str) -> str:
 def build_parser() -> argparse.ArgumentParser:
     """The swarm-data argument parser: ``--set`` for every DataConfig field, the explicit flags as
     its aliases (both collect ``Assignment`` s in ``args.overrides``)."""
-    p = OneLineParser(prog=PROG, description="Generate a CS-JEPA swarm dataset family (atomic write).")
+    p = OneLineParser(prog=PROG, description="Generate a CS-JEPA swarm dataset family (atomic write). "
+                      "`swarm-data branches --help`: the counterfactual-branch dataset.")
     p.add_argument("--preset", choices=sorted(PRESETS), default="paper", help="base config")
     p.add_argument("--out", metavar="DIR", help="output folder (refused if it exists, unless --force; "
                    "required unless --dry-run; default: none)")
@@ -161,7 +162,13 @@ def _print_plan(cfg: DataConfig) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of `swarm-data`; returns the process exit code (2 for user errors)."""
+    """Entry point of `swarm-data`; returns the process exit code (2 for user errors).
+    ``swarm-data branches ...`` is training.cli_branches (a counterfactual-branch dataset)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["branches"]:
+        from training.cli_branches import main as branches_main
+
+        return branches_main(argv[1:])
     parser = build_parser()
     try:
         args = parser.parse_args(argv)

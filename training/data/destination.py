@@ -15,6 +15,7 @@ import shutil
 import socket
 import tempfile
 from pathlib import Path
+from typing import Callable
 
 from swarm_common.atomic import fsync_folder
 from training.data.manifest import EPISODE_FIELDS, FORMAT_NAME, MANIFEST_NAME
@@ -24,9 +25,12 @@ class DestinationError(Exception):
     """The output folder cannot be used (exists without force, is a file, is not a dataset)."""
 
 
-def check_destination(out: Path, force: bool) -> None:
+def check_destination(out: Path, force: bool, own_files: Callable[[Path], set[str] | None] | None = None) -> None:
     """DestinationError unless `out` is absent, or force is set and it is empty or holds only a
-    dataset's own files (its manifest.json and the group files that manifest lists)."""
+    dataset's own files (its manifest.json and the group files that manifest lists).
+
+    own_files(manifest path) lists those files, or None if it is not a dataset of the writer's
+    format; default: swarm-data's (another format, e.g. the branch datasets, passes its own)."""
     if not out.exists() and not out.is_symlink():
         return
     if not out.is_dir() or out.is_symlink():
@@ -36,7 +40,7 @@ def check_destination(out: Path, force: bool) -> None:
     try:
         if not any(out.iterdir()):
             return
-        listed = _listed_files(out / MANIFEST_NAME)
+        listed = (own_files or _listed_files)(out / MANIFEST_NAME)
         if listed is None:
             raise DestinationError(f"refusing to replace {out}: it is not empty and not a swarm-data dataset")
         foreign = _foreign_entries(out, listed)
@@ -146,9 +150,10 @@ def remove_stale_temporaries(out: str | os.PathLike) -> list[Path]:
     return removed
 
 
-def publish(tmp: Path, out: Path, force: bool) -> None:
+def publish(tmp: Path, out: Path, force: bool,
+            own_files: Callable[[Path], set[str] | None] | None = None) -> None:
     """Publish the complete folder `tmp` as `out`, replacing an old `out` only when forced."""
-    check_destination(out, force)  # it may have appeared while we were generating
+    check_destination(out, force, own_files)  # it may have appeared while we were generating
     if not out.exists():
         os.rename(tmp, out)  # fails (instead of merging) if someone created `out` meanwhile
         fsync_folder(out.parent)
