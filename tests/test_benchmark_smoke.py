@@ -68,3 +68,11 @@ def test_train_profile_sees_the_shard_gemms(capsys):
     line = re.search(r"one 128-window shard on one thread: GEMM-family ops are ([0-9.]+)%", capsys.readouterr().out)
     assert line is not None and abs(float(line.group(1)) / 100 - share) < 1e-3
     assert all(p.grad is None for p in model.parameters())  # leaves the model as it found it
+
+
+def test_branches_benchmark_prints_both_rates_and_their_ratio():
+    out = subprocess.run([sys.executable, str(BENCHMARKS / "bench_branches.py"), "--quick"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    line = re.search(r"N=  8 .* ([0-9,]+) robot-steps/s; plain .* ([0-9,]+) robot-steps/s; ratio ([0-9.]+)", out.stdout)
+    assert line is not None and float(line.group(3)) > 0, out.stdout
