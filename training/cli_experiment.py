@@ -37,7 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
     """The ``swarm-experiment`` argument parser."""
     p = OneLineParser(prog=PROG, description="end-to-end experiments")
     sub = p.add_subparsers(dest="command", required=True, parser_class=OneLineParser, metavar="EXPERIMENT",
-                           help="the experiment to run (label-efficiency; it has its own --help)")
+                           help="the experiment to run (label-efficiency, value; each has its own --help)")
     le = sub.add_parser("label-efficiency", help="data -> stage 0 -> stage 1 (both methods) -> eval")
     le.add_argument("--seeds", type=int, required=True, help="number of stage-1 outer seeds K")
     le.add_argument("--seed-offset", type=int, default=0, help="first stage-1 seed (seeds offset..offset+K-1)")
@@ -57,6 +57,19 @@ def build_parser() -> argparse.ArgumentParser:
                   shown=f"{stage}.KEY=VALUE", default_text="none",
                   help=f"override a {stage} config field of the experiment's {stage} training (repeatable)")
     add_verbosity_flags(le)
+    va = sub.add_parser("value", help="action-conditioned value estimation on counterfactual branches (Table IV)")
+    va.add_argument("--seeds", type=int, required=True, help="number of outer seeds (both methods each; >= 2)")
+    va.add_argument("--seed-offset", type=int, default=0, help="first outer seed")
+    va.add_argument("--preset", choices=("paper", "paper-v1", "smoke"), default="paper",
+                    help="branches and conditioning preset; must match the cohort's world (paper-v1 for world v1)")
+    va.add_argument("--out", required=True, help="experiment root folder")
+    va.add_argument("--cohort", default=None,
+                    help="an existing label-efficiency root with stage0/ and runs/<method>-seed<S>/deploy.pt "
+                         "(default: train one in OUT/cohort)")
+    va.add_argument("--no-progress", action="store_true", help="no progress bars from the steps")
+    add_set_option(va, what="a field of every run's value config (epochs, batch_size, lr, ridge_alpha, ...)",
+                   example="epochs=10")
+    add_verbosity_flags(va)
     return p
 
 
@@ -79,6 +92,8 @@ def stage_overrides(args: argparse.Namespace) -> dict[str, list[str]]:
 def run(argv: Sequence[str] | None) -> int:
     """Parse ``argv`` and run the chosen experiment."""
     args = build_parser().parse_args(argv)
+    if args.command == "value":
+        return _run_value(args)
     with configure_logging(PROG, args, ("training",)):
         sets = stage_overrides(args)
         request = LabelEfficiencyRequest(
@@ -89,6 +104,18 @@ def run(argv: Sequence[str] | None) -> int:
             step_flags=tuple(verbosity_flags(args)))
         log.debug("experiment request: %s", request)
         return label_efficiency(request, log.info)
+
+
+def _run_value(args: argparse.Namespace) -> int:
+    from training.value.experiment import ValueRequest, value_experiment
+
+    with configure_logging(PROG, args, ("training",)):
+        request = ValueRequest(
+            seeds=args.seeds, out=args.out, preset=args.preset, seed_offset=args.seed_offset, cohort=args.cohort,
+            value_set=tuple(f"{item.key}={item.value}" for item in args.overrides),
+            progress=not args.no_progress and verbosity(args) <= logging.INFO, step_flags=tuple(verbosity_flags(args)))
+        log.debug("experiment request: %s", request)
+        return value_experiment(request, log.info)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -54,6 +54,7 @@ class LabelEfficiencyRequest:
     stage0_set: tuple[str, ...] = ()  # KEY=VALUE overrides of the stage-0 config
     stage1_set: tuple[str, ...] = ()  # KEY=VALUE overrides of every stage-1 config
     step_flags: tuple[str, ...] = ()  # -v / -q, handed on to every step
+    evaluate: bool = True  # False: stop after stage 1 (an experiment that only needs the trained runs)
 
 
 def run_dir(root: Path, method: str, seed: int) -> Path:
@@ -335,6 +336,9 @@ def label_efficiency(args: LabelEfficiencyRequest, say: Callable[[str], None]) -
     if args.jobs > 1:
         for row in _train_in_parallel(training, args.jobs, say, log):
             log(row)
+    if not args.evaluate:
+        say(f"[{total}/{total}] evaluation: not requested, skipped")
+        return 0
     if _eval_up_to_date(eval_dir, runs, args.preset):
         say(f"[{total}/{total}] evaluation: up to date, skipped")
     else:
