@@ -16,6 +16,7 @@ from swarm_common.atomic import atomic_write
 from swarm_common.one_line import one_line
 
 DEPLOY_KIND = "deploy"
+PLANNER_KIND = "planner"  # agent + plan encoder + plan head (agents.planner)
 DEPLOY_FORMAT_VERSION = 1
 _DEPLOY_KEYS = {"kind", "format_version", "agent_config", "state_dict", "meta"}
 # Bounds on what a checkpoint's agent_config may declare: far above the paper's widths (10..128)
@@ -47,7 +48,8 @@ class CheckpointError(Exception):
 
 def describe_kind(kind: object) -> str:
     """What a checkpoint of ``kind`` is, for an error line ("a stage-1 resume checkpoint (kind 'stage1-epoch')")."""
-    known = {DEPLOY_KIND: "a deploy checkpoint", **TRAINING_KINDS}
+    known = {DEPLOY_KIND: "a deploy checkpoint", PLANNER_KIND: "a planner checkpoint (agent + plan head)",
+             **TRAINING_KINDS}
     return f"{known[kind]} (kind {kind!r})" if kind in known else f"a checkpoint of kind {kind!r}"
 
 
@@ -103,17 +105,23 @@ def peek_kind(path: str | os.PathLike) -> object:
     return data.get("kind") if type(data) is dict else None
 
 
-def _not_a_deploy_checkpoint(source: Path, kind: object) -> CheckpointError:
+def _not_a_deploy_checkpoint(source: Path, kind: object, wanted: str = DEPLOY_KIND) -> CheckpointError:
     """The error for a training checkpoint given where a deploy checkpoint belongs."""
-    if str(kind).startswith("stage1"):
+    if wanted == PLANNER_KIND:
+        return CheckpointError(f"{source} is {describe_kind(kind)}, not a planner checkpoint: make one with "
+                               f"swarm-train planner (it writes OUT/planner.pt)")
+    if kind == PLANNER_KIND:
+        instead = "give it to swarm-run --agent, or pass the deploy.pt of a stage-1 run"
+    elif str(kind).startswith("stage1"):
         instead = f"pass {source.parent / 'deploy.pt'}"
     else:
         instead = "pass the deploy.pt of a stage-1 run (swarm-train stage1 writes RUN/deploy.pt)"
     return CheckpointError(f"{source} is {describe_kind(kind)}, not a deploy checkpoint: {instead}")
 
 
-def save_deploy(path: str | os.PathLike, agent_config: dict, state_dict: dict[str, torch.Tensor], meta: dict) -> None:
-    """Write ``{"kind": "deploy", "format_version": 1, agent_config, state_dict, meta}`` atomically.
+def save_deploy(path: str | os.PathLike, agent_config: dict, state_dict: dict[str, torch.Tensor], meta: dict,
+                kind: str = DEPLOY_KIND) -> None:
+    """Write ``{"kind": kind, "format_version": 1, agent_config, state_dict, meta}`` atomically.
 
     The payload goes to a temporary file in the destination folder and is renamed over ``path``,
     so a reader never sees a half-written checkpoint.
@@ -125,7 +133,7 @@ def save_deploy(path: str | os.PathLike, agent_config: dict, state_dict: dict[st
     except (TypeError, ValueError) as exc:
         raise TypeError(f"meta must hold plain JSON values (str, int, float, bool, None, list, dict): {exc}") from None
     payload = {
-        "kind": DEPLOY_KIND,
+        "kind": kind,
         "format_version": DEPLOY_FORMAT_VERSION,
         "agent_config": dict(agent_config),
         "state_dict": {name: tensor.detach().cpu().clone() for name, tensor in state_dict.items()},
@@ -134,8 +142,8 @@ def save_deploy(path: str | os.PathLike, agent_config: dict, state_dict: dict[st
     atomic_write(path, lambda handle: torch.save(payload, handle))
 
 
-def load_deploy(path: str | os.PathLike) -> dict[str, Any]:
-    """Read and validate a deployment checkpoint; any problem -> CheckpointError (one line).
+def load_deploy(path: str | os.PathLike, kind: str = DEPLOY_KIND) -> dict[str, Any]:
+    """Read and validate a deployment checkpoint of ``kind``; any problem -> CheckpointError (one line).
 
     Checked: the top-level layout, an ``agent_config`` within the bounds of
     ``agent_config_from_dict``, and a state_dict of dense, finite float32 CPU tensors. Names and
@@ -148,16 +156,16 @@ def load_deploy(path: str | os.PathLike) -> dict[str, Any]:
     try:
         payload = torch.load(source, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises several types for truncated / foreign files
-        kind = peek_kind(source)  # a training resume file holds more than weights_only allows
-        if kind in TRAINING_KINDS:
-            raise _not_a_deploy_checkpoint(source, kind) from None
+        found = peek_kind(source)  # a training resume file holds more than weights_only allows
+        if found in TRAINING_KINDS:
+            raise _not_a_deploy_checkpoint(source, found, kind) from None
         raise CheckpointError(f"cannot read deployment checkpoint {source}: {torch_error_text(exc)}") from None
     if not isinstance(payload, dict):
         raise CheckpointError(f"{source} is not a deployment checkpoint (top level is {type(payload).__name__})")
-    if payload.get("kind") in TRAINING_KINDS:
-        raise _not_a_deploy_checkpoint(source, payload["kind"])
-    if payload.get("kind") != DEPLOY_KIND:
-        raise CheckpointError(f"{source} has kind {payload.get('kind')!r}, expected {DEPLOY_KIND!r}")
+    if payload.get("kind") in TRAINING_KINDS or payload.get("kind") in (DEPLOY_KIND, PLANNER_KIND) and payload.get("kind") != kind:
+        raise _not_a_deploy_checkpoint(source, payload["kind"], kind)
+    if payload.get("kind") != kind:
+        raise CheckpointError(f"{source} has kind {payload.get('kind')!r}, expected {kind!r}")
     if payload.get("format_version") != DEPLOY_FORMAT_VERSION:
         raise CheckpointError(
             f"{source} has format_version {payload.get('format_version')!r}, expected {DEPLOY_FORMAT_VERSION}"

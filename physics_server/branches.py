@@ -17,17 +17,20 @@ plan, and the zero plan's branch is the episode itself. See docs/branches.md.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
 from physics_server.collective import collective_state, utility
+from physics_server.flocking import NOMINAL_GAINS, FlockingGains
 from physics_server.pointmass import EpisodeBatch, PointMassConfig, draw_rows, run_rows
 from swarm_common.strict_keys import checked_fields
 
 # Law gains in the simulator's packed order (physics_server.pointmass_step.pack_gains).
 LAW_GAIN_NAMES: tuple[str, ...] = ("alignment", "cohesion", "separation", "cruise", "task")
-_COHESION, _TASK = LAW_GAIN_NAMES.index("cohesion"), LAW_GAIN_NAMES.index("task")
+_COHESION, _CRUISE, _TASK = (LAW_GAIN_NAMES.index(n) for n in ("cohesion", "cruise", "task"))
 EFFORT_COST = 0.01
 """Weight of mean_tau(alpha_tau^2) in the score."""
 FIRST_ACTION_COST = 0.02
@@ -89,6 +92,85 @@ class PlanFamily:
         kwargs = checked_fields(cls, data)
         if "levels" in kwargs:
             kwargs["levels"] = tuple(kwargs["levels"])
+        return cls(**kwargs)
+
+
+@dataclass(frozen=True)
+class PlanGrid:
+    """Closed-loop plans: every (cohesion level, cruise level) pair, held for ``hold_steps`` model steps.
+
+    A plan multiplies the nominal cohesion gain by 2**a_coh and the cruise gain by 2**a_cru; the
+    (0, 0) plan is the nominal law. A robot executes the first steps of its plan and replans.
+    """
+
+    cohesion_levels: tuple[float, ...] = (-1.0, -0.5, 0.0, 0.5, 1.0)
+    cruise_levels: tuple[float, ...] = (-1.0, -0.5, 0.0, 0.5, 1.0)
+    hold_steps: int = 8
+
+    AXES: ClassVar[tuple[str, ...]] = ("cohesion", "cruise")
+    KIND: ClassVar[str] = "grid"
+
+    def __post_init__(self) -> None:
+        for name in ("cohesion_levels", "cruise_levels"):
+            levels = tuple(float(v) for v in getattr(self, name))
+            if not levels or not all(np.isfinite(levels)) or 0.0 not in levels or len(set(levels)) != len(levels):
+                raise ValueError(f"PlanGrid.{name} must be distinct finite numbers including 0, got {getattr(self, name)!r}")
+            object.__setattr__(self, name, levels)
+        if not isinstance(self.hold_steps, int) or isinstance(self.hold_steps, bool) or self.hold_steps < 1:
+            raise ValueError(f"PlanGrid.hold_steps must be a positive int, got {self.hold_steps!r}")
+
+    @property
+    def horizon(self) -> int:
+        """Model steps a plan is held for (S)."""
+        return self.hold_steps
+
+    @property
+    def n_plans(self) -> int:
+        return len(self.cohesion_levels) * len(self.cruise_levels)
+
+    def levels(self) -> np.ndarray:
+        """(a_coh, a_cru) of every plan [P, 2] float64; the cohesion level varies slowest."""
+        coh, cru = np.meshgrid(self.cohesion_levels, self.cruise_levels, indexing="ij")
+        return np.stack([coh.ravel(), cru.ravel()], axis=-1)
+
+    def alphas(self) -> np.ndarray:
+        """Every plan's modulation per step [P, S, 2] float64 (constant over the hold)."""
+        return np.repeat(self.levels()[:, None, :], self.hold_steps, axis=1)
+
+    @property
+    def zero_plan(self) -> int:
+        return int(np.flatnonzero(~self.levels().any(axis=1))[0])
+
+    def law_multipliers(self) -> np.ndarray:
+        """Multipliers of the five law gains of every plan and step [P, S, 5]."""
+        alphas = self.alphas()
+        out = np.ones(alphas.shape[:2] + (len(LAW_GAIN_NAMES),))
+        out[..., _COHESION] = np.exp2(alphas[..., 0])
+        out[..., _CRUISE] = np.exp2(alphas[..., 1])
+        return out
+
+    def gains(self, plan: int, nominal: FlockingGains = NOMINAL_GAINS) -> FlockingGains:
+        """The flocking gains a robot executes under ``plan`` (nominal gains times its multipliers)."""
+        if not 0 <= int(plan) < self.n_plans:
+            raise ValueError(f"plan index {plan} is outside the grid's {self.n_plans} plans")
+        a_coh, a_cru = self.levels()[int(plan)]
+        return dataclasses.replace(nominal, cohesion=float(nominal.cohesion * 2.0 ** a_coh),
+                                   cruise=float(nominal.cruise * 2.0 ** a_cru))
+
+    def to_dict(self) -> dict:
+        return {"kind": self.KIND, "cohesion_levels": list(self.cohesion_levels),
+                "cruise_levels": list(self.cruise_levels), "hold_steps": self.hold_steps}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "PlanGrid":
+        """Build from a dict (``kind`` "grid" optional); unknown keys are an error."""
+        data = dict(data)
+        if data.pop("kind", cls.KIND) != cls.KIND:
+            raise ValueError(f"not a plan grid (kind {data.get('kind')!r})")
+        kwargs = checked_fields(cls, data)
+        for name in ("cohesion_levels", "cruise_levels"):
+            if name in kwargs:
+                kwargs[name] = tuple(kwargs[name])
         return cls(**kwargs)
 
 

@@ -4,7 +4,7 @@ For every base episode of a split, grouped by swarm size N (C contexts, P plans,
 H = |horizons|):
     h            [C, N, 64]         the frozen agent's memory after the context's 16-frame history
     active_t     [C, N]             receivers at the context frame
-    alphas       [P, S]             the plans
+    alphas       [P, W]             the plans, each flattened to one vector
     target       [C, P, H, 17, D]   Z of the branch future (cs-jepa) or its raw field R (future-recon)
     e_future     [C, P, N, H, 64]   each receiver's own frozen embedding at t + h (the anchor's target)
     active_future[C, P, N, H]
@@ -83,7 +83,7 @@ def episode_tensors(agent: Agent, target_encoder: LocalEncoder, method: str, ite
         "e_future": agent.encoder(obs_f).transpose(2, 3).contiguous(),  # [C, P, N, H, 64]
         "active_future": active_f_t.transpose(2, 3).contiguous(),  # [C, P, N, H]
         "utility": torch.from_numpy(np.array(branches.utility, dtype=np.float64)),  # [C, P]
-        "alphas": torch.from_numpy(np.array(branches.alphas, dtype=np.float32)),  # [P, S]
+        "alphas": torch.from_numpy(np.array(branches.alphas, dtype=np.float32).reshape(len(branches.alphas), -1)),  # [P, W]
     }
 
 

@@ -7,11 +7,13 @@
 Layout: ``ROOT/cohort`` (a label-efficiency experiment, trained here unless ``--cohort`` names an
 existing one), ``ROOT/branches`` (``swarm-data branches``), ``ROOT/runs/<method>-seed<S>``
 (``config.json``, ``log.jsonl``, ``conditioned.pt``, ``test_rows.npz``, ``endpoints.json``: written
-last, so a run with it is finished), ``ROOT/report`` and ``ROOT/experiment.json`` (the settings the
+last, so a run with it is finished; it also holds the endpoints of the same readout on the
+unconditioned prediction and the plan, a reference for what conditioning adds), ``ROOT/report`` and ``ROOT/experiment.json`` (the settings the
 artefacts were made with; a rerun with others is refused). The branches live in the cohort's world.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from dataclasses import dataclass
@@ -114,19 +116,24 @@ def run_one(cohort: Path, branches, cfg: ValueConfig, out: Path, scopes: dict) -
                                                        "cohort": str(cohort)}, indent=1) + "\n")
     start = time.perf_counter()
     train = split_tensors(agent, target_encoder, cfg.method, branches.split("train"), cfg.context, cfg.horizons)
-    model = ActionConditionedAgent(agent, branches.config.family.horizon, seed=cfg.seed)
+    test = split_tensors(agent, target_encoder, cfg.method, branches.split("test"), cfg.context, cfg.horizons)
+    # Reference: the same readout on the unconditioned prediction and the plan (plan encoder untrained, zero).
+    plan_width = next(iter(train.values())).alphas.shape[1]
+    reference = ActionConditionedAgent(agent, plan_width, seed=cfg.seed)
+    fit_readout(reference, train, cfg.ridge_alpha)
+    unconditioned = value_endpoints(ValueRows(**predict_rows(reference, test)), scopes)
+    model = ActionConditionedAgent(agent, plan_width, seed=cfg.seed)
     log_rows: list[str] = []
     train_conditioning(model, train, cfg, log=lambda row: log_rows.append(json.dumps(row)))
     atomic_write_text(out / "log.jsonl", "\n".join(log_rows) + "\n")
     readout = fit_readout(model, train, cfg.ridge_alpha)
-    test = split_tensors(agent, target_encoder, cfg.method, branches.split("test"), cfg.context, cfg.horizons)
     rows = ValueRows(**predict_rows(model, test))
     rows.save(out / "test_rows.npz")
     atomic_save({"kind": "value-conditioned", "value_config": cfg.to_dict(), "agent_config": agent.cfg.to_dict(),
                  "plan_encoder": model.plan_encoder.state_dict(), "readout": model.readout.state_dict()},
                 out / "conditioned.pt")
     endpoints = value_endpoints(rows, scopes)
-    result = {"endpoints": endpoints, "readout": readout, "seconds": round(time.perf_counter() - start, 2)}
+    result = {"endpoints": endpoints, "unconditioned_endpoints": unconditioned, "readout": readout, "seconds": round(time.perf_counter() - start, 2)}
     atomic_write_text(out / "endpoints.json", json.dumps(result, indent=1) + "\n")
     return result
 
@@ -162,7 +169,8 @@ def value_experiment(args: ValueRequest, say: Callable[[str], None], meta: dict 
         say(f"branches: generating {branch_dir} (world {world})")
         write_branch_dataset(branch_cfg, branch_dir, force=branch_dir.exists())
     branches = open_branch_dataset(branch_dir)
-    if branches.config != branch_cfg:
+    wanted = branch_cfg if branch_cfg.steps is not None else dataclasses.replace(branch_cfg, steps=branches.config.steps)
+    if branches.config != wanted:
         raise UsageError(f"{PROG}: error: {branch_dir} holds branches of another config; use another --out")
     scopes = {"overall": None, **{f"n{n}": n for n in branch_cfg.test.sizes}}
     endpoints: dict[int, dict[str, dict]] = {}

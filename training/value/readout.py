@@ -2,7 +2,7 @@
 
 Rows are (branch, receiver) pairs with the receiver active at the context frame: every receiver
 keeps its own estimate (robots are not averaged). Features are ``ValueReadout.features``: the
-receiver's conditioned prediction of the last horizon (17 x 65) and its plan (S).
+receiver's conditioned prediction of the last horizon (17 x 65) and its plan (W numbers).
 """
 from __future__ import annotations
 
