@@ -1,13 +1,22 @@
 """Plans and counterfactual branches of the point-mass world (the value study's action space).
 
-A plan is S model steps of a scalar modulation alpha_1..alpha_S of the flocking law. alpha moves
-the law along the one trade-off the utility u = task - 0.5 (1 - connectivity) - 2 collision sees:
-the cohesion gain is multiplied by 2**alpha and the task gain by 2**-alpha (alpha > 0 holds the
-swarm together at the cost of task progress, alpha < 0 the reverse; alpha = 0 is the nominal law).
-The family is two segments of S / 2 steps, each at one of five levels: 25 plans, the zero plan
-among them.
+Two kinds of plan family, each with ``alphas()``, ``law_multipliers()`` [P, S, 5], ``horizon`` S,
+``n_plans`` P, ``zero_plan``, ``costs()`` and ``to_dict()`` / ``from_dict`` (``kind`` tells them apart;
+``family_from_dict`` dispatches on it):
 
-The score adds the plan's known costs to u: s(a) = u(a) - 0.01 mean_tau(alpha_tau^2) - 0.02 |alpha_1|.
+- ``PlanFamily`` ("sequence", the value study): S model steps of a scalar modulation
+  alpha_1..alpha_S of the flocking law. alpha moves the law along the one trade-off the utility
+  u = task - 0.5 (1 - connectivity) - 2 collision sees: the cohesion gain is multiplied by
+  2**alpha and the task gain by 2**-alpha (alpha > 0 holds the swarm together at the cost of task
+  progress, alpha < 0 the reverse; alpha = 0 is the nominal law). The family is two segments of
+  S / 2 steps, each at one of five levels: 25 plans, the zero plan among them. alphas [P, S].
+- ``PlanGrid`` ("grid", the closed-loop planner): every (a_coh, a_cru) pair of five levels each,
+  held for S = hold_steps steps: the cohesion gain times 2**a_coh, the cruise gain times 2**a_cru.
+  alphas [P, S, 2] (axes cohesion, cruise).
+
+The score adds the plan's known costs to u. For alphas [..., S, A] (A axes; a sequence plan is
+A = 1): s(a) = u(a) - 0.01 mean_tau(sum_k alpha_tau,k^2) - 0.02 sum_k |alpha_1,k|, which for a
+sequence plan is u(a) - 0.01 mean_tau(alpha_tau^2) - 0.02 |alpha_1| (``plan_costs``).
 
 A branch (``simulate_branches``) is one plan rolled out for S steps from the exact simulator state
 at a context frame of an episode, with that episode's own draws (noise, kicks, drop-outs, graph,
@@ -48,6 +57,8 @@ class PlanFamily:
     n_segments: int = 2
     segment_steps: int = 2
 
+    KIND: ClassVar[str] = "sequence"
+
     def __post_init__(self) -> None:
         levels = tuple(float(v) for v in self.levels)
         if len(levels) < 1 or not all(np.isfinite(levels)) or 0.0 not in levels:
@@ -82,13 +93,26 @@ class PlanFamily:
         """Index of the plan with alpha = 0 throughout."""
         return int(np.flatnonzero(~self.alphas().any(axis=1))[0])
 
+    def law_multipliers(self) -> np.ndarray:
+        """Multipliers of the five law gains of every plan and step [P, S, 5] (``plan_law_multipliers``)."""
+        return plan_law_multipliers(self.alphas())
+
+    def costs(self) -> np.ndarray:
+        """Known cost of every plan [P] (``plan_costs``)."""
+        return plan_costs(self.alphas())
+
     def to_dict(self) -> dict:
-        """Plain dict (levels as a list)."""
-        return {"levels": list(self.levels), "n_segments": self.n_segments, "segment_steps": self.segment_steps}
+        """Plain dict (levels as a list) with ``kind`` "sequence"."""
+        return {"kind": self.KIND, "levels": list(self.levels), "n_segments": self.n_segments,
+                "segment_steps": self.segment_steps}
 
     @classmethod
     def from_dict(cls, data: dict) -> "PlanFamily":
-        """Build from a dict; unknown keys are an error."""
+        """Build from a dict (``kind`` "sequence" optional); unknown keys are an error."""
+        data = dict(data)
+        kind = data.pop("kind", cls.KIND)
+        if kind != cls.KIND:
+            raise ValueError(f"not a sequence plan family (kind {kind!r})")
         kwargs = checked_fields(cls, data)
         if "levels" in kwargs:
             kwargs["levels"] = tuple(kwargs["levels"])
@@ -149,6 +173,10 @@ class PlanGrid:
         out[..., _CRUISE] = np.exp2(alphas[..., 1])
         return out
 
+    def costs(self) -> np.ndarray:
+        """Known cost of every plan [P] (``plan_costs`` of its [P, S, 2] alphas)."""
+        return plan_costs(self.alphas())
+
     def gains(self, plan: int, nominal: FlockingGains = NOMINAL_GAINS) -> FlockingGains:
         """The flocking gains a robot executes under ``plan`` (nominal gains times its multipliers)."""
         if not 0 <= int(plan) < self.n_plans:
@@ -165,13 +193,29 @@ class PlanGrid:
     def from_dict(cls, data: dict) -> "PlanGrid":
         """Build from a dict (``kind`` "grid" optional); unknown keys are an error."""
         data = dict(data)
-        if data.pop("kind", cls.KIND) != cls.KIND:
-            raise ValueError(f"not a plan grid (kind {data.get('kind')!r})")
+        kind = data.pop("kind", cls.KIND)
+        if kind != cls.KIND:
+            raise ValueError(f"not a plan grid (kind {kind!r})")
         kwargs = checked_fields(cls, data)
         for name in ("cohesion_levels", "cruise_levels"):
             if name in kwargs:
                 kwargs[name] = tuple(kwargs[name])
         return cls(**kwargs)
+
+
+PLAN_KINDS: dict[str, type] = {PlanFamily.KIND: PlanFamily, PlanGrid.KIND: PlanGrid}
+"""Plan family class of each ``kind``."""
+
+
+def family_from_dict(data: dict) -> PlanFamily | PlanGrid:
+    """The family a dict describes: ``kind`` "sequence" (or no kind) a PlanFamily, "grid" a PlanGrid;
+    ValueError (one line) on an unknown kind or key."""
+    if not isinstance(data, dict):
+        raise ValueError(f"a plan family must be a dict, got {type(data).__name__}")
+    kind = data.get("kind", PlanFamily.KIND)
+    if kind not in PLAN_KINDS:
+        raise ValueError(f"unknown plan family kind {kind!r} (known: {', '.join(PLAN_KINDS)})")
+    return PLAN_KINDS[kind].from_dict(data)
 
 
 def plan_law_multipliers(alphas: np.ndarray) -> np.ndarray:
@@ -184,13 +228,22 @@ def plan_law_multipliers(alphas: np.ndarray) -> np.ndarray:
 
 
 def plan_costs(alphas: np.ndarray) -> np.ndarray:
-    """Known cost of each plan: alphas [..., S] -> [...] = 0.01 mean(alpha^2) + 0.02 |alpha_1|."""
+    """Known cost of each plan: 0.01 mean_tau(sum_k alpha_tau,k^2) + 0.02 sum_k |alpha_1,k|.
+
+    alphas [S] or [P, S] (a sequence plan: one axis) -> [] or [P]; alphas [..., P, S, A] (three or
+    more dimensions: A axes per step, a grid) -> [..., P]. The number of dimensions tells the two
+    apart, so sequence plans come at most two-dimensional.
+    """
     alphas = np.asarray(alphas, dtype=np.float64)
-    return EFFORT_COST * np.mean(alphas ** 2, axis=-1) + FIRST_ACTION_COST * np.abs(alphas[..., 0])
+    if alphas.ndim == 0:
+        raise ValueError("plan alphas need at least a step axis, got a scalar")
+    per_axis = alphas[..., None] if alphas.ndim <= 2 else alphas  # [..., S, A]
+    return (EFFORT_COST * np.mean(np.sum(per_axis ** 2, axis=-1), axis=-1)
+            + FIRST_ACTION_COST * np.sum(np.abs(per_axis[..., 0, :]), axis=-1))
 
 
 def plan_scores(utility: np.ndarray, alphas: np.ndarray) -> np.ndarray:
-    """s(a) = u(a) - plan_costs(a): utility [..., P], alphas [P, S] (or [..., P, S]) -> [..., P]."""
+    """s(a) = u(a) - plan_costs(a): utility [..., P], alphas [P, S] or [..., P, S, A] -> [..., P]."""
     return np.asarray(utility, dtype=np.float64) - plan_costs(alphas)
 
 
@@ -203,7 +256,7 @@ class Branches:
     """
 
     context_frames: np.ndarray  # [C] int64, t_c: the last frame a robot has observed
-    alphas: np.ndarray          # [P, S] float64, PlanFamily.alphas()
+    alphas: np.ndarray          # [P, S] (PlanFamily) or [P, S, 2] (PlanGrid) float64, family.alphas()
     positions: np.ndarray       # [C, P, S, N, 2] float32
     velocities: np.ndarray      # [C, P, S, N, 2] float32
     task_vectors: np.ndarray    # [C, P, S, N, 2] float32 (0 for inactive robots)
@@ -230,13 +283,13 @@ def check_context_frames(context_frames, *, steps: int, horizon: int,
 
 
 def simulate_branches(cfg: PointMassConfig, *, task: str, n_robots: int, graph: str,
-                      rng: np.random.Generator, context_frames, family: PlanFamily,
+                      rng: np.random.Generator, context_frames, family: PlanFamily | PlanGrid,
                       context: int = HISTORY_FRAMES) -> tuple[EpisodeBatch, Branches]:
     """One episode (exactly ``simulate(cfg, ..., n_episodes=1, rng=rng)``) and its branches.
 
     At each context frame t_c, all P plans run as one batch of P rows from the episode's exact
     float64 state before step t_c, with the episode's draws, the law gains of frames
-    t_c .. t_c + S - 1 multiplied by ``plan_law_multipliers``.
+    t_c .. t_c + S - 1 multiplied by ``family.law_multipliers()``.
     """
     horizon = family.horizon
     frames = check_context_frames(context_frames, steps=cfg.steps, horizon=horizon, context=context)
@@ -244,10 +297,10 @@ def simulate_branches(cfg: PointMassConfig, *, task: str, n_robots: int, graph: 
     run = run_rows(rows, rows.initial_state(), 0, cfg.steps, rows.law_schedule,
                    snapshot_frames=tuple(int(t) for t in frames))
     base = rows.episode_batch(run)
-    alphas = family.alphas()  # [P, S]
+    alphas = family.alphas()  # [P, S] or [P, S, 2]
     n_plans, n_ctx, n = len(alphas), len(frames), n_robots
     plan_rows = rows.repeat(0, n_plans)  # P rows with the episode's draws
-    multipliers = plan_law_multipliers(alphas).transpose(1, 2, 0)[..., None]  # [S, 5, P, 1]
+    multipliers = family.law_multipliers().transpose(1, 2, 0)[..., None]  # [S, 5, P, 1]
     state = np.empty((n_ctx, n_plans, horizon, n, 4), dtype=np.float32)
     task_vectors = np.empty((n_ctx, n_plans, horizon, n, 2), dtype=np.float32)
     active = np.empty((n_ctx, n_plans, horizon, n), dtype=bool)
