@@ -52,6 +52,15 @@ def test_cold_agent_step_prints_every_workload():
         assert re.search(rf"{re.escape(name)}[^:]*: 0 ms [0-9]+ us \(1\.0x\)", out.stdout), out.stdout
 
 
+def test_conditioned_step_prints_every_workload_against_the_plain_step():
+    out = subprocess.run([sys.executable, str(BENCHMARKS / "bench_conditioned_step.py"), "--calls", "10"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert re.search(r"step \+ predict\s+[0-9]+\s+1\.00", out.stdout), out.stdout
+    for name in ("value, 25 plans", "planner, 25 plans"):
+        assert re.search(rf"{re.escape(name)}\s+[0-9]+\s+[0-9]+\.[0-9]{{2}}", out.stdout), out.stdout
+
+
 def test_train_profile_sees_the_shard_gemms(capsys):
     # The share must come from ops the profiler really saw: profiling the shard threads' work from
     # the main thread once recorded nothing (a 0 % share that reads like a finding).
