@@ -9,10 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from physics_server.branches import simulate_branches
+from physics_server.branches import PlanFamily, PlanGrid, simulate_branches
 from physics_server.observation import build_observation
 from training.cli_data import main as swarm_data
-from training.data.branch_config import BranchDataConfig, BranchSplitSpec, branch_episode_seed, paper, smoke
+from training.data.branch_config import (BRANCH_PRESETS, BranchDataConfig, BranchSplitSpec, branch_episode_seed,
+                                         branch_preset, paper, planner, planner_smoke, smoke)
 from training.data.branch_reader import BranchDatasetError, open_branch_dataset
 from training.data.branch_writer import write_branch_dataset
 from training.data.config import ConfigError
@@ -143,3 +144,68 @@ def test_bad_settings_are_one_line_and_write_nothing(tmp_path, capsys, flags, me
     err = capsys.readouterr().err.strip()
     assert message in err and "\n" not in err and err.startswith("swarm-data branches: error:")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_planner_presets_plan_the_documented_episodes():
+    cfg = planner()
+    assert cfg.family == PlanGrid() and cfg.family.horizon == 8 and cfg.world == "v2" and cfg.n_steps == 200
+    train, test = cfg.plan("train"), cfg.plan("test")
+    assert [p.n_robots for p in train] == [8] * 12 + [16] * 12 and [len(p.context_frames) for p in train] == [8] * 24
+    assert [p.n_robots for p in test] == [8] * 4 + [16] * 4 + [32] * 4 and len(test[0].context_frames) == 6
+    assert train[0].context_frames == (15, 40, 65, 90, 116, 141, 166, 191)  # up to 200 - 1 - 8
+    assert branch_preset("planner-v1") == dataclasses.replace(cfg, world="v1")
+    small = planner_smoke()
+    assert small.family == PlanGrid(hold_steps=8) and small.n_steps == 40
+    assert (small.train, small.test) == (smoke().train, smoke().test)
+    assert {"paper", "paper-v1", "smoke", "planner", "planner-v1", "planner-smoke"} <= set(BRANCH_PRESETS)
+
+
+@pytest.mark.parametrize("name", sorted(BRANCH_PRESETS))
+def test_both_plan_kinds_round_trip_through_the_config(name):
+    cfg = branch_preset(name).resolved()
+    data = json.loads(json.dumps(cfg.to_dict()))
+    assert BranchDataConfig.from_dict(data) == cfg
+    if isinstance(cfg.family, PlanFamily):  # written without a kind: sequence manifests keep their bytes
+        assert "kind" not in data["family"]
+        assert BranchDataConfig.from_dict({**data, "family": {**data["family"], "kind": "sequence"}}) == cfg
+    else:
+        assert data["family"]["kind"] == "grid"
+    for bad in ({"kind": "tree"}, {**data["family"], "hold": 3}):
+        with pytest.raises(ConfigError) as err:
+            BranchDataConfig.from_dict({**data, "family": bad})
+        assert "\n" not in str(err.value) and str(err.value).startswith("family:")
+
+
+def test_the_planner_smoke_preset_through_the_command(tmp_path, capsys):
+    out = tmp_path / "planner"
+    assert swarm_data(["branches", "--preset", "planner-smoke", "--out", str(out), "-q"]) == 0
+    assert capsys.readouterr().out.startswith("wrote 5 episodes with 250 branches to ")
+    ds = open_branch_dataset(out)
+    assert ds.config == planner_smoke().resolved()
+    assert ds.manifest["fields"]["branches"]["branch_alphas"]["shape"] == ["P", "S", "A"]
+    one = ds.split("train")[1]
+    assert one.branches.alphas.shape == (25, 8, 2) and one.branches.positions.shape == (2, 25, 8, 8, 2)
+    base, branches = simulate_branches(ds.config.pointmass(), task=one.task, n_robots=one.n_robots,
+                                       graph="small_world", rng=np.random.default_rng(one.seed),
+                                       context_frames=[15, 31], family=PlanGrid())
+    for f in dataclasses.fields(branches):
+        assert np.array_equal(getattr(one.branches, f.name), getattr(branches, f.name)), f.name
+    # A grid's own keys apply; a sequence family's are refused (one line, nothing written).
+    assert swarm_data(["branches", "--preset", "planner-smoke", "--out", str(tmp_path / "hold4"), "-q",
+                       "--set", "family.hold_steps=4", "--set", "family.cruise_levels=0,1"]) == 0
+    capsys.readouterr()
+    assert open_branch_dataset(tmp_path / "hold4").config.family == PlanGrid(hold_steps=4, cruise_levels=(0.0, 1.0))
+    assert swarm_data(["branches", "--preset", "planner-smoke", "--out", str(tmp_path / "never"), "-q",
+                       "--set", "family.levels=0,1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "grid plan family" in err and "\n" not in err and not (tmp_path / "never").exists()
+
+
+def test_a_manifest_whose_family_was_edited_is_refused_on_read(smoke_dir, tmp_path):
+    edited = _copy(smoke_dir, tmp_path / "family")
+    manifest = json.loads((edited / "manifest.json").read_text())
+    manifest["config"]["family"]["levels"] = [-2.0, -0.5, 0.0, 0.5, 1.0]  # same shapes, other plans
+    (edited / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(BranchDatasetError) as err:
+        open_branch_dataset(edited).split("train")
+    assert "branch_alphas" in str(err.value) and "\n" not in str(err.value)

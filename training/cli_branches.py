@@ -1,11 +1,12 @@
 """``swarm-data branches``: generate a counterfactual-branch dataset (docs/branches.md).
 
-    swarm-data branches --preset paper|paper-v1|smoke --out DIR [--seed S] [--world W]
-                        [--set KEY=VALUE ...] [--force] [-q]
+    swarm-data branches --preset paper|paper-v1|smoke|planner|planner-v1|planner-smoke --out DIR
+                        [--seed S] [--world W] [--set KEY=VALUE ...] [--force] [-q]
 
 ``--set`` keys (``BRANCH_KEYS``): ``seed``, ``world``, ``tasks``, ``graph``, ``context``, ``steps``,
-``family.levels|n_segments|segment_steps`` and ``train|test.sizes|episodes|contexts``; --seed and
---world are aliases. Bad flags, keys or values: one line on stderr, exit code 2, nothing written.
+``family.levels|n_segments|segment_steps`` (a sequence family's: paper presets),
+``family.cohesion_levels|cruise_levels|hold_steps`` (a grid's: planner presets) and
+``train|test.sizes|episodes|contexts``; --seed and --world are aliases. Bad flags, keys or values: one line on stderr, exit code 2, nothing written.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from typing import Any, Callable, Sequence
 from swarm_common.cli import (OneLineParser, UsageError, add_alias, add_set_option, add_verbosity_flags,
                               configure_logging, float_value, int_value, verbosity)
 from swarm_common.termination import terminate_as_interrupt
+from physics_server.branches import PlanFamily
 from training.data.branch_config import BRANCH_PRESETS, BRANCH_SPLITS, BranchDataConfig, branch_preset
 from training.data.config import ConfigError
 from training.data.destination import DestinationError
@@ -48,9 +50,11 @@ TOP_KEYS: dict[str, Callable[[str], Any]] = {"seed": int_value, "world": str, "t
                                              "context": int_value, "steps": int_value}
 FAMILY_KEYS: dict[str, Callable[[str], Any]] = {"levels": _list_of(float_value), "n_segments": int_value,
                                                 "segment_steps": int_value}
+GRID_KEYS: dict[str, Callable[[str], Any]] = {"cohesion_levels": _list_of(float_value),
+                                              "cruise_levels": _list_of(float_value), "hold_steps": int_value}
 SPLIT_KEYS: dict[str, Callable[[str], Any]] = {"sizes": _list_of(int_value), "episodes": int_value,
                                                "contexts": int_value}
-BRANCH_KEYS = (*TOP_KEYS, *(f"family.{k}" for k in FAMILY_KEYS),
+BRANCH_KEYS = (*TOP_KEYS, *(f"family.{k}" for k in (*FAMILY_KEYS, *GRID_KEYS)),
                *(f"{s}.{k}" for s in BRANCH_SPLITS for k in SPLIT_KEYS))
 
 
@@ -70,21 +74,25 @@ def build_parser() -> argparse.ArgumentParser:
 def config_from_args(args: argparse.Namespace) -> BranchDataConfig:
     """The preset with the assignments applied in order; ConfigError (one line) on a bad one."""
     cfg = branch_preset(args.preset)
+    family_keys, kind = (FAMILY_KEYS, "sequence") if isinstance(cfg.family, PlanFamily) else (GRID_KEYS, "grid")
     top: dict[str, Any] = {}
     nested: dict[str, dict[str, Any]] = {}
     for item in args.overrides:
         head, _, field = item.key.partition(".")
         if item.key in TOP_KEYS:
             top[item.key] = item.parsed(TOP_KEYS[item.key], ConfigError)
-        elif head == "family" and field in FAMILY_KEYS:
-            nested.setdefault(head, {})[field] = item.parsed(FAMILY_KEYS[field], ConfigError)
+        elif head == "family" and field in family_keys:
+            nested.setdefault(head, {})[field] = item.parsed(family_keys[field], ConfigError)
+        elif head == "family" and field in {**FAMILY_KEYS, **GRID_KEYS}:
+            raise ConfigError(f"--set: preset {args.preset} has a {kind} plan family, which has no {field!r} "
+                              f"(its keys: {', '.join(f'family.{k}' for k in family_keys)})")
         elif head in BRANCH_SPLITS and field in SPLIT_KEYS:
             nested.setdefault(head, {})[field] = item.parsed(SPLIT_KEYS[field], ConfigError)
         else:
             raise ConfigError(f"--set: unknown branch config key {item.key!r} (known: {', '.join(BRANCH_KEYS)})")
     try:
         changed = {name: dataclasses.replace(getattr(cfg, name), **fields) for name, fields in nested.items()}
-    except ValueError as exc:  # PlanFamily's own checks
+    except ValueError as exc:  # the plan family's own checks
         raise ConfigError(f"--set family: {exc}") from None
     return dataclasses.replace(cfg, **top, **changed).validate()
 

@@ -1,7 +1,7 @@
 """Typed configuration of a counterfactual-branch dataset (``swarm-data branches``) and its presets.
 
 A ``BranchDataConfig`` fully determines a branch dataset: the world, the base seed, the tasks, the
-graph, the plan family, the history a context needs, and for each split (train, test) its swarm
+graph, the plan family (a PlanFamily or a PlanGrid), the history a context needs, and for each split (train, test) its swarm
 sizes, episode count and context frames per episode. Episode k of a split has size
 sizes[k * len(sizes) // episodes] (sizes spread evenly) and task tasks[k % len(tasks)], and its own
 seed (``branch_episode_seed``); its context frames are ``context_frames`` (evenly spaced over the
@@ -16,7 +16,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from physics_server.branches import HISTORY_FRAMES, PlanFamily
+from physics_server.branches import HISTORY_FRAMES, PlanFamily, PlanGrid, family_from_dict
 from physics_server.pointmass_config import PointMassConfig
 from physics_server.worlds import DEFAULT_WORLD, WORLDS, get_world
 from swarm_common.strict_keys import checked_fields
@@ -102,7 +102,7 @@ class BranchDataConfig:
     seed: int = 0
     tasks: tuple[str, ...] = ("flocking", "formation", "coverage")
     graph: str = "small_world"
-    family: PlanFamily = field(default_factory=PlanFamily)
+    family: PlanFamily | PlanGrid = field(default_factory=PlanFamily)
     context: int = HISTORY_FRAMES
     steps: int | None = None
     train: BranchSplitSpec = BranchSplitSpec(sizes=(8, 16), episodes=12, contexts=6)
@@ -124,8 +124,8 @@ class BranchDataConfig:
                 raise ConfigError(f"unknown task {task!r} (known: {', '.join(TASKS)})")
         if self.graph not in GRAPHS:
             raise ConfigError(f"unknown graph {self.graph!r} (known: {', '.join(GRAPHS)})")
-        if not isinstance(self.family, PlanFamily):
-            raise ConfigError(f"family must be a PlanFamily, got {type(self.family).__name__}")
+        if not isinstance(self.family, (PlanFamily, PlanGrid)):
+            raise ConfigError(f"family must be a PlanFamily or a PlanGrid, got {type(self.family).__name__}")
         if not _is_int(self.context, 1):
             raise ConfigError(f"context must be a positive integer, got {self.context!r}")
         if self.steps is not None and not _is_int(self.steps, 1):
@@ -178,9 +178,13 @@ class BranchDataConfig:
                 for k in range(spec.episodes)]
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dict; inverse of from_dict."""
+        """JSON-ready dict; inverse of from_dict. A PlanFamily is written without its ``kind`` (a
+        family without one is a PlanFamily), so sequence-family manifests keep their bytes."""
+        family = self.family.to_dict()
+        if isinstance(self.family, PlanFamily):
+            family.pop("kind")
         return {"world": self.world, "seed": self.seed, "tasks": list(self.tasks), "graph": self.graph,
-                "family": self.family.to_dict(), "context": self.context, "steps": self.steps,
+                "family": family, "context": self.context, "steps": self.steps,
                 **{name: self.split(name).to_dict() for name in BRANCH_SPLITS}}
 
     @classmethod
@@ -191,9 +195,9 @@ class BranchDataConfig:
             if not isinstance(kwargs["tasks"], (list, tuple)) or not all(isinstance(t, str) for t in kwargs["tasks"]):
                 raise ConfigError(f"tasks must be a list of names, got {kwargs['tasks']!r}")
             kwargs["tasks"] = tuple(kwargs["tasks"])
-        if "family" in kwargs and not isinstance(kwargs["family"], PlanFamily):
+        if "family" in kwargs and not isinstance(kwargs["family"], (PlanFamily, PlanGrid)):
             try:
-                kwargs["family"] = PlanFamily.from_dict(kwargs["family"])
+                kwargs["family"] = family_from_dict(kwargs["family"])
             except (TypeError, ValueError) as exc:
                 raise ConfigError(f"family: {exc}") from None
         for name in BRANCH_SPLITS:
@@ -224,7 +228,25 @@ def smoke() -> BranchDataConfig:
                             test=BranchSplitSpec(sizes=(6, 8, 10), episodes=3, contexts=2)).validate()
 
 
-BRANCH_PRESETS = {"paper": paper, "paper-v1": paper_v1, "smoke": smoke}
+def planner() -> BranchDataConfig:
+    """The closed-loop planner's branches in the default world (v2): the 5 x 5 cohesion x cruise
+    grid held for 8 steps, 24 train episodes of 8 contexts (N 8, 16), 12 test episodes of 6."""
+    return BranchDataConfig(family=PlanGrid(), train=BranchSplitSpec(sizes=(8, 16), episodes=24, contexts=8),
+                            test=BranchSplitSpec(sizes=(8, 16, 32), episodes=12, contexts=6)).validate()
+
+
+def planner_v1() -> BranchDataConfig:
+    """The same in world v1."""
+    return dataclasses.replace(planner(), world="v1").validate()
+
+
+def planner_smoke() -> BranchDataConfig:
+    """The grid on the smoke preset's tiny episodes: 40 frames, 5 episodes of 2 contexts."""
+    return dataclasses.replace(smoke(), family=PlanGrid(hold_steps=8)).validate()
+
+
+BRANCH_PRESETS = {"paper": paper, "paper-v1": paper_v1, "smoke": smoke,
+                  "planner": planner, "planner-v1": planner_v1, "planner-smoke": planner_smoke}
 
 
 def branch_preset(name: str) -> BranchDataConfig:

@@ -74,6 +74,9 @@ class BranchDataset:
                            seed=plan.seed)
         episode = Episode(**{name: arrays[name] for name in EPISODE_FIELDS}, meta=meta)
         branches = Branches(**{name: arrays[BRANCH_PREFIX + name] for name in BRANCH_FIELDS})
+        if not np.array_equal(branches.alphas, self.config.family.alphas()):
+            raise BranchDatasetError(f"{self.root / plan.split / plan.dirname}: its plans (branch_alphas) are not "
+                                     "its config's family; the dataset is corrupt")
         return BranchEpisode(index=plan.index, task=plan.task, n_robots=plan.n_robots, seed=plan.seed,
                              episode=episode, branches=branches)
 

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from physics_server.branches import PlanFamily, PlanGrid
 from training.data.branch_config import (BRANCH_SEED_DERIVATION, BRANCH_SPLITS, BranchDataConfig,
                                          BranchEpisodePlan)
 from training.data.config import ConfigError
@@ -33,7 +34,8 @@ from training.data.writer import _jsonable, _provenance, _write_array, _write_by
 BRANCH_FORMAT_NAME = "csjepa-branches"
 BRANCH_FORMAT_VERSION = 1
 BRANCH_PREFIX = "branch_"
-# Fields of Branches on disk (name -> dtype, shape template); C contexts, P plans, S steps.
+# Fields of Branches on disk (name -> dtype, shape template); C contexts, P plans, S steps, for a
+# sequence family (PlanFamily). A grid's alphas have an axis more (``branch_fields``).
 BRANCH_FIELDS: dict[str, tuple[str, tuple[str | int, ...]]] = {
     "context_frames": ("int64", ("C",)),
     "alphas": ("float64", ("P", "S")),
@@ -47,13 +49,21 @@ BRANCH_FIELDS: dict[str, tuple[str, tuple[str | int, ...]]] = {
     "score": ("float64", ("C", "P")),
 }
 
+GRID_ALPHAS = ("float64", ("P", "S", "A"))
+"""Template of a PlanGrid's alphas: A = its axes (cohesion, cruise)."""
+
+
+def branch_fields(family: PlanFamily | PlanGrid) -> dict[str, tuple[str, tuple[str | int, ...]]]:
+    """BRANCH_FIELDS for ``family``: alphas [P, S] of a PlanFamily, [P, S, A] of a PlanGrid."""
+    return BRANCH_FIELDS if isinstance(family, PlanFamily) else {**BRANCH_FIELDS, "alphas": GRID_ALPHAS}
+
 
 def episode_files(plan: BranchEpisodePlan, cfg: BranchDataConfig) -> dict[str, tuple[str, list[int]]]:
     """Every file of one episode: relative path -> (dtype, shape), episode fields first."""
     sizes = {"T": cfg.n_steps, "N": plan.n_robots, "C": len(plan.context_frames),
-             "P": cfg.family.n_plans, "S": cfg.family.horizon}
+             "P": cfg.family.n_plans, "S": cfg.family.horizon, "A": len(getattr(cfg.family, "AXES", ()))}
     files = {}
-    for prefix, fields in (("", EPISODE_FIELDS), (BRANCH_PREFIX, BRANCH_FIELDS)):
+    for prefix, fields in (("", EPISODE_FIELDS), (BRANCH_PREFIX, branch_fields(cfg.family))):
         for name, (dtype, template) in fields.items():
             shape = [sizes[d] if isinstance(d, str) else d for d in template]
             files[f"{plan.split}/{plan.dirname}/{prefix}{name}.npy"] = (dtype, shape)
@@ -164,7 +174,7 @@ def _generate_into(tmp: Path, cfg: BranchDataConfig, progress: bool) -> dict[str
         CONTENT_KEY: None,  # filled in below, once the splits and files are known
         "fields": {"episode": {name: {"dtype": dt, "shape": list(shape)} for name, (dt, shape) in EPISODE_FIELDS.items()},
                    "branches": {BRANCH_PREFIX + name: {"dtype": dt, "shape": list(shape)}
-                                for name, (dt, shape) in BRANCH_FIELDS.items()}},
+                                for name, (dt, shape) in branch_fields(cfg.family).items()}},
         "seed_derivation": BRANCH_SEED_DERIVATION,
         "splits": split_records(cfg),
         "files": files,
