@@ -12,7 +12,7 @@ import math
 from dataclasses import asdict, dataclass, replace
 
 from swarm_common.strict_keys import checked_fields
-from swarm_runtime.controllers import CONTROLLERS
+from swarm_runtime.controllers import CONTROLLER_NAMES, DEFAULT_CONTROLLER
 from swarm_runtime.wire_spec import WireSpec
 
 FAULT_PRESET_PARAMETERS: dict[str, dict[str, object]] = {
@@ -120,7 +120,7 @@ class RunConfig:
     robots: int = 16
     faults: str = "combined"
     fault: FaultConfig | None = None  # None: the ``faults`` preset's parameters
-    controller: str = "nominal"
+    controller: str = DEFAULT_CONTROLLER
     clock: str = "lockstep"
     episodes: int = 1
     steps: int = 200
@@ -151,8 +151,8 @@ class RunConfig:
             raise ValueError(f"--robots {self.robots} must lie in [2, {MAX_ROBOTS}]")
         if self.clock not in CLOCKS:
             raise ValueError(f"unknown clock {self.clock!r}; choose one of {', '.join(CLOCKS)}")
-        if self.controller not in CONTROLLERS:
-            raise ValueError(f"unknown controller {self.controller!r}; choose one of {', '.join(CONTROLLERS)}")
+        if self.controller not in CONTROLLER_NAMES:
+            raise ValueError(f"unknown controller {self.controller!r}; choose one of {', '.join(CONTROLLER_NAMES)}")
         from physics_server.graphs import get_graph  # the world's registries (they import scipy)
         from physics_server.tasks import get_task
 

@@ -1,7 +1,8 @@
 """`swarm-run`: start the router, the server and N robot processes, run, stop everything.
 
 Start-up order matters for memory and correctness:
-1. this process imports torch + agents and builds (or loads) the agent, exports it to the run folder;
+1. this process imports torch + agents and builds (or loads) the agent, exports it to the run folder
+   (a planning controller: loads and checks the planner, exports planner.pt and its agent.pt);
 2. the router and the server are started as separate (exec'ed) processes;
 3. N robots are forked from this process BEFORE it opens any Zenoh session (fork shares the
    torch pages copy-on-write: ~4 MB per robot instead of ~150 MB); each child opens its own session;
@@ -89,6 +90,30 @@ class Launcher:
         self.measure_memory = os.environ.get("SWARM_RUN_MEASURE_PSS") == "1"
         self.broken = False  # the server or the router died: stop the rest quickly
 
+    def _prepare_planner(self):
+        """A planning controller's checked planner (``planner_models.RunPlanner``), exported to the run
+        folder (planner.pt, its manifest as planner_manifest.json, its agent as agent.pt) and loaded
+        back from there; None for a state-only controller."""
+        import shutil
+
+        import torch
+
+        from swarm_runtime.controllers import PLANNER_CONTROLLERS
+        from swarm_runtime.planner_models import load_run_planner, planner_path
+
+        if self.cfg.controller not in PLANNER_CONTROLLERS:
+            return None
+        torch.set_num_threads(1)
+        method = self.cfg.controller
+        source = planner_path(method, self.cfg.agent)
+        loaded = load_run_planner(source, self.cfg.wire, method)
+        path = self.run_dir / "planner.pt"
+        loaded.planner.export(path, {**loaded.meta, "source": str(source)})
+        if (source.parent / "manifest.json").is_file():
+            shutil.copyfile(source.parent / "manifest.json", self.run_dir / "planner_manifest.json")
+        loaded.planner.agent.export(self.run_dir / "agent.pt", {"source": str(source)})
+        return load_run_planner(path, self.cfg.wire, method)  # every robot flies exactly the exported weights
+
     def _prepare_agent(self):
         import torch
 
@@ -111,7 +136,8 @@ class Launcher:
         from swarm_runtime.robot import run_robot
 
         run_dir = self.run_dir
-        agent = self._prepare_agent()
+        planner = self._prepare_planner()
+        agent = self._prepare_agent() if planner is None else planner.planner.agent
         env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1", **{LAUNCHER_PID_ENV: str(os.getpid())})
         self.logs = [open(run_dir / "router.log", "ab"), open(run_dir / "server.log", "ab")]
         # Every child is started with SIGINT / SIGTERM held (it unblocks them itself, see
@@ -119,7 +145,7 @@ class Launcher:
         os.environ[LAUNCHER_PID_ENV] = str(os.getpid())  # inherited by the forked robots
         try:
             with stop_signals_held():
-                router, server, robots, t_fork = self._start_children(run_robot, agent, env)
+                router, server, robots, t_fork = self._start_children(run_robot, agent, planner, env)
         finally:
             os.environ.pop(LAUNCHER_PID_ENV, None)
         atomic_write_json(run_dir / "pids.json", {"launcher": os.getpid(), "router": router.pid, "server": server.pid,
@@ -163,7 +189,7 @@ class Launcher:
         with contextlib.suppress(OSError):  # a full disk: stderr still says why
             atomic_write_json(path, stats, indent=1)
 
-    def _start_children(self, run_robot, agent, env: dict) -> tuple:
+    def _start_children(self, run_robot, agent, planner, env: dict) -> tuple:
         """Router, server, then the robots forked from this process, each in its own process group
         and tracked in ``self.procs`` as soon as it exists; returns (router, server, robots, t_fork)."""
         from swarm_runtime import bus_auth
@@ -187,7 +213,8 @@ class Launcher:
         for i in range(cfg.robots):
             if i in cfg.absent:
                 continue
-            proc = ctx.Process(target=run_robot, args=(i, cfg, cfg.port, agent, str(run_dir)), name=f"robot-{i}")
+            proc = ctx.Process(target=run_robot, args=(i, cfg, cfg.port, agent, str(run_dir), planner),
+                               name=f"robot-{i}")
             with bus_auth.credentials_in_environment(self.credentials_run_dir, bus_auth.robot_role(i)):
                 proc.start()  # the forked robot reads its own credentials from the environment
             self.procs.append(proc)

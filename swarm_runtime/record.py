@@ -8,6 +8,8 @@ Layout of a run folder::
     episodes/episode_EEE.npz     the server's EngineRecord (states, commands, graph, quantities)
     predictions.msgpack          stream of [robot id of the key, raw pred/<robot> message] (recorder)
     robots/<id>.json             per-robot message stats (written by each robot at exit)
+    robots/<id>.plans.msgpack    planning controllers: each replan's chosen plan and scores (decision_log)
+    planner.pt                   planning controllers: the planner every robot flew (agent.pt is its agent)
     server.json                  server stats (real-time factor, late commands, deaths)
     summary.json                 the summary the launcher printed
 
@@ -35,6 +37,7 @@ from physics_server.engine_record import RECORD_FIELDS, EngineRecord
 from physics_server.observation import ACTIVE_CHANNEL
 from swarm_runtime import codec
 from swarm_runtime.config import RunConfig
+from swarm_runtime.decision_log import load_decisions
 
 
 @dataclass
@@ -52,6 +55,9 @@ class RunRecord:
         -> why (the first unreadable episode file, unreadable robot stats files).
     pred_rejected: prediction messages refused (undecodable, outside the run, under another robot's
         key, or a second one of the same robot, episode and step); pred_replayed: those last ones.
+    plan_index: [E, T, N] int16 plan robot n chose at replanning step t, -1 where it did not replan
+        (always, for a state-only controller); plan_scores: [E, T, N, P] float32 its P scores (NaN
+        there); plans_rejected: decision entries that did not fit the run (``decision_log``).
     """
 
     run_dir: Path
@@ -67,6 +73,9 @@ class RunRecord:
     server: dict = field(default_factory=dict)
     skipped_files: dict[str, str] = field(default_factory=dict)
     pred_replayed: int = 0
+    plan_index: np.ndarray | None = None
+    plan_scores: np.ndarray | None = None
+    plans_rejected: int = 0
 
     @property
     def predicted(self) -> np.ndarray:
@@ -81,7 +90,7 @@ class RunRecord:
 
 PREDICTIONS_FILE = "predictions.msgpack"
 KEPT_BY_NONE = ("config.json", "summary.json", "router.log", "server.log")
-_WRITTEN_BY_A_RUN = ("agent.pt", "pids.json", "launch.json", "server.json", "server.prof", PREDICTIONS_FILE,
+_WRITTEN_BY_A_RUN = ("agent.pt", "planner.pt", "planner_manifest.json", "pids.json", "launch.json", "server.json", "server.prof", PREDICTIONS_FILE,
                      "episodes", "robots")  # all that --record none deletes (nothing a run did not write)
 
 
@@ -252,5 +261,7 @@ def load_record(run_dir: str | Path) -> RunRecord:
             skipped[str(path.relative_to(run_dir))] = f"not robot stats (robot={robot!r})"
             continue
         robots[robot] = data
+    plan_index, plan_scores, plans_rejected = load_decisions(run_dir, e_n, t_n, n)
     return RunRecord(run_dir, cfg, episodes, z_hat, pred_obs, pred_h, adjacency, used, rejected,
-                     robots, read_json(run_dir / "server.json"), skipped, replayed)
+                     robots, read_json(run_dir / "server.json"), skipped, replayed,
+                     plan_index, plan_scores, plans_rejected)

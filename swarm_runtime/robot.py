@@ -12,6 +12,11 @@ velocity PID runs inside the physics server, which holds this robot's command fo
   live neighbour (fault filtered at this receiver; zero if none), one agent step (batch 1, h
   carried continuously from 0 at episode start), publish the memory and the prediction.
 
+A planning controller (``controllers.PlannedFlocking``) replans at steps 0, R, 2R, ... on the memory
+of that step's agent step: there the order is agent step, memory, plan choice (one batch-P call),
+command, prediction; its choice and scores are appended to ``robots/<me>.plans.msgpack``. Between
+replans, and at a replanning step the robot skips, the held plan's command goes out first as above.
+
 In lockstep the robot first waits (up to the step deadline) until it holds every memory the fault
 model says is delivered by now, so runs are repeatable. It exits when the server says stop, when the
 server's liveliness token goes away, or when the server has been silent for longer than it ever
@@ -40,7 +45,8 @@ from swarm_common.atomic import atomic_write_json
 from swarm_runtime import codec
 from swarm_runtime.bus import Keys, closing, declare_data_publisher, key_index, open_client
 from swarm_runtime.config import RunConfig
-from swarm_runtime.controllers import CONTROLLERS
+from swarm_runtime.controllers import CONTROLLERS, PlannedFlocking
+from swarm_runtime.decision_log import DecisionLog
 from swarm_runtime.faults import FaultModel
 from swarm_runtime.lifeline import ignore_stop_signals, unblock_stop_signals, watch_launcher
 from swarm_runtime.memory_intake import MemoryIntake
@@ -60,7 +66,8 @@ class _Stop(Exception):
 class RobotNode:
     """State of one robot process across episodes (see module docstring)."""
 
-    def __init__(self, me: int, cfg: RunConfig, port: int, agent, out_dir: Path):
+    def __init__(self, me: int, cfg: RunConfig, port: int, agent, out_dir: Path, planner=None):
+        """``planner``: a ``planner_models.RunPlanner`` for a planning controller (its agent is ``agent``)."""
         import torch
 
         self.torch = torch
@@ -71,7 +78,12 @@ class RobotNode:
             raise ValueError(f"robot {me}: the agent does not fit the run's wire spec ({', '.join(mismatches)})")
         self.out_dir = out_dir
         self.keys = Keys(cfg.run_id)
-        self.controller = CONTROLLERS[cfg.controller]()  # a name RunConfig has validated
+        if planner is not None:
+            self.controller = PlannedFlocking(planner.planner, planner.grid, planner.replan_every)
+        else:
+            self.controller = CONTROLLERS[cfg.controller]()  # a name RunConfig has validated
+        self.planned = planner is not None
+        self.decisions = DecisionLog(out_dir, me)  # robots/<me>.plans.msgpack
         self.rh = codec.run_hash(cfg.run_id)
         # SimpleQueue (C) rather than Queue (Python locks and a Condition): ~4 hand-offs per model step.
         self.events: queue.SimpleQueue = queue.SimpleQueue()
@@ -150,6 +162,7 @@ class RobotNode:
                 pass
             finally:
                 ignore_stop_signals()  # a second stop signal must not cut the stats file short
+                self.decisions.close()
                 self._write_stats()
                 token.undeclare()
                 for d in decls + list(self.subscribers.values()):
@@ -160,6 +173,10 @@ class RobotNode:
         with self.torch.inference_mode():
             h = self.agent.step(self.obs_t, self.nbar_t, self.h)  # [1, 1, memory_width]
             self.agent.predict_collective(h)
+        if self.planned:
+            self.controller.plan(h)
+            self.controller.start_episode()
+            self.controller.plan_ms.clear()  # the warm-up's choice is no replan
         empty = np.zeros((0, codec.PLANAR), dtype=np.float32)
         self.controller.command(codec.State(self.me, 0, 0, np.ones(self.wire.obs_width, dtype=np.float32), (),
                                             empty, empty, empty, (), False))
@@ -233,6 +250,8 @@ class RobotNode:
         self.episode = episode
         self.faults = FaultModel(self.cfg.fault, self.cfg.seed, episode, self.cfg.steps, self.cfg.ticks_per_step)
         self.h = self.torch.zeros(1, 1, self.wire.memory_width)  # [1, 1, memory_width]: GRU restarts from zero
+        if self.planned:
+            self.controller.start_episode()
         self.intake.start_episode(episode, self.faults, self.subscribers)  # subscribed before it started
 
     def _subscribe(self, listen, step: int) -> None:
@@ -294,11 +313,27 @@ class RobotNode:
             self.pub_cmd.put(codec.encode_command(self.rh, self.me, st.episode, st.step,
                                                   np.zeros(codec.PLANAR, dtype=np.float32), False))
             return
+        if self._plans_at(st):
+            return  # the command follows this step's plan choice (_model_step)
         # A controller reads the state only, so the command goes out first and the server's physics
         # overlaps this robot's agent step (pipelining; results are unchanged).
+        self._command(st)
+
+    def _command(self, st: codec.State) -> None:
         acc = self.controller.command(st)
         self.pub_cmd.put(codec.encode_command(self.rh, self.me, st.episode, st.step, acc,
                                               not self.faults.skips(self.me, st.step)))
+
+    def _plans_at(self, st: codec.State) -> bool:
+        """Whether this step's command waits for a plan choice: a planning controller's replanning
+        step that the robot does not skip (a skipped step has no new memory: the held plan flies)."""
+        return self.planned and self.controller.replans_at(st.step) and not self.faults.skips(self.me, st.step)
+
+    def _plan(self, st: codec.State) -> None:
+        """Choose this step's plan on the new memory, send the command, log the decision."""
+        index, scores = self.controller.plan(self.h)
+        self._command(st)
+        self.decisions.write(st.episode, st.step, index, scores)
 
     def _think(self, st: codec.State) -> None:
         """The agent step of one state (after ``_act``), unless skipped."""
@@ -326,6 +361,8 @@ class RobotNode:
             self.pub_mem.put(codec.encode_memory(self.rh, self.me, st.episode, step, time.time_ns(), h_np,
                                                  spec=self.wire))
             self.sent += 1
+        if self._plans_at(st):  # after the memory went out: neighbours need not wait for the choice
+            self._plan(st)
         self.pub_pred.put(codec.encode_prediction(self.rh, self.me, st.episode, step, z_hat.numpy(),
                                                   st.obs, st.neighbors, used, h_np, spec=self.wire))
 
@@ -373,11 +410,14 @@ class RobotNode:
             "links": {str(j): v for j, v in sorted(link_totals.items())},
             "latency_us": lat.tolist()[-5000:],
         }
+        if self.planned:
+            stats.update(self.controller.timing())
         atomic_write_json(self.out_dir / "robots" / f"{self.me}.json", stats)
 
 
-def run_robot(me: int, cfg: RunConfig, port: int, agent, out_dir: str) -> None:
-    """Process body of robot ``me`` (called in a freshly forked child)."""
+def run_robot(me: int, cfg: RunConfig, port: int, agent, out_dir: str, planner=None) -> None:
+    """Process body of robot ``me`` (called in a freshly forked child); ``planner``: the
+    ``planner_models.RunPlanner`` of a planning controller (loaded before the fork, like ``agent``)."""
     import torch
 
     torch.set_num_threads(1)
@@ -392,7 +432,7 @@ def run_robot(me: int, cfg: RunConfig, port: int, agent, out_dir: str) -> None:
             os.setpgid(0, 0)  # own process group: a terminal Ctrl-C reaches only the launcher
             unblock_stop_signals()  # blocked by the launcher while it forked
             watch_launcher()
-            node = RobotNode(me, cfg, port, agent, Path(out_dir))
+            node = RobotNode(me, cfg, port, agent, Path(out_dir), planner)
             node.run()
         except (KeyboardInterrupt, OSError):  # stopped; no router (ConnectionError); or a stats file
             pass  # that could not be written (a full disk), which the summary reports

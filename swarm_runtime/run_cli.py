@@ -2,7 +2,8 @@
 
 Everything that can be refused is refused here, before a child process exists or a file is
 written: flags, the deploy checkpoint (``--agent``, whose widths must match the run's
-``WireSpec``), the world settings, the run folder.
+``WireSpec``) or, for a planning controller, its planner (``planner_models``: the shipped one or
+``--agent DIR``), the world settings, the run folder.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from swarm_common.atomic import atomic_write_json
 from swarm_common.cli import UsageError, configure_logging, verbosity
 from swarm_runtime.bus_auth import remove_run_credentials
 from swarm_runtime.config import RunConfig
+from swarm_runtime.controllers import PLANNER_CONTROLLERS
 from swarm_runtime.launcher import BROKEN_RUN_EXIT_S, Launcher, say_error, silence_stream, stop_processes
 from swarm_runtime.run_flags import PROG, RUNS_FOLDER, build_parser, config_from_args
 from swarm_runtime.wire_spec import WireSpec
@@ -54,7 +56,9 @@ def _run(args) -> int:
 
     try:
         cfg = config_from_args(args)
-        if cfg.agent is not None:
+        if cfg.controller in PLANNER_CONTROLLERS:
+            _check_planner(cfg)
+        elif cfg.agent is not None:
             _check_agent(Path(cfg.agent), cfg.wire)
         _check_engine_config(cfg)
         _check_world_observation(cfg.wire)
@@ -142,6 +146,15 @@ def _check_agent(path: Path, wire: WireSpec) -> None:
     if mismatches:
         raise ValueError(f"--agent {path}: the agent's widths do not match the run's messages "
                          f"(agent != run): {', '.join(mismatches)}")
+
+
+def _check_planner(cfg: RunConfig) -> None:
+    """The planner a planning controller flies, loaded and checked once before anything is written
+    (ValueError / CheckpointError, one line naming the file and how to make the right one)."""
+    from swarm_runtime.planner_models import load_run_planner, planner_path
+
+    path = planner_path(cfg.controller, cfg.agent)
+    load_run_planner(path, cfg.wire, cfg.controller)
 
 
 def _check_world_observation(wire: WireSpec) -> None:

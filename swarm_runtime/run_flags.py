@@ -17,7 +17,7 @@ from typing import Any, Callable
 
 from swarm_common.cli import (Assignment, OneLineParser, add_alias, add_set_option, add_verbosity_flags, bool_value,
                                float_value, int_value)
-from swarm_runtime.config import (CLOCKS, CONTROLLERS, FAULT_PRESETS, MAX_ROBOTS, RECORD_MODES, FaultConfig,
+from swarm_runtime.config import (CLOCKS, CONTROLLER_NAMES, FAULT_PRESETS, MAX_ROBOTS, RECORD_MODES, FaultConfig,
                                   RunConfig)
 from swarm_runtime.wire_spec import WireSpec
 
@@ -117,8 +117,10 @@ def build_parser() -> argparse.ArgumentParser:
                    + ", ".join(f"{g} {GRAPHS[g].min_robots}" for g in sorted(GRAPHS)) + ")")
     add_alias(p, "--faults", key="faults", choices=FAULT_PRESETS, default_text=d("faults"),
               help="message fault preset (docs/runtime.md, \"Faults\"); the fault flags below override it")
-    add_alias(p, "--controller", key="controller", choices=CONTROLLERS, default_text=d("controller"),
-              help="the robots' controller")
+    add_alias(p, "--controller", key="controller", choices=CONTROLLER_NAMES, default_text=d("controller"),
+              help="the robots' controller: nominal = the flocking law with fixed gains; cs-jepa / "
+                   "future-recon = each robot plans on its own memory with that method's planner "
+                   "(docs/runtime_planning.md)")
     add_alias(p, "--clock", key="clock", choices=CLOCKS, default_text=d("clock"),
               help="lockstep: the server waits for every robot; realtime: 0.1 s model steps paced to the wall clock")
     add_alias(p, "--episodes", key="episodes", type=int, metavar="K", default_text=d("episodes"),
@@ -134,7 +136,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_alias(p, "--gui", key=lambda _: ("gui", True), nargs=0, shown="gui=true", default_text="off",
               help="open PyBullet's window in the server (needs a display)")
     add_alias(p, "--agent", key=lambda path: ("agent", path), type=str, metavar="PATH", shown="agent=PATH",
-              default_text="a random init from --seed", help="deploy checkpoint the robots fly")
+              default_text="a random init from --seed (nominal), the shipped model of the method (planners)",
+              help="nominal: the deploy checkpoint the robots fly; cs-jepa / future-recon: a folder holding "
+                   "planner.pt (swarm-train planner ... --out DIR)")
     add_alias(p, "--port", key="port", type=int, metavar="P", default_text="a free one", help="router port")
     add_alias(p, "--deadline", key="step_deadline_s", type=float, metavar="SEC", default_text=d("step_deadline_s"),
               help="lockstep: wait per model step for a robot's command or memories, seconds")

@@ -1,4 +1,5 @@
-"""Run summary: per-episode closed-loop scores, message counts, latency and prediction agreement."""
+"""Run summary: per-episode closed-loop scores, message counts, latency, prediction agreement and,
+for planning controllers, decision agreement (``decision_stats``)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import numpy as np
 from physics_server.collective import QUANTITY_NAMES
 from swarm_runtime import codec
 from swarm_runtime.config import FaultConfig
+from swarm_runtime.decision_stats import decision_agreement, format_agreement
 from swarm_runtime.record import RunRecord
 from swarm_runtime.wire_spec import WireSpec
 
@@ -149,6 +151,13 @@ def summarize(rec: RunRecord) -> dict:
         latencies.extend(st.get("latency_us", []))
     for reason, count in rec.server.get("rejected", {}).items():
         rejected[reason] = rejected.get(reason, 0) + count
+    if rec.plan_index is not None and (rec.plan_index >= 0).any():
+        # Active as the robot observed itself at that step (the prediction's observation).
+        per_episode, overall = decision_agreement(rec.plan_index, rec.predicted_active)
+        for ep in episodes:
+            ep["decision_agreement"] = per_episode[ep["episode"]]
+    else:
+        overall = None
     agent_steps = agent_step_check(rec.robots)
     wire = memory_wire_bytes(cfg.wire)
     lat = np.asarray(latencies, dtype=np.float64) / 1000.0  # ms
@@ -168,6 +177,8 @@ def summarize(rec: RunRecord) -> dict:
                          loss_rate=_ratio(totals["dropped"], totals["received"]),
                          loss_rate_configured=configured_loss_rate(cfg.fault)),
         "predictions": {"published": model_steps, "recorded": recorded},
+        "decision_agreement": overall,
+        "plan_decisions_rejected": rec.plans_rejected,
         "agent_steps": agent_steps,
         "memory_wire_bytes": wire,
         "payload_bytes_per_edge_per_step": wire * sent / model_steps if model_steps else 0.0,
@@ -246,6 +257,8 @@ def _episode_lines(ep: dict, model_dt_s: float) -> list[str]:
                  f"every step; 1: no closer than predictions from anywhere in the episode)")
     lines.append(f"  episode {ep['episode']} predictions of Z(t+4): dispersion {ep['prediction_dispersion']:.3g} "
                  f"(mean squared distance to the step's centroid, per element){reference}")
+    if ep.get("decision_agreement") is not None:
+        lines.append(f"  episode {ep['episode']} plans: {format_agreement(ep['decision_agreement'])}")
     return lines
 
 
@@ -276,6 +289,10 @@ def format_summary(s: dict, model_dt_s: float = 0.1) -> str:
         note = ""
     lines.append(f"  predictions recorded {p['recorded']} of {p['published']} published "
                  f"(one per robot and model step){note}")
+    if s.get("decision_agreement") is not None:
+        lines.append(f"  plans over every episode: {format_agreement(s['decision_agreement'])}"
+                     + (f"; {s['plan_decisions_rejected']} decision entries rejected"
+                        if s.get("plan_decisions_rejected") else ""))
     steps = s.get("agent_steps", {})
     if steps.get("unfinished"):
         lines.append(f"  agent steps: {steps['unfinished']} of {steps['states']} states taken ended in neither a "
