@@ -5,6 +5,8 @@ Usage::
     swarm-train stage0 --preset paper|paper-v1|smoke --data DIR --out RUN [--seed S] [--set KEY=VALUE ...]
     swarm-train stage1 --preset paper|smoke --data DIR --stage0 RUN/stage0.pt \\
                        --method cs-jepa|future-recon --seed S --out RUN [--set KEY=VALUE ...]
+    swarm-train planner --preset paper|paper-v1|smoke --stage1 RUN --method cs-jepa|future-recon --seed S \\
+                        --out DIR [--branches DIR] [--stage0 PT] [--set KEY=VALUE ...]
     swarm-train describe [CKPT]
 
 ``--threads T`` sets torch's intra-op thread count; stage 1 runs each training batch as T
@@ -37,7 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
     """The ``swarm-train`` argument parser (subcommands stage0, stage1, describe)."""
     parser = OneLineParser(prog="swarm-train", description="Train CS-JEPA / Future-Recon swarm agents.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser, metavar="COMMAND",
-                                help="stage0, stage1 or describe (each has its own --help)")
+                                help="stage0, stage1, planner or describe (each has its own --help)")
 
     def common(p: argparse.ArgumentParser) -> None:
         p.add_argument("--preset", choices=PRESETS, default="paper",
@@ -60,6 +62,22 @@ def build_parser() -> argparse.ArgumentParser:
     p1.add_argument("--stage0", required=True, help="stage-0 checkpoint (RUN/stage0.pt)")
     p1.add_argument("--method", required=True, choices=METHODS, help="stage-1 objective")
     p1.add_argument("--seed", type=int, required=True, help="outer training seed")
+
+    pp = sub.add_parser("planner", help="a receiver-local planner (plan encoder + plan head) from a stage-1 run")
+    pp.add_argument("--preset", choices=("paper", "paper-v1", "smoke"), default="paper",
+                    help="planner preset; its branches are swarm-data branches --preset planner / planner-v1 / "
+                         "planner-smoke (the world the stage-1 run was trained in)")
+    pp.add_argument("--stage1", required=True, help="stage-1 run folder (RUN/deploy.pt, RUN/config.json)")
+    pp.add_argument("--method", required=True, choices=METHODS, help="the run's stage-1 objective (checked)")
+    pp.add_argument("--seed", type=int, required=True, help="planner training seed")
+    pp.add_argument("--out", required=True, help="planner folder (OUT/planner.pt + manifest.json; resumed)")
+    pp.add_argument("--branches", default=None, help="planner branch dataset (default: generated in OUT/branches)")
+    pp.add_argument("--stage0", default=None,
+                    help="the run's stage-0 checkpoint (default: the one RUN/config.json names, else the cohort's "
+                         "stage0/stage0.pt; its sha256 must match the run's)")
+    add_set_option(pp, what="a field of the planner config", example="head_epochs=10")
+    pp.add_argument("--threads", type=int, default=1, metavar="T", help="torch threads (default 1)")
+    add_verbosity_flags(pp)
 
     describe = sub.add_parser("describe", help="print parameter counts of both methods, or what a checkpoint is")
     describe.add_argument("checkpoint", nargs="?", metavar="CKPT",
@@ -154,6 +172,10 @@ def _run(args: argparse.Namespace) -> int:
 
         print(describe_text())
         return 0
+    if args.command == "planner":
+        from training.planner.cli import run_planner
+
+        return run_planner(args)
     from training.checkpointing import CheckpointError, TrainingDiverged
     from training.data import DatasetError
 

@@ -1,0 +1,1 @@
+"""Receiver-local planners: plan heads trained on counterfactual branches (``swarm-train planner``)."""
