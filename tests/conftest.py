@@ -30,6 +30,7 @@ PROCESS_FILES = {
     "test_live_view_run.py",  # swarm-run --view --view-save
     "test_package_arrows.py",  # every module of each package imported in a fresh interpreter
     "test_parallel_steps.py",  # child steps run, interrupted and killed
+    "test_planner_parity.py",  # swarm-run with planning robots, compared with the batched planner
     "test_replay_live_run.py",  # swarm-run, then its record replayed (ffmpeg for the .mp4)
     "test_run_summary.py",  # swarm-run
     "test_run_summary_live.py",  # tiny swarm-runs: the printed summary, --record, the default folder

@@ -13,16 +13,22 @@ from agents.planner import Planner
 from physics_server.branches import PlanGrid
 
 
-def make_planner(seed: int = 0, scale: float = 0.02) -> Planner:
-    """A random agent + planner over PlanGrid's plans, its plan encoder and head perturbed (seeded)
-    so that the robots' choices differ between plans, robots and steps."""
+def make_planner(seed: int = 0, plan_encoder_scale: float = 0.5, feature_gain: float = 30.0) -> Planner:
+    """A random agent + planner over PlanGrid's plans whose scores come from the robot's memory only:
+    the plan encoder perturbed (seeded), the head reading only the plan-conditioned prediction (its
+    plan columns zeroed, the prediction's scaled by ``feature_gain``). Its best plan wins by a clear
+    margin (no near ties for a parity check); which plan it is depends on the seed."""
     grid = PlanGrid()
     plans = torch.tensor(grid.alphas().reshape(grid.n_plans, -1), dtype=torch.float32)  # [25, 16]
     planner = Planner(Agent(AgentConfig(), seed=seed), plans, seed=seed)
-    gen = torch.Generator().manual_seed(seed + 101)
+    gen = torch.Generator().manual_seed(seed)
     with torch.no_grad():
-        for p in list(planner.plan_encoder.parameters()) + list(planner.head.parameters()):
-            p.add_(scale * torch.randn(p.shape, generator=gen))
+        for p in planner.plan_encoder.parameters():
+            p.add_(plan_encoder_scale * torch.randn(p.shape, generator=gen))
+        first = planner.head.net[0].weight  # [hidden, target_dim + plan width]
+        features = first.shape[1] - plans.shape[1]
+        first[:, features:] = 0.0
+        first[:, :features] *= feature_gain
     return planner.eval()
 
 
