@@ -40,6 +40,7 @@ class EngineConfig:
     seed: int = 0
     arena_side_m: float = ARENA_SIDE_M
     v_ref: float = get_world(DEFAULT_WORLD).v_ref  # the speed scale the default world's models learn
+    layout_spacing: float = get_world(DEFAULT_WORLD).pointmass.layout_spacing  # start grid pitch, arena units
     v_max: float = V_MAX
     walls: bool = True
     drag: bool = True
@@ -62,8 +63,8 @@ class EngineConfig:
             raise ValueError(f"model_dt {self.model_dt} s is not a whole number of control ticks "
                              f"at {self.control_hz} Hz")
         if not (self.altitude_m > 2 * cf.COLLISION_HEIGHT and self.arena_side_m > 0 and self.v_ref > 0
-                and self.v_max > 0 and self.landing_speed_mps > 0):
-            raise ValueError("altitude_m, arena_side_m, v_ref, v_max and landing_speed_mps must be positive "
+                and self.v_max > 0 and self.landing_speed_mps > 0 and self.layout_spacing > 0):
+            raise ValueError("altitude_m, arena_side_m, v_ref, v_max, landing_speed_mps and layout_spacing must be positive "
                              "(altitude above the airframe)")
         get_task(self.task)  # unknown names -> ValueError listing the known ones
         kind = graphs.get_graph(self.graph)

@@ -107,7 +107,7 @@ class SwarmEngine:
         """Start an episode: drones at rest at the spread layout, targets, graph, an empty record."""
         cfg, n = self.config, self.config.n_robots
         rng = np.random.default_rng([cfg.seed, int(episode_seed)])
-        start = spread_layout(n, cfg.task, rng)  # [N, 2] normalised
+        start = spread_layout(n, cfg.task, rng, cfg.layout_spacing)  # [N, 2] normalised
         self._targets = np.asarray(self._task.assign_targets(start, rng), dtype=np.float64)  # [N, 2]
         self._static_adjacency = None if self._graph.dynamic else self._graph.build(n, rng)  # [N, N]
         xyz = np.column_stack([start * cfg.arena_side_m, np.full(n, cfg.altitude_m)])  # [N, 3] m

@@ -115,6 +115,8 @@ class RunConfig:
     default agent, ``WireSpec.default()``); bus_auth: per-run credentials and access control on the
     bus (False, ``--no-bus-auth``, only to measure their cost: anyone on the host can then publish);
     record: what the run folder keeps (``RECORD_MODES``).
+    world: the named world (``physics_server.worlds``) whose speed scale and start-layout pitch
+    the engine uses (a planner should fly the world its cohort was trained in).
     """
 
     robots: int = 16
@@ -127,6 +129,7 @@ class RunConfig:
     seed: int = 0
     task: str = "flocking"
     graph: str = "small_world"
+    world: str | None = None  # None: the engine's default world
     gui: bool = False
     agent: str | None = None
     port: int = 0
@@ -155,9 +158,13 @@ class RunConfig:
             raise ValueError(f"unknown controller {self.controller!r}; choose one of {', '.join(CONTROLLER_NAMES)}")
         from physics_server.graphs import get_graph  # the world's registries (they import scipy)
         from physics_server.tasks import get_task
+        from physics_server.worlds import DEFAULT_WORLD, get_world
 
         get_task(self.task)  # unknown names -> ValueError listing the known ones
         get_graph(self.graph)
+        if self.world is None:  # a record written before runs named their world: the default one
+            object.__setattr__(self, "world", DEFAULT_WORLD)
+        get_world(self.world)
         if self.wire is None:  # a record written before the spec was stored: the widths it was written with
             object.__setattr__(self, "wire", WireSpec.default())
         if not isinstance(self.wire, WireSpec):

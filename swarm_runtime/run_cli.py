@@ -183,10 +183,12 @@ def _check_out_dir(run_dir: Path) -> None:
 def _check_engine_config(cfg: RunConfig) -> None:
     """Reject settings the world engine would refuse (unknown task/graph, too few robots) up front."""
     from physics_server.engine_config import EngineConfig  # not .server: that imports pybullet
+    from physics_server.worlds import get_world
 
     try:
         EngineConfig(n_robots=cfg.robots, task=cfg.task, graph=cfg.graph, seed=cfg.seed,
-                     control_hz=int(round(cfg.ticks_per_step / 0.1)), gui=cfg.gui)
+                     control_hz=int(round(cfg.ticks_per_step / 0.1)), gui=cfg.gui,
+                     v_ref=get_world(cfg.world).v_ref, layout_spacing=get_world(cfg.world).pointmass.layout_spacing)
     except ValueError as exc:  # e.g. too few robots for the graph: name the world (often the defaults)
         raise ValueError(f"--task {cfg.task} --graph {cfg.graph} --robots {cfg.robots}: {exc}") from None
 

@@ -108,6 +108,7 @@ def build_parser() -> argparse.ArgumentParser:
     # The registries import scipy (~0.5 s): here, inside main's Ctrl-C handling, not at import.
     from physics_server.graphs import GRAPHS
     from physics_server.tasks import TASK_NAMES
+    from physics_server.worlds import DEFAULT_WORLD, WORLDS
 
     d = lambda name: _shown(_default(RunConfig, name))  # noqa: E731 (the help's default of a field)
     p = RunParser(prog=PROG, description="Run a CS-JEPA swarm on the Zenoh bus: a router, a physics server "
@@ -133,6 +134,9 @@ def build_parser() -> argparse.ArgumentParser:
               help="collective task (physics_server.tasks)")
     add_alias(p, "--graph", key="graph", choices=sorted(GRAPHS), default_text=d("graph"),
               help="communication graph (physics_server.graphs)")
+    add_alias(p, "--world", key="world", choices=sorted(WORLDS), default_text=DEFAULT_WORLD,
+              help="the world the engine flies (its speed scale and start layout, docs/worlds.md); "
+                   "a planner should fly its cohort's world")
     add_alias(p, "--gui", key=lambda _: ("gui", True), nargs=0, shown="gui=true", default_text="off",
               help="open PyBullet's window in the server (needs a display)")
     add_alias(p, "--agent", key=lambda path: ("agent", path), type=str, metavar="PATH", shown="agent=PATH",

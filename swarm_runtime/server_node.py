@@ -145,8 +145,12 @@ class ServerNode:
         from physics_server.server import EngineConfig, SwarmEngine
 
         cfg = self.cfg
+        from physics_server.worlds import get_world
+
+        world = get_world(cfg.world)
         engine_cfg = EngineConfig(n_robots=cfg.robots, task=cfg.task, graph=cfg.graph, seed=cfg.seed,
-                                  control_hz=int(round(cfg.ticks_per_step / 0.1)), gui=cfg.gui)
+                                  control_hz=int(round(cfg.ticks_per_step / 0.1)), gui=cfg.gui,
+                                  v_ref=world.v_ref, layout_spacing=world.pointmass.layout_spacing)
         self.dynamic_graph = get_graph(cfg.graph).dynamic
         session = open_client(self.port)
         with closing(session), SwarmEngine(engine_cfg) as engine:

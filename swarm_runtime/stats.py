@@ -11,7 +11,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
-from physics_server.collective import QUANTITY_NAMES
+from physics_server.collective import QUANTITY_NAMES, R_COLLIDE
 from swarm_runtime import codec
 from swarm_runtime.config import FaultConfig
 from swarm_runtime.decision_stats import decision_agreement, format_agreement
@@ -97,6 +97,21 @@ def prediction_spread(z_hat: np.ndarray, mask: np.ndarray) -> float:
     return float(((rows - rows.mean(axis=0)) ** 2).mean())
 
 
+NEAR_COLLISION_FACTOR = 2.0
+"""A near collision: two active robots closer than this many collision radii (``R_COLLIDE``)."""
+
+
+def near_collision_frames(positions: np.ndarray, active: np.ndarray,
+                          radius: float = NEAR_COLLISION_FACTOR * R_COLLIDE) -> int:
+    """Frames at which some pair of active robots is closer than ``radius`` (arena units).
+
+    positions: [T+1, N, 2] arena units; active: [T+1, N] bool.
+    """
+    from scipy.spatial.distance import pdist
+
+    return int(sum(1 for xy, on in zip(positions, active) if on.sum() >= 2 and pdist(xy[on]).min() < radius))
+
+
 def configured_loss_rate(fault: FaultConfig) -> float:
     """The share of memory messages the fault model drops in the long run: ``loss_prob``, or with
     ``burst`` the Gilbert-Elliott chain's stationary mix of its good and bad states' drop rates."""
@@ -128,6 +143,7 @@ def summarize(rec: RunRecord) -> dict:
             "connectivity": float(np.mean(q[:, _Q["connectivity"]])),
             "collision_fraction": float(np.mean(q[:, _Q["collision_fraction"]])),
             "collision_frames": int(np.sum(q[:, _Q["collision_fraction"]] > 0)),
+            "near_collision_frames": near_collision_frames(ep["positions"], active),
             "inactive_robots_at_end": np.flatnonzero(~active[-1]).tolist(),
             "prediction_dispersion": dispersion,
             "prediction_spread": spread,
