@@ -52,6 +52,7 @@ PROCESS_EXEMPT = {
 # Check committed files under results/ (runs, evaluations, the replication data manifest): file,
 # or file::test function where the rest of the file tests code.
 ARTEFACT_TESTS = {
+    "test_committed_value.py",
     "test_committed_evaluations.py",
     "test_committed_runs.py",
     "test_eval_compare.py",  # compares the committed evaluations (and checks a committed comparison)

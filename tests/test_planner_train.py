@@ -37,6 +37,9 @@ def test_planner_is_made_loaded_and_resumed_to_the_same_weights(cohort, tmp_path
     assert manifest["command"].startswith("swarm-train planner --preset smoke")
     metrics = json.loads((out / "test_metrics.json").read_text())
     assert {"overall", "n6", "n8", "n10"} <= set(metrics["test"])
+    assert cli_train.main(["describe", str(out / "planner.pt")]) == 0
+    described = capsys.readouterr().out
+    assert "a planner checkpoint" in described and "25 plans" in described and "swarm-train planner" in described
     first = {k: v.clone() for k, v in planner.state_dict().items()}
     # killed after its first phase: the plan head is trained again, to the same numbers
     (out / "planner.pt").unlink()

@@ -12,7 +12,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from agents.checkpoint import DEPLOY_KIND, TRAINING_KINDS, describe_kind, load_deploy, peek_kind
+from agents.checkpoint import DEPLOY_KIND, PLANNER_KIND, TRAINING_KINDS, describe_kind, load_deploy, peek_kind
 from training.checkpointing import CheckpointError, load_checkpoint
 from training.config import ConfigError, Stage0Config
 
@@ -86,6 +86,16 @@ def describe_checkpoint(path: str | Path) -> str:
         return "\n".join([f"{source}: {describe_kind(kind)}",
                           f"method {meta.get('method', '?')}, seed {meta.get('seed', '?')}, epoch "
                           f"{meta.get('epoch', '?')}, {count:,} parameters"])
+    if kind == PLANNER_KIND:
+        payload = load_deploy(source, kind=PLANNER_KIND)
+        meta = payload["meta"]
+        count = sum(t.numel() for name, t in payload["state_dict"].items() if name != "plans")
+        plans = payload["state_dict"].get("plans")
+        return "\n".join([f"{source}: {describe_kind(kind)}",
+                          f"method {meta.get('method', '?')}, seed {meta.get('seed', '?')}, world {meta.get('world', '?')}, "
+                          f"{0 if plans is None else plans.shape[0]} plans, replans every {meta.get('replan_every', '?')} "
+                          f"steps, {count:,} parameters",
+                          f"made by: {meta.get('command', '?')}"])
     if kind not in TRAINING_KINDS:
         raise CheckpointError(f"{source} is not a checkpoint swarm-train wrote "
                               f"({'kind not readable' if kind is None else describe_kind(kind)})")
