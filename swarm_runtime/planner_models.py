@@ -62,12 +62,13 @@ class RunPlanner:
 def load_run_planner(path: Path, wire: WireSpec, method: str) -> RunPlanner:
     """Load ``path`` and check it against the run: CheckpointError (a missing, corrupt or wrong
     kind of file) or ValueError (widths that differ from the run's messages, another plan grid
-    than ``PlanGrid``'s, a bad replanning period), each one line naming the file and the fix."""
+    than ``PlanGrid``'s, a planner of another method than ``method``, a bad replanning period), each
+    one line naming the file and the fix."""
     from agents.planner import Planner
     from physics_server.branches import PlanGrid
 
     planner = Planner.load(path)
-    meta = planner_meta(path)
+    meta = Planner.load_meta(path)
     mismatches = wire.mismatches(WireSpec.from_agent_config(planner.agent.cfg))
     if mismatches:
         raise ValueError(f"{path}: the planner's agent widths do not match the run's messages (agent != run): "
@@ -82,6 +83,10 @@ def load_run_planner(path: Path, wire: WireSpec, method: str) -> RunPlanner:
         raise ValueError(f"{path}: the planner's plan grid is not the runtime's {runtime_grid.n_plans} plans "
                          f"(PlanGrid: cohesion x cruise levels {list(runtime_grid.cohesion_levels)}); "
                          f"it scores {planner.n_plans} plans; {make_hint(method)}")
+    trained_for = meta.get("method", method)  # planners written before the field existed: trusted
+    if trained_for != method:
+        raise ValueError(f"{path} is a {trained_for} planner, not a {method} one: fly it with --controller "
+                         f"{trained_for}, or {make_hint(method)}")
     replan_every = meta["replan_every"]
     if not isinstance(replan_every, int) or isinstance(replan_every, bool) or replan_every < 1:
         raise ValueError(f"{path}: replan_every={replan_every!r} in its meta is not a positive number of "
@@ -89,8 +94,3 @@ def load_run_planner(path: Path, wire: WireSpec, method: str) -> RunPlanner:
     planner.eval()
     return RunPlanner(planner, grid, replan_every, meta)
 
-
-def planner_meta(path: Path) -> dict:
-    from agents.planner import Planner
-
-    return Planner.load_meta(path)

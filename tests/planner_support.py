@@ -32,10 +32,11 @@ def make_planner(seed: int = 0, plan_encoder_scale: float = 0.5, feature_gain: f
     return planner.eval()
 
 
-def write_planner(folder: Path, seed: int = 0, replan_every: int = 4, grid: dict | None = None) -> Path:
+def write_planner(folder: Path, seed: int = 0, replan_every: int = 4, grid: dict | None = None,
+                  method: str | None = None) -> Path:
     """``folder/planner.pt`` + ``manifest.json`` as ``swarm-train planner`` writes them; returns folder."""
     folder.mkdir(parents=True, exist_ok=True)
-    make_planner(seed).export(folder / "planner.pt", {"grid": grid or PlanGrid().to_dict(),
-                                                      "replan_every": replan_every, "seed": seed})
+    meta = {"grid": grid or PlanGrid().to_dict(), "replan_every": replan_every, "seed": seed}
+    make_planner(seed).export(folder / "planner.pt", meta if method is None else {**meta, "method": method})
     (folder / "manifest.json").write_text(json.dumps({"command": "tests", "seed": seed}))
     return folder

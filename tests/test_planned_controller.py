@@ -129,6 +129,8 @@ def test_planner_checks_name_the_file_and_the_fix(tmp_path):
     odd = write_planner(tmp_path / "odd", grid=PlanGrid(cohesion_levels=(-1.0, 0.0, 1.0)).to_dict())
     with pytest.raises(ValueError, match="plan grid is not the runtime's 25 plans"):
         load_run_planner(odd / "planner.pt", WIRE, "cs-jepa")
+    with pytest.raises(ValueError, match="is a cs-jepa planner, not a future-recon one"):
+        load_run_planner(write_planner(tmp_path / "cs", method="cs-jepa") / "planner.pt", WIRE, "future-recon")
     narrow = WireSpec.from_dict({**WIRE.to_dict(), "memory_width": 32})
     with pytest.raises(ValueError, match="widths do not match"):
         load_run_planner(good / "planner.pt", narrow, "cs-jepa")
