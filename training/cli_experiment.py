@@ -23,7 +23,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-from typing import Sequence
+from typing import Callable, Sequence
 
 from swarm_common.cli import (OneLineParser, UsageError, add_alias, add_set_option, add_verbosity_flags,
                               configure_logging, run_cli, verbosity, verbosity_flags)
@@ -37,7 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
     """The ``swarm-experiment`` argument parser."""
     p = OneLineParser(prog=PROG, description="end-to-end experiments")
     sub = p.add_subparsers(dest="command", required=True, parser_class=OneLineParser, metavar="EXPERIMENT",
-                           help="the experiment to run (label-efficiency, value; each has its own --help)")
+                           help="the experiment to run (label-efficiency, value, faults; each has its own --help)")
     le = sub.add_parser("label-efficiency", help="data -> stage 0 -> stage 1 (both methods) -> eval")
     le.add_argument("--seeds", type=int, required=True, help="number of stage-1 outer seeds K")
     le.add_argument("--seed-offset", type=int, default=0, help="first stage-1 seed (seeds offset..offset+K-1)")
@@ -70,6 +70,22 @@ def build_parser() -> argparse.ArgumentParser:
     add_set_option(va, what="a field of every run's value config (epochs, batch_size, lr, ridge_alpha, ...)",
                    example="epochs=10")
     add_verbosity_flags(va)
+    fa = sub.add_parser("faults", help="the closed-loop fault matrix through swarm-run (Table V)")
+    fa.add_argument("--seeds", type=int, required=True, help="number of outer seeds (a planner per method each; >= 2)")
+    fa.add_argument("--seed-offset", type=int, default=0, help="first outer seed")
+    fa.add_argument("--preset", choices=("paper", "paper-v1", "smoke"), default="paper",
+                    help="matrix and planner preset; must match the cohort's world (paper-v1 for world v1)")
+    fa.add_argument("--out", required=True, help="experiment root folder")
+    fa.add_argument("--cohort", default=None,
+                    help="an existing label-efficiency root with stage0/ and runs/<method>-seed<S>/deploy.pt "
+                         "(default: train one in OUT/cohort)")
+    fa.add_argument("--jobs", type=int, default=1,
+                    help="planners trained side by side as child processes, each with cpu_count // jobs torch "
+                         "threads (default 1: one at a time, in this process); the swarm-runs run one at a time")
+    fa.add_argument("--no-progress", action="store_true", help="no progress bars from the steps")
+    add_set_option(fa, what="a field of the matrix settings (robots, conditions, controllers, episodes, steps, seed, "
+                            "run_set, trajectory, n_resamples, ...; docs/faults.md)", example="steps=100")
+    add_verbosity_flags(fa)
     return p
 
 
@@ -94,6 +110,8 @@ def run(argv: Sequence[str] | None) -> int:
     args = build_parser().parse_args(argv)
     if args.command == "value":
         return _run_value(args)
+    if args.command == "faults":
+        return _run_faults(args)
     with configure_logging(PROG, args, ("training",)):
         sets = stage_overrides(args)
         request = LabelEfficiencyRequest(
@@ -106,16 +124,34 @@ def run(argv: Sequence[str] | None) -> int:
         return label_efficiency(request, log.info)
 
 
+def _cohort_request_fields(args: argparse.Namespace) -> dict:
+    """The request fields every experiment on a cohort shares (value, faults)."""
+    return dict(seeds=args.seeds, out=args.out, preset=args.preset, seed_offset=args.seed_offset, cohort=args.cohort,
+                progress=not args.no_progress and verbosity(args) <= logging.INFO,
+                step_flags=tuple(verbosity_flags(args)))
+
+
+def _run_request(args: argparse.Namespace, make_request: Callable[[], object], experiment: Callable) -> int:
+    with configure_logging(PROG, args, ("training",)):
+        request = make_request()
+        log.debug("experiment request: %s", request)
+        return experiment(request, log.info)
+
+
 def _run_value(args: argparse.Namespace) -> int:
     from training.value.experiment import ValueRequest, value_experiment
 
-    with configure_logging(PROG, args, ("training",)):
-        request = ValueRequest(
-            seeds=args.seeds, out=args.out, preset=args.preset, seed_offset=args.seed_offset, cohort=args.cohort,
-            value_set=tuple(f"{item.key}={item.value}" for item in args.overrides),
-            progress=not args.no_progress and verbosity(args) <= logging.INFO, step_flags=tuple(verbosity_flags(args)))
-        log.debug("experiment request: %s", request)
-        return value_experiment(request, log.info)
+    overrides = tuple(f"{item.key}={item.value}" for item in args.overrides)
+    return _run_request(args, lambda: ValueRequest(**_cohort_request_fields(args), value_set=overrides),
+                        value_experiment)
+
+
+def _run_faults(args: argparse.Namespace) -> int:
+    from training.faults.experiment import FaultsRequest, faults_experiment
+
+    overrides = tuple(f"{item.key}={item.value}" for item in args.overrides)
+    return _run_request(args, lambda: FaultsRequest(**_cohort_request_fields(args), jobs=args.jobs,
+                                                    faults_set=overrides), faults_experiment)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -31,6 +31,7 @@ from training.config import ConfigError, METHODS
 from training.data.branch_config import BranchDataConfig, branch_preset
 from training.data.branch_reader import open_branch_dataset
 from training.data.branch_writer import write_branch_dataset
+from training.cohort import check_cohort, cohort_world, lock_settings
 from training.label_efficiency import PROG, LabelEfficiencyRequest, label_efficiency, run_dir
 from training.stage1 import load_stage0
 from training.value.branch_tensors import split_tensors
@@ -40,9 +41,7 @@ from training.value.readout import fit_readout, predict_rows
 from training.value.report import write_value_report
 from training.value.study import value_study
 
-SETTINGS_FILE = "experiment.json"
 VALUE_PRESETS = {"paper": {}, "paper-v1": {}, "smoke": {"epochs": 2, "batch_size": 32}}
-_LEGACY_WORLD = "v1"  # a cohort dataset manifest without a world was made in v1
 
 
 @dataclass(frozen=True)
@@ -67,36 +66,6 @@ def value_config(preset: str, method: str, seed: int, assignments: tuple[str, ..
     if any(item.partition("=")[0].strip() in ("method", "seed") for item in assignments):
         raise ConfigError("method and seed are set by the experiment (it runs both methods per seed)")
     return cfg.replace(method=method, seed=seed)
-
-
-def _cohort_world(cohort: Path) -> str:
-    for manifest in (cohort / "data" / "manifest.json", cohort / "data_manifest.json"):
-        if manifest.is_file():
-            config = json.loads(manifest.read_text()).get("config", {})
-            return str(config.get("world") or _LEGACY_WORLD)
-    raise UsageError(f"{PROG}: error: {cohort} has no dataset manifest (data/manifest.json or data_manifest.json)")
-
-
-def _check_cohort(cohort: Path, seeds: list[int]) -> None:
-    missing = [str(p) for p in [cohort / "stage0" / "stage0.pt",
-                                *(run_dir(cohort, m, s) / "deploy.pt" for s in seeds for m in METHODS)]
-               if not p.is_file()]
-    if missing:
-        raise UsageError(f"{PROG}: error: the cohort lacks {len(missing)} file(s), e.g. {missing[0]}; train them with "
-                         f"swarm-experiment label-efficiency --out {cohort} --seeds ... (or omit --cohort)")
-
-
-def _lock_settings(root: Path, settings: dict) -> None:
-    path = root / SETTINGS_FILE
-    if path.is_file():
-        recorded = json.loads(path.read_text())
-        if recorded != settings:
-            changed = sorted(k for k in set(recorded) | set(settings) if recorded.get(k) != settings.get(k))
-            raise UsageError(f"{PROG}: error: {root} was made with other settings ({', '.join(changed)}: "
-                             f"{', '.join(f'{k}={recorded.get(k)!r}' for k in changed)}); use another --out")
-        return
-    root.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(path, json.dumps(settings, indent=1) + "\n")
 
 
 def _target_encoder(stage0_path: Path, agent: Agent) -> LocalEncoder:
@@ -152,15 +121,15 @@ def value_experiment(args: ValueRequest, say: Callable[[str], None], meta: dict 
     except ConfigError as exc:
         raise UsageError(f"{PROG}: error: {exc}") from None
     cohort = Path(args.cohort) if args.cohort else root / "cohort"
-    _lock_settings(root, {"experiment": "value", "preset": args.preset, "cohort": str(cohort),
+    lock_settings(root, {"experiment": "value", "preset": args.preset, "cohort": str(cohort),
                           "value_overrides": sorted(args.value_set)})
     if args.cohort is None:
         say(f"cohort: {cohort} (label-efficiency, preset {args.preset}, stage 1 only)")
         label_efficiency(LabelEfficiencyRequest(seeds=args.seeds, out=str(cohort), preset=args.preset,
                                                 seed_offset=args.seed_offset, progress=args.progress,
                                                 step_flags=args.step_flags, evaluate=False), say)
-    _check_cohort(cohort, seeds)
-    world = _cohort_world(cohort)
+    check_cohort(cohort, seeds)
+    world = cohort_world(cohort)
     if world != branch_cfg.world:
         raise UsageError(f"{PROG}: error: the cohort {cohort} lives in world {world}, preset {args.preset!r} in "
                          f"world {branch_cfg.world}; use the preset of the cohort's world (paper-v1 for v1)")
