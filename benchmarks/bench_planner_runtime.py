@@ -3,7 +3,9 @@
 Prints, interleaved repeats of each controller on the same machine (medians):
 - realtime N = 16: real-time factor and share of late commands (targets RTF >= 1.0, late <= 1 %);
 - lockstep N = 16: real-time multiple (target >= 2x);
-- the planning robots' plan choice (one batch-25 ``Planner.choose`` per replan) p50 / p99 ms.
+- the planning robots' plan choice (one batch-25 ``Planner.choose`` per replan) p50 / p99 ms;
+- the steady-state CPU of all robots per model step (lockstep; less sensitive to other load on the
+  machine than the wall-clock figures): the planning cost is the difference.
 
 The planner is a random agent + planner over ``PlanGrid``'s 25 plans (its arithmetic is a trained
 one's: only the weights differ), exported as ``swarm-train planner`` does; ``--agent DIR`` flies
@@ -63,31 +65,36 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--steps", type=int, default=200, help="model steps per run (realtime: 0.1 s each)")
     p.add_argument("--agent", type=Path, default=None, help="a folder holding planner.pt (default: a random one)")
+    p.add_argument("--world", default="v2", help="the world both controllers fly (a trained planner's: its own)")
     args = p.parse_args(argv)
     repeats, steps = (1, 40) if args.quick else (args.repeats, args.steps)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         folder = args.agent or random_planner(tmp / "planner")
-        controllers = {"nominal": (), "cs-jepa": ("--controller", "cs-jepa", "--agent", str(folder))}
+        world = ("--world", args.world)
+        controllers = {"nominal": ("--controller", "nominal", *world),
+                       "cs-jepa": ("--controller", "cs-jepa", "--agent", str(folder), *world)}
         figures: dict[tuple[str, str], list] = {}
         for r in range(repeats):
             for clock in ("realtime", "lockstep"):
                 for name, flags in controllers.items():  # interleaved: both see the same load
                     out = tmp / f"{clock}-{name}-{r}"
-                    result = run_swarm(out, ROBOTS, clock, steps, flags=flags)
+                    result = run_swarm(out, ROBOTS, clock, steps, flags=flags, cpu=clock == "lockstep")
                     s = result["summary"]
+                    robots_cpu = result.get("cpu_per_step", {}).get("robots", float("nan"))
                     figures.setdefault((clock, name), []).append(
-                        (s["real_time_factor"], s["late_command_share"] or 0.0, *plan_ms(out)))
+                        (s["real_time_factor"], s["late_command_share"] or 0.0, *plan_ms(out), robots_cpu))
     print(f"N = {ROBOTS}, {steps} model steps, --faults combined, {repeats} repeat(s) each, medians")
     for clock in ("realtime", "lockstep"):
         for name in controllers:
-            rtf, late, p50, p99 = np.median(np.asarray(figures[(clock, name)], dtype=np.float64), axis=0)
+            rtf, late, p50, p99, robots_cpu = np.median(np.asarray(figures[(clock, name)], dtype=np.float64), axis=0)
             timing = "" if np.isnan(p50) else f"; plan choice p50 {p50:.2f} ms, p99 {p99:.2f} ms"
             if clock == "realtime":
                 print(f"realtime {name:8s}: RTF {rtf:.3f} (target >= 1.0), late commands {100 * late:.2f} % "
                       f"(target <= 1 %){timing}")
             else:
-                print(f"lockstep {name:8s}: {rtf:.2f}x real time (target >= 2x){timing}")
+                print(f"lockstep {name:8s}: {rtf:.2f}x real time (target >= 2x); robots' CPU "
+                      f"{1e3 * robots_cpu:.1f} ms per model step (all {ROBOTS}){timing}")
     return 0
 
 

@@ -121,8 +121,10 @@ def run_swarm(out: Path, robots: int, clock: str, steps: int, faults: str = "com
     """One `swarm-run` in a subprocess (its own session); returns summary, server and launch figures,
     and with ``cpu`` the steady-state CPU per model step by role (``cpu_per_step``, seconds).
     ``entry``: the python arguments that start it (another script taking swarm-run's flags);
-    ``flags``: more swarm-run flags."""
+    ``flags``: more swarm-run flags (without ``--controller``: the nominal law, the runtime's own cost)."""
     env = dict(os.environ, SWARM_RUN_MEASURE_PSS="1")
+    if "--controller" not in flags:
+        flags = ("--controller", "nominal", *flags)
     cmd = [sys.executable, *entry, "--robots", str(robots), "--faults", faults,
            "--clock", clock, "--steps", str(steps), "--out", str(out), "--quiet", "--startup-timeout", "60", *flags]
     t0 = time.monotonic()

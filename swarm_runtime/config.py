@@ -12,7 +12,7 @@ import math
 from dataclasses import asdict, dataclass, replace
 
 from swarm_common.strict_keys import checked_fields
-from swarm_runtime.controllers import CONTROLLER_NAMES, DEFAULT_CONTROLLER
+from swarm_runtime.controllers import CONTROLLER_NAMES
 from swarm_runtime.wire_spec import WireSpec
 
 FAULT_PRESET_PARAMETERS: dict[str, dict[str, object]] = {
@@ -122,7 +122,7 @@ class RunConfig:
     robots: int = 16
     faults: str = "combined"
     fault: FaultConfig | None = None  # None: the ``faults`` preset's parameters
-    controller: str = DEFAULT_CONTROLLER
+    controller: str = "nominal"  # a record without the field flew the law; swarm-run's default: DEFAULT_CONTROLLER
     clock: str = "lockstep"
     episodes: int = 1
     steps: int = 200

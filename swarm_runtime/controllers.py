@@ -113,5 +113,6 @@ CONTROLLERS: dict[str, Callable[[], Controller]] = {"nominal": NominalFlocking}
 PLANNER_CONTROLLERS: tuple[str, ...] = ("cs-jepa", "future-recon")
 """``--controller`` names that fly a learned planner (``PlannedFlocking``) of that training method."""
 CONTROLLER_NAMES: tuple[str, ...] = (*CONTROLLERS, *PLANNER_CONTROLLERS)
-DEFAULT_CONTROLLER = "nominal"
-"""``swarm-run``'s controller when ``--controller`` is not given."""
+DEFAULT_CONTROLLER = "cs-jepa"
+"""``swarm-run``'s controller when neither ``--controller`` nor ``--agent`` is given (the shipped
+CS-JEPA planner); with ``--agent`` alone, the controller follows the file (run_cli)."""

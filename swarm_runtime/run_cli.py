@@ -56,8 +56,12 @@ def _run(args) -> int:
 
     try:
         cfg = config_from_args(args)
+        given = {item.key for item in args.overrides}
+        if "controller" not in given and cfg.agent is not None:
+            cfg = cfg.with_(controller=_controller_of_agent(Path(cfg.agent), cfg.controller))
+        notes: list[str] = []  # said once every check has passed: a refusal stays one line
         if cfg.controller in PLANNER_CONTROLLERS:
-            _check_planner(cfg)
+            cfg = _planner_world(cfg, _check_planner(cfg, notes), "world" in given, notes)
         elif cfg.agent is not None:
             _check_agent(Path(cfg.agent), cfg.wire)
         _check_engine_config(cfg)
@@ -69,6 +73,8 @@ def _run(args) -> int:
     except (ValueError, CheckpointError) as exc:
         say_error(f"swarm-run: error: {exc}")
         return 2
+    for level, note in notes:
+        log.log(level, note)
     _log_plan(cfg, run_dir)
     auto_port = cfg.port == 0
     if auto_port:
@@ -148,13 +154,47 @@ def _check_agent(path: Path, wire: WireSpec) -> None:
                          f"(agent != run): {', '.join(mismatches)}")
 
 
-def _check_planner(cfg: RunConfig) -> None:
+def _check_planner(cfg: RunConfig, notes: list) -> dict:
     """The planner a planning controller flies, loaded and checked once before anything is written
-    (ValueError / CheckpointError, one line naming the file and how to make the right one)."""
+    (ValueError / CheckpointError, one line naming the file and how to make the right one); its meta."""
     from swarm_runtime.planner_models import load_run_planner, planner_path
 
     path = planner_path(cfg.controller, cfg.agent)
-    load_run_planner(path, cfg.wire, cfg.controller)
+    meta = load_run_planner(path, cfg.wire, cfg.controller).meta
+    notes.append((logging.INFO, f"controller {cfg.controller}: every robot plans with the learned planner {path}"
+                                f"{' (shipped with the package)' if cfg.agent is None else ''}"))
+    return meta
+
+
+def _controller_of_agent(path: Path, default: str) -> str:
+    """``--agent`` without ``--controller``: a planner (a folder holding planner.pt, or the file)
+    flies its own method's controller, any other file the nominal law (and is checked as a deploy
+    checkpoint); a folder without a planner keeps ``default`` (and is refused as such)."""
+    from agents.checkpoint import PLANNER_KIND, peek_kind
+    from agents.planner import Planner
+    from swarm_runtime.planner_models import PLANNER_FILE
+
+    file = path / PLANNER_FILE if path.is_dir() else path
+    if not file.is_file() or peek_kind(file) != PLANNER_KIND:
+        return default if path.is_dir() else "nominal"
+    method = Planner.load_meta(file).get("method")
+    if method not in PLANNER_CONTROLLERS:
+        raise ValueError(f"--agent {path}: the planner names no known method ({method!r}); pass --controller")
+    return method
+
+
+def _planner_world(cfg: RunConfig, meta: dict, world_given: bool, notes: list) -> RunConfig:
+    """A planner flies the world it was trained in unless ``--world`` says otherwise (then a warning)."""
+    trained = meta.get("world")
+    if trained is None or trained == cfg.world:
+        return cfg
+    if world_given:
+        notes.append((logging.WARNING, f"the {cfg.controller} planner was trained in world {trained}; flying "
+                                       f"world {cfg.world} as --world asks"))
+        return cfg
+    notes.append((logging.INFO, f"flying world {trained}, the one the {cfg.controller} planner was trained in "
+                                f"(--world to change)"))
+    return cfg.with_(world=trained)
 
 
 def _check_world_observation(wire: WireSpec) -> None:

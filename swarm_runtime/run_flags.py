@@ -19,6 +19,7 @@ from swarm_common.cli import (Assignment, OneLineParser, add_alias, add_set_opti
                                float_value, int_value)
 from swarm_runtime.config import (CLOCKS, CONTROLLER_NAMES, FAULT_PRESETS, MAX_ROBOTS, RECORD_MODES, FaultConfig,
                                   RunConfig)
+from swarm_runtime.controllers import DEFAULT_CONTROLLER
 from swarm_runtime.wire_spec import WireSpec
 
 PROG = "swarm-run"
@@ -118,10 +119,10 @@ def build_parser() -> argparse.ArgumentParser:
                    + ", ".join(f"{g} {GRAPHS[g].min_robots}" for g in sorted(GRAPHS)) + ")")
     add_alias(p, "--faults", key="faults", choices=FAULT_PRESETS, default_text=d("faults"),
               help="message fault preset (docs/runtime.md, \"Faults\"); the fault flags below override it")
-    add_alias(p, "--controller", key="controller", choices=CONTROLLER_NAMES, default_text=d("controller"),
-              help="the robots' controller: nominal = the flocking law with fixed gains; cs-jepa / "
-                   "future-recon = each robot plans on its own memory with that method's planner "
-                   "(docs/runtime_planning.md)")
+    add_alias(p, "--controller", key="controller", choices=CONTROLLER_NAMES, default_text=DEFAULT_CONTROLLER,
+              help="the robots' controller (with --agent alone: the file's): nominal = the flocking law with "
+                   "fixed gains; cs-jepa / future-recon = each robot plans on its own memory with that "
+                   "method's planner (docs/runtime_planning.md)")
     add_alias(p, "--clock", key="clock", choices=CLOCKS, default_text=d("clock"),
               help="lockstep: the server waits for every robot; realtime: 0.1 s model steps paced to the wall clock")
     add_alias(p, "--episodes", key="episodes", type=int, metavar="K", default_text=d("episodes"),
@@ -134,15 +135,16 @@ def build_parser() -> argparse.ArgumentParser:
               help="collective task (physics_server.tasks)")
     add_alias(p, "--graph", key="graph", choices=sorted(GRAPHS), default_text=d("graph"),
               help="communication graph (physics_server.graphs)")
-    add_alias(p, "--world", key="world", choices=sorted(WORLDS), default_text=DEFAULT_WORLD,
-              help="the world the engine flies (its speed scale and start layout, docs/worlds.md); "
-                   "a planner should fly its cohort's world")
+    add_alias(p, "--world", key="world", choices=sorted(WORLDS),
+              default_text=f"a planner's own world, else {DEFAULT_WORLD}",
+              help="the world the engine flies (its speed scale and start layout, docs/worlds.md)")
     add_alias(p, "--gui", key=lambda _: ("gui", True), nargs=0, shown="gui=true", default_text="off",
               help="open PyBullet's window in the server (needs a display)")
     add_alias(p, "--agent", key=lambda path: ("agent", path), type=str, metavar="PATH", shown="agent=PATH",
               default_text="a random init from --seed (nominal), the shipped model of the method (planners)",
               help="nominal: the deploy checkpoint the robots fly; cs-jepa / future-recon: a folder holding "
-                   "planner.pt (swarm-train planner ... --out DIR)")
+                   "planner.pt (swarm-train planner ... --out DIR); without --controller a planner flies its "
+                   "own method and a deploy checkpoint the nominal law")
     add_alias(p, "--port", key="port", type=int, metavar="P", default_text="a free one", help="router port")
     add_alias(p, "--deadline", key="step_deadline_s", type=float, metavar="SEC", default_text=d("step_deadline_s"),
               help="lockstep: wait per model step for a robot's command or memories, seconds")
@@ -208,6 +210,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
     _check_robots_for_graph(run.get("robots", _default(RunConfig, "robots")),
                             run.get("graph", _default(RunConfig, "graph")))
     run_id = f"{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(3)}"
+    run.setdefault("controller", DEFAULT_CONTROLLER)  # the shipped planner; RunConfig's own default is the law
     return RunConfig(**run, fault=fault, run_id=run_id, wire=WireSpec.default())
 
 

@@ -27,6 +27,7 @@ PROCESS_FILES = {
     "test_deploy_audit.py",  # the audit script in a subprocess
     "test_experiment_children.py",  # child training steps as processes
     "test_experiment_smoke.py",  # swarm-experiment end to end in a subprocess
+    "test_faults_experiment.py",  # swarm-experiment faults: real swarm-runs, resumed
     "test_live_view_run.py",  # swarm-run --view --view-save
     "test_package_arrows.py",  # every module of each package imported in a fresh interpreter
     "test_parallel_steps.py",  # child steps run, interrupted and killed
@@ -48,11 +49,13 @@ PROCESS_EXEMPT = {
     "test_runtime_support.py": "helpers of the swarm-run tests, no tests of its own",
     "test_wire_spec.py": "calls swarm-run's main only with arguments it refuses before it starts anything",
     "test_run_flags.py": "calls swarm-run's main only with --help and arguments it refuses before it starts anything",
+    "test_run_controller_choice.py": "calls run_cli helpers in-process on files it writes; starts nothing",
 }
 # Check committed files under results/ (runs, evaluations, the replication data manifest): file,
 # or file::test function where the rest of the file tests code.
 ARTEFACT_TESTS = {
     "test_committed_value.py",
+    "test_committed_faults.py",
     "test_committed_evaluations.py",
     "test_committed_runs.py",
     "test_eval_compare.py",  # compares the committed evaluations (and checks a committed comparison)

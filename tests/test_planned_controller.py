@@ -32,8 +32,11 @@ def _state(rng, step: int, k: int = 3) -> codec.State:
                        avoid_rel_pos=np.zeros((0, 2), np.float32), listen=(), final=False)
 
 
-def test_the_default_controller_is_still_nominal():
-    assert DEFAULT_CONTROLLER == "nominal" and RunConfig(robots=4).controller == "nominal"
+def test_swarm_runs_default_controller_is_the_cs_jepa_planner():
+    from swarm_runtime.run_flags import build_parser, config_from_args
+
+    assert DEFAULT_CONTROLLER == "cs-jepa" and config_from_args(build_parser().parse_args([])).controller == "cs-jepa"
+    assert RunConfig(robots=4).controller == "nominal"  # a record written before the field flew the law
     RunConfig(robots=4, controller="cs-jepa")
     RunConfig(robots=4, controller="future-recon")
 

@@ -31,6 +31,10 @@ def summary_run(tmp_path_factory):
     return proc.stdout.strip().splitlines(), out
 
 
+PLAN_PARTS = ["plan decisions", "all-receiver agreement", "replanning steps",
+                  "(every active robot chose the same plan)", "pairwise disagreement",
+                  "(share of active robot pairs choosing different plans, mean over those steps)"]
+"""The decision-agreement figures of the default controller (the shipped CS-JEPA planner)."""
 # Each line of the summary: what it starts with -> the units and meanings it must state.
 EXPECTED = {
     "run ": ["5 robots", "faults=loss", "1 episode(s) completed"],
@@ -41,11 +45,13 @@ EXPECTED = {
     "  episode 0 predictions of Z(t+4): dispersion": ["mean squared distance to the step's centroid, per element",
                                                       "of the episode's prediction spread",
                                                       "0: the robots agree at every step"],
+    "  episode 0 plans: ": PLAN_PARTS,
     "  memory messages: sent": ["one per robot and model step", "counted per edge",
                                 "one memory sent reaches each robot listening to its sender", "per message sent",
                                 "dropped", "by the fault model = loss", "% of received", "(configured 20.0 %)",
                                 "delivered", "late", "rejected"],
     "  predictions recorded": ["published", "one per robot and model step"],
+    "  plans over every episode: ": PLAN_PARTS,
     "  memory latency (sent to received) p50": [" ms, p99 ", " ms;", "B per memory message"],
     "  lockstep speed": ["x real time (simulated / wall time)", "wait timeouts"],
     "  every figure is defined in docs/runtime.md": ['("Summary")'],
@@ -65,8 +71,8 @@ def test_every_summary_line_names_its_unit_and_meaning(summary_run):
     assert f"utility mean {ep['utility']:+.3f} over the frames, final {ep['utility_final']:+.3f}" in lines[1]
     m = summary["messages"]
     assert m["loss_rate"] == pytest.approx(m["dropped"] / m["received"]) and m["loss_rate_configured"] == 0.2
-    assert f"received {m['received']} (counted per edge" in lines[3] and m["received"] > m["sent"]
-    measured = float(re.search(r"loss ([0-9.]+) % of received", lines[3]).group(1))
+    assert f"received {m['received']} (counted per edge" in lines[4] and m["received"] > m["sent"]
+    measured = float(re.search(r"loss ([0-9.]+) % of received", lines[4]).group(1))
     assert measured == pytest.approx(100 * m["loss_rate"], abs=0.06)
     assert 0 <= ep["prediction_relative_dispersion"] <= 1.5
     assert (REPO / "docs" / "runtime.md").read_text().count("## Summary") == 1

@@ -36,7 +36,7 @@ def test_killed_robot_and_robot_that_never_starts(swarm):
     assert s["episodes_completed"] == 1
     assert list(s["dead_robots"]) == ["2"] and s["never_started"] == [5]
     assert "never started: [5]" in out and "died" in out
-    assert "task=flocking, graph=small_world, controller=nominal, faults=clean, clock=lockstep" in out
+    assert "task=flocking, graph=small_world, controller=cs-jepa, faults=clean, clock=lockstep" in out
     assert s["repeatable"] is False and "not repeatable" in out  # when the robot died is timing
     ep = load_record(run.out).episodes[0]
     assert ep["positions"].shape[0] == 31
