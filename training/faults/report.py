@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from swarm_common.atomic import atomic_write, atomic_write_json, atomic_write_text
+from training.eval.labels import paper_number as _num
 from training.faults.figures import label, plot_utility, replay_trajectory
 from training.faults.study import AGREEMENT, LOWER_IS_BETTER
 
@@ -33,14 +34,6 @@ PAPER_AGREEMENT = {"all_agree": (0.14472, 0.10282, 0.18618, 15), "pairwise_disag
 """The paper's decision-agreement study against Future-Recon (single-axis; n = 16 seeds)."""
 PAPER_SEEDS = 16
 REPORT_FILES = ("results.json", "table.md", "utility.png")
-
-
-def _num(x: float | None, signed: bool = False) -> str:
-    """Paper style: five decimals, no leading zero (+.02088)."""
-    if x is None:
-        return "–"
-    text = f"{x:+.5f}" if signed else f"{x:.5f}"
-    return text.replace("0.", ".", 1) if abs(x) < 1 else text
 
 
 def _p(x: float) -> str:

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from swarm_common.atomic import atomic_write, atomic_write_json, atomic_write_text
-from training.eval.labels import METHOD_LABELS
+from training.eval.labels import METHOD_LABELS, paper_number as _num
 from training.value.figures import SCOPE_LABELS, plot_value
 from training.value.study import METRICS
 
@@ -29,14 +29,6 @@ PAPER_TABLE_IV: dict[str, dict[str, float | int]] = {
 """The paper's Table IV per scope; every MSE and Pearson effect favours CS-JEPA in 8/8 seeds."""
 METRIC_LABELS = {"mse": "Value MSE", "pearson": "Within-context Pearson", "regret": "Selected-plan regret"}
 REPORT_FILES = ("results.json", "table.md", "value.png")
-
-
-def _num(x: float | None, signed: bool = False) -> str:
-    """Paper style: five decimals, no leading zero (.01553, +.12907)."""
-    if x is None:
-        return "–"
-    text = f"{x:+.5f}" if signed else f"{x:.5f}"
-    return text.replace("0.", ".", 1) if abs(x) < 1 else text
 
 
 def _pct(x: float | None) -> str:
