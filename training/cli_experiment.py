@@ -57,32 +57,16 @@ def build_parser() -> argparse.ArgumentParser:
                   shown=f"{stage}.KEY=VALUE", default_text="none",
                   help=f"override a {stage} config field of the experiment's {stage} training (repeatable)")
     add_verbosity_flags(le)
-    va = sub.add_parser("value", help="action-conditioned value estimation on counterfactual branches (Table IV)")
-    va.add_argument("--seeds", type=int, required=True, help="number of outer seeds (both methods each; >= 2)")
-    va.add_argument("--seed-offset", type=int, default=0, help="first outer seed")
-    va.add_argument("--preset", choices=("paper", "paper-v1", "smoke"), default="paper",
-                    help="branches and conditioning preset; must match the cohort's world (paper-v1 for world v1)")
-    va.add_argument("--out", required=True, help="experiment root folder")
-    va.add_argument("--cohort", default=None,
-                    help="an existing label-efficiency root with stage0/ and runs/<method>-seed<S>/deploy.pt "
-                         "(default: train one in OUT/cohort)")
-    va.add_argument("--no-progress", action="store_true", help="no progress bars from the steps")
+    va = _cohort_experiment_parser(sub, "value", "action-conditioned value estimation on counterfactual branches "
+                                   "(Table IV)", seeds="both methods each", preset="branches and conditioning")
     add_set_option(va, what="a field of every run's value config (epochs, batch_size, lr, ridge_alpha, ...)",
                    example="epochs=10")
     add_verbosity_flags(va)
-    fa = sub.add_parser("faults", help="the closed-loop fault matrix through swarm-run (Table V)")
-    fa.add_argument("--seeds", type=int, required=True, help="number of outer seeds (a planner per method each; >= 2)")
-    fa.add_argument("--seed-offset", type=int, default=0, help="first outer seed")
-    fa.add_argument("--preset", choices=("paper", "paper-v1", "smoke"), default="paper",
-                    help="matrix and planner preset; must match the cohort's world (paper-v1 for world v1)")
-    fa.add_argument("--out", required=True, help="experiment root folder")
-    fa.add_argument("--cohort", default=None,
-                    help="an existing label-efficiency root with stage0/ and runs/<method>-seed<S>/deploy.pt "
-                         "(default: train one in OUT/cohort)")
+    fa = _cohort_experiment_parser(sub, "faults", "the closed-loop fault matrix through swarm-run (Table V)",
+                                   seeds="a planner per method each", preset="matrix and planner")
     fa.add_argument("--jobs", type=int, default=1,
                     help="planners trained side by side as child processes, each with cpu_count // jobs torch "
                          "threads (default 1: one at a time, in this process); the swarm-runs run one at a time")
-    fa.add_argument("--no-progress", action="store_true", help="no progress bars from the steps")
     add_set_option(fa, what="a field of the matrix settings (robots, conditions, controllers, episodes, steps, seed, "
                             "run_set, trajectory, n_resamples, ...; docs/faults.md)", example="steps=100")
     add_verbosity_flags(fa)
@@ -103,6 +87,21 @@ def stage_overrides(args: argparse.Namespace) -> dict[str, list[str]]:
         else:
             sets[item.key].append(item.value)
     return sets
+
+
+def _cohort_experiment_parser(sub, name: str, summary: str, *, seeds: str, preset: str) -> argparse.ArgumentParser:
+    """A subcommand of an experiment on a cohort (value, faults): the flags they share."""
+    q = sub.add_parser(name, help=summary)
+    q.add_argument("--seeds", type=int, required=True, help=f"number of outer seeds ({seeds}; >= 2)")
+    q.add_argument("--seed-offset", type=int, default=0, help="first outer seed")
+    q.add_argument("--preset", choices=("paper", "paper-v1", "smoke"), default="paper",
+                   help=f"{preset} preset; must match the cohort's world (paper-v1 for world v1)")
+    q.add_argument("--out", required=True, help="experiment root folder")
+    q.add_argument("--cohort", default=None,
+                   help="an existing label-efficiency root with stage0/ and runs/<method>-seed<S>/deploy.pt "
+                        "(default: train one in OUT/cohort)")
+    q.add_argument("--no-progress", action="store_true", help="no progress bars from the steps")
+    return q
 
 
 def run(argv: Sequence[str] | None) -> int:
