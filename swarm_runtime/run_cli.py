@@ -59,7 +59,7 @@ def _run(args) -> int:
         given = {item.key for item in args.overrides}
         if "controller" not in given and cfg.agent is not None:
             cfg = cfg.with_(controller=_controller_of_agent(Path(cfg.agent), cfg.controller))
-        notes: list[str] = []  # said once every check has passed: a refusal stays one line
+        notes: list[tuple[int, str]] = []  # (log level, text), said once every check passed: refusals stay one line
         if cfg.controller in PLANNER_CONTROLLERS:
             cfg = _planner_world(cfg, _check_planner(cfg, notes), "world" in given, notes)
         elif cfg.agent is not None:
@@ -154,7 +154,7 @@ def _check_agent(path: Path, wire: WireSpec) -> None:
                          f"(agent != run): {', '.join(mismatches)}")
 
 
-def _check_planner(cfg: RunConfig, notes: list) -> dict:
+def _check_planner(cfg: RunConfig, notes: list[tuple[int, str]]) -> dict:
     """The planner a planning controller flies, loaded and checked once before anything is written
     (ValueError / CheckpointError, one line naming the file and how to make the right one); its meta."""
     from swarm_runtime.planner_models import load_run_planner, planner_path
@@ -183,7 +183,7 @@ def _controller_of_agent(path: Path, default: str) -> str:
     return method
 
 
-def _planner_world(cfg: RunConfig, meta: dict, world_given: bool, notes: list) -> RunConfig:
+def _planner_world(cfg: RunConfig, meta: dict, world_given: bool, notes: list[tuple[int, str]]) -> RunConfig:
     """A planner flies the world it was trained in unless ``--world`` says otherwise (then a warning)."""
     trained = meta.get("world")
     if trained is None or trained == cfg.world:
