@@ -15,10 +15,8 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -26,17 +24,8 @@ from agents import ActionConditionedAgent, Agent  # noqa: E402
 from agents.planner import Planner  # noqa: E402
 from physics_server.branches import PlanFamily, PlanGrid  # noqa: E402
 
-
-def median_us(fn, calls: int) -> float:
-    """Median wall time of ``fn()`` in microseconds after a warm-up."""
-    for _ in range(30):
-        fn()
-    times = []
-    for _ in range(calls):
-        t0 = time.perf_counter_ns()
-        fn()
-        times.append(time.perf_counter_ns() - t0)
-    return float(np.median(times)) / 1e3
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_cold_agent_step import median_latency_us  # noqa: E402  (a sibling script, not a package)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -66,10 +55,10 @@ def main(argv: list[str] | None = None) -> int:
         with torch.inference_mode():
             planner.choose(h)
 
-    base = median_us(plain, args.calls)
+    base = median_latency_us(plain, 0.0, args.calls)
     print(f"{'workload':<22}{'median us':>12}{'x plain step':>14}")
     for name, fn in (("step + predict", plain), ("value, 25 plans", value), ("planner, 25 plans", plan)):
-        t = base if fn is plain else median_us(fn, args.calls)
+        t = base if fn is plain else median_latency_us(fn, 0.0, args.calls)
         print(f"{name:<22}{t:>12.0f}{t / base:>14.2f}")
     return 0
 
