@@ -85,7 +85,8 @@ class Planner(nn.Module):
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "Planner":
-        """Strictly load a planner checkpoint; any problem -> one-line CheckpointError."""
+        """Strictly load a planner checkpoint; any problem -> one-line CheckpointError. Its meta dict
+        is ``planner.meta``."""
         payload = load_deploy(path, kind=PLANNER_KIND)
         source = str(path)
         cfg = agent_config_from_dict(payload["agent_config"], source)
@@ -99,6 +100,7 @@ class Planner(nn.Module):
         check_state_shapes(planner_state_shapes(cfg, tuple(plans.shape)), state, source)
         planner = cls(Agent(cfg), plans)
         load_state_strict(planner, state, source)
+        planner.meta = meta
         planner.eval()
         return planner
 

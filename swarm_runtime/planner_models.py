@@ -68,7 +68,7 @@ def load_run_planner(path: Path, wire: WireSpec, method: str) -> RunPlanner:
     from physics_server.branches import PlanGrid
 
     planner = Planner.load(path)
-    meta = Planner.load_meta(path)
+    meta = planner.meta
     mismatches = wire.mismatches(WireSpec.from_agent_config(planner.agent.cfg))
     if mismatches:
         raise ValueError(f"{path}: the planner's agent widths do not match the run's messages (agent != run): "
