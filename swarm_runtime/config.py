@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, replace
 
+from physics_server.units import DT
 from swarm_common.strict_keys import checked_fields
 from swarm_runtime.controllers import CONTROLLER_NAMES
 from swarm_runtime.wire_spec import WireSpec
@@ -173,7 +174,7 @@ class RunConfig:
         if not 1 <= self.episodes <= MAX_EPISODES:
             raise ValueError(f"--episodes {self.episodes} must lie in [1, {MAX_EPISODES}]")
         if not 1 <= self.steps <= MAX_STEPS:
-            raise ValueError(f"--steps {self.steps} must lie in [1, {MAX_STEPS}] (0.1 s each)")
+            raise ValueError(f"--steps {self.steps} must lie in [1, {MAX_STEPS}] ({DT:g} s each)")
         record_floats = self.episodes * self.steps * self.robots * self.wire.z_size
         if record_floats > MAX_RECORD_FLOATS:
             raise ValueError(f"--episodes x --steps x --robots = {self.episodes} x {self.steps} x {self.robots} "
@@ -186,8 +187,8 @@ class RunConfig:
                 raise ValueError(f"{flag} {value} must be a positive number of seconds (at most 3600)")
         if not 1 <= self.ticks_per_step <= 24:
             raise ValueError("ticks_per_step must lie in [1, 24]")
-        if not (math.isfinite(self.command_deadline_s) and 0.0 < self.command_deadline_s < 0.1):
-            raise ValueError(f"--command-deadline {self.command_deadline_s} must lie in (0, 0.1) s")
+        if not (math.isfinite(self.command_deadline_s) and 0.0 < self.command_deadline_s < DT):
+            raise ValueError(f"--command-deadline {self.command_deadline_s} must lie in (0, {DT:g}) s")
         object.__setattr__(self, "absent", tuple(int(i) for i in self.absent))
         if any(not 0 <= i < self.robots for i in self.absent):
             raise ValueError(f"--absent {list(self.absent)}: robot ids must lie in [0, {self.robots})")

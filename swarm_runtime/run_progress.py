@@ -22,7 +22,7 @@ def silence_stream(stream) -> None:
 
 class RunProgress:
     """``show(done, line)``: ``done`` model steps of ``total`` are stepped, ``line`` says where
-    (``launcher.progress_line``); ``close()`` ends the bar's line."""
+    (``run_monitor.progress_line``); ``close()`` ends the bar's line."""
 
     def __init__(self, total: int, enabled: bool, stream=None):
         self.total, self.enabled = total, enabled

@@ -158,7 +158,7 @@ def test_trajectory_plot_draws_each_robots_path(tmp_path, monkeypatch):
 
 def test_progress_line_text():
     # the 1-based episode and sim-time / wall-time speed are checked.
-    from swarm_runtime.launcher import progress_line
+    from swarm_runtime.run_monitor import progress_line
 
     cfg = RunConfig(robots=5, episodes=2, steps=20)
     msg = {"kind": "step", "episode": 0, "step": 10, "utility": 0.5, "alive": 4, "wall_s": 0.5}
@@ -173,7 +173,7 @@ def test_progress_line_text():
 def test_a_progress_message_with_wrong_field_types_is_refused_as_documented(raw):
     # Anyone on the bus can publish there: only ValueError / TypeError / KeyError may come out (the
     # launcher's callback counts those; int(inf) raised OverflowError, which escaped it).
-    from swarm_runtime.launcher import progress_line
+    from swarm_runtime.run_monitor import progress_line
 
     with pytest.raises((ValueError, TypeError, KeyError)):
         progress_line(json.loads(raw), RunConfig(robots=5))
