@@ -60,6 +60,7 @@ ARTEFACT_TESTS = {
     "test_committed_runs.py",
     "test_eval_compare.py",  # compares the committed evaluations (and checks a committed comparison)
     "test_replication_provenance.py",  # regenerates the paper dataset (~10 s) against the committed manifest
+    "test_committed_v2_cohort.py",  # regenerates world v2's paper dataset (~5 s); the committed v2 cohort
     "test_agent_load_hardening.py::test_a_committed_deploy_checkpoint_still_loads_bitwise",
     "test_eval_reports.py::test_runs_trained_off_the_paper_preset_are_named_in_the_protocol_line",
     "test_eval_run_provenance.py::test_the_committed_replication_runs_still_read",

@@ -13,20 +13,26 @@ from training.selection import select_epoch
 
 RESULTS = Path(__file__).resolve().parents[1] / "results"
 RUNS = sorted(path.parent for path in RESULTS.rglob("deploy.pt"))
-STAGE0 = RESULTS / "replication" / "stage0" / "stage0.pt"
+STAGE0 = RESULTS / "replication" / "stage0" / "stage0.pt"  # world v1's, which runs outside a cohort folder used
 
 
 def test_results_hold_runs():
     assert len(RUNS) >= 24, RUNS  # the replication cohort alone has 24
 
 
-@pytest.fixture(scope="module")
-def stage0_sha256() -> str:
-    return hashlib.sha256(STAGE0.read_bytes()).hexdigest()
+def _cohort_stage0(run: Path) -> Path:
+    """The stage 0 of the cohort folder a run lies in (``COHORT/stage0/stage0.pt``), else world v1's."""
+    for folder in run.parents:
+        if folder == RESULTS:
+            break
+        if (folder / "stage0" / "stage0.pt").is_file():
+            return folder / "stage0" / "stage0.pt"
+    return STAGE0
 
 
 @pytest.mark.parametrize("run", RUNS, ids=lambda run: str(run.relative_to(RESULTS)))
-def test_committed_run_is_consistent(run: Path, stage0_sha256: str):
+def test_committed_run_is_consistent(run: Path):
+    stage0_sha256 = hashlib.sha256(_cohort_stage0(run).read_bytes()).hexdigest()
     Agent.load(run / "deploy.pt")  # strict: deployed parameters only, every one present
     meta = load_deploy(run / "deploy.pt")["meta"]
     records = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
