@@ -1,6 +1,7 @@
 """The committed world-v2 cohort (results/replication-v2) stays continuable and is what it says:
 its data regenerates from `swarm-data --preset paper`, its stage 0 is the paper preset's plateau
-schedule, and every committed run and the committed evaluation name that data and that stage 0."""
+schedule, every committed run names that data and that stage 0, and the committed evaluation scores
+every committed seed that has both methods' runs."""
 
 from __future__ import annotations
 
@@ -55,13 +56,11 @@ def test_every_committed_v2_run_was_trained_on_the_cohorts_data_and_stage0():
     if not runs:
         pytest.skip("no stage-1 run of the v2 cohort is committed")
     stage0_sha = hashlib.sha256((STAGE0 / "stage0.pt").read_bytes()).hexdigest()
-    seeds: dict[str, set[int]] = {}
     for run in runs:
         config = json.loads((run / "config.json").read_text())
         assert config["dataset_manifest_sha256"] == _content_sha256(), run
         assert config["stage0_sha256"] == stage0_sha, run
-        seeds.setdefault(config["config"]["method"], set()).add(config["config"]["seed"])
-    assert seeds["cs-jepa"] == seeds["future-recon"], "a committed seed lacks its paired run"
+        assert run.name == f"{config['config']['method']}-seed{config['config']['seed']}", run
 
 
 def test_the_committed_v2_evaluation_scores_exactly_the_committed_runs():
@@ -71,6 +70,11 @@ def test_the_committed_v2_evaluation_scores_exactly_the_committed_runs():
     results = json.loads((COHORT / "eval" / "results.json").read_text())
     assert results["dataset_manifest_sha256"] == _content_sha256()
     assert results["eval_preset"] == "paper" and not results["protocol_deviations"]
-    committed = {run.name: hashlib.sha256((run / "deploy.pt").read_bytes()).hexdigest() for run in runs}
+    # A seed whose other method is not finished yet is committed but not evaluated.
+    names = {run.name for run in runs}
+    paired = sorted(name for name in names if {name.replace("future-recon", "cs-jepa"),
+                                                name.replace("cs-jepa", "future-recon")} <= names)
+    committed = {name: hashlib.sha256((COHORT / "runs" / name / "deploy.pt").read_bytes()).hexdigest()
+                 for name in paired}
     assert {name: entry["deploy_sha256"] for name, entry in results["runs"].items()} == committed
-    assert len(results["pairs"]) == len(runs) // 2
+    assert len(results["pairs"]) == len(paired) // 2 >= 1
