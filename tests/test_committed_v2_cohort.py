@@ -11,6 +11,9 @@ from pathlib import Path
 
 import pytest
 
+from training.config import METHODS
+from training.label_efficiency import run_dir
+
 COHORT = Path(__file__).resolve().parents[1] / "results" / "replication-v2"
 MANIFEST = COHORT / "data_manifest.json"
 STAGE0 = COHORT / "stage0"
@@ -60,7 +63,7 @@ def test_every_committed_v2_run_was_trained_on_the_cohorts_data_and_stage0():
         config = json.loads((run / "config.json").read_text())
         assert config["dataset_manifest_sha256"] == _content_sha256(), run
         assert config["stage0_sha256"] == stage0_sha, run
-        assert run.name == f"{config['config']['method']}-seed{config['config']['seed']}", run
+        assert run == run_dir(COHORT, config["config"]["method"], config["config"]["seed"]), run
 
 
 def test_the_committed_v2_evaluation_scores_exactly_the_committed_runs():
@@ -71,10 +74,9 @@ def test_the_committed_v2_evaluation_scores_exactly_the_committed_runs():
     assert results["dataset_manifest_sha256"] == _content_sha256()
     assert results["eval_preset"] == "paper" and not results["protocol_deviations"]
     # A seed whose other method is not finished yet is committed but not evaluated.
-    names = {run.name for run in runs}
-    paired = sorted(name for name in names if {name.replace("future-recon", "cs-jepa"),
-                                                name.replace("cs-jepa", "future-recon")} <= names)
-    committed = {name: hashlib.sha256((COHORT / "runs" / name / "deploy.pt").read_bytes()).hexdigest()
-                 for name in paired}
+    seeds = {int(run.name.rsplit("-seed", 1)[1]) for run in runs}
+    paired = [run_dir(COHORT, method, seed) for seed in sorted(seeds) for method in METHODS
+              if all(run_dir(COHORT, m, seed) in runs for m in METHODS)]
+    committed = {run.name: hashlib.sha256((run / "deploy.pt").read_bytes()).hexdigest() for run in paired}
     assert {name: entry["deploy_sha256"] for name, entry in results["runs"].items()} == committed
-    assert len(results["pairs"]) == len(paired) // 2 >= 1
+    assert len(results["pairs"]) == len(paired) // len(METHODS) >= 1
