@@ -20,7 +20,8 @@ from swarm_common.cli import UsageError, configure_logging, verbosity
 from swarm_runtime.bus_auth import remove_run_credentials
 from swarm_runtime.config import RunConfig
 from swarm_runtime.controllers import PLANNER_CONTROLLERS
-from swarm_runtime.launcher import BROKEN_RUN_EXIT_S, Launcher, say_error, silence_stream, stop_processes
+from swarm_runtime.launcher import Launcher, say_error, silence_stream, stop_processes
+from swarm_runtime.run_monitor import BROKEN_RUN_EXIT_S
 from swarm_runtime.run_flags import PROG, RUNS_FOLDER, build_parser, config_from_args
 from swarm_runtime.wire_spec import WireSpec
 
