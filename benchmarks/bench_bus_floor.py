@@ -52,7 +52,7 @@ from physics_server.observation import ACTIVE_CHANNEL  # noqa: E402
 from swarm_runtime import codec  # noqa: E402
 from swarm_runtime.bus import Keys, closing, declare_data_publisher, free_port, open_client  # noqa: E402
 from swarm_runtime.controllers import NominalFlocking  # noqa: E402
-from swarm_runtime.robot import ZENOH_ROBOT_RUNTIME  # noqa: E402
+from swarm_runtime.robot_process import ZENOH_ROBOT_RUNTIME  # noqa: E402
 from swarm_runtime.wire_spec import WireSpec  # noqa: E402
 
 MODEL_STEP_S = 0.1

@@ -114,7 +114,7 @@ class Launcher:
 
     def run(self) -> int:
         """Start, run, stop; returns the exit code."""
-        from swarm_runtime.robot import run_robot
+        from swarm_runtime.robot_process import run_robot
 
         run_dir = self.run_dir
         planner = self._prepare_planner()

@@ -1,7 +1,7 @@
 """One robot process: sense (state/<me>), remember (mem/*), predict (pred/<me>), act (cmd/<me>).
 
-``run_robot`` is the body of a process forked by the launcher after it built the agent and
-before any Zenoh session existed; it opens its own client session, declares its liveliness token
+``RobotNode`` runs in a process forked by the launcher (``robot_process.run_robot``) after it built
+the agent and before any Zenoh session existed; it opens its own client session, declares its liveliness token
 and then reacts to the server's state messages, one per 0.1 s model step (the 40 Hz position /
 velocity PID runs inside the physics server, which holds this robot's command for the step):
 
@@ -34,7 +34,6 @@ import functools
 import json
 import os
 import queue
-import signal
 import time
 from pathlib import Path
 
@@ -48,16 +47,12 @@ from swarm_runtime.config import RunConfig
 from swarm_runtime.controllers import CONTROLLERS, PlannedFlocking
 from swarm_runtime.decision_log import DecisionLog
 from swarm_runtime.faults import FaultModel
-from swarm_runtime.lifeline import ignore_stop_signals, unblock_stop_signals, watch_launcher
+from swarm_runtime.lifeline import ignore_stop_signals
 from swarm_runtime.memory_intake import MemoryIntake
 from swarm_runtime.robot_events import (MEMORY_FILED, ControlReceived, MemoryFiled, NewEpisodeState,
                                         RobotEvent, RobotToken, ServerToken, StateReceived, ThinkLater)
-from swarm_runtime.stats import profiled
+from swarm_runtime.state_intake import StateIntake
 from swarm_runtime.wire_spec import WireSpec
-
-ZENOH_ROBOT_RUNTIME = "(rx: (handover: app), acc: (handover: app), net: (handover: app), app: (worker_threads: 1))"
-"""Zenoh runtime of a robot process (RON, the ZENOH_RUNTIME environment variable)."""
-
 
 class _Stop(Exception):
     """Leave the robot loop."""
@@ -96,6 +91,7 @@ class RobotNode:
         self._listened: tuple[int, ...] | None = None  # the listen set last subscribed to
         # Shared with the Zenoh callback thread, which files memories into it (own lock).
         self.intake = MemoryIntake(me, cfg)
+        self.state_intake = StateIntake(me, cfg, self.intake.reject)  # main thread only
         self.episode = -1  # the episode the main thread is in
         self.faults: FaultModel | None = None
         self.h = torch.zeros(1, 1, self.wire.memory_width)  # [B=1, N=1, memory_width]
@@ -107,9 +103,6 @@ class RobotNode:
         self.sent = 0
         self.wait_timeouts = 0
         self.model_steps = 0
-        self.states = 0  # state messages accepted: one per model step (+1 pre-episode round)
-        self.pre_episode_states = 0  # of those, the pre-episode rounds (step -1: no agent step)
-        self.last_state_at = (-1, -2)  # (episode, step) of the newest state accepted
         self.skipped = 0
         self.last_server = time.monotonic()
         self.heard_server = False
@@ -280,28 +273,9 @@ class RobotNode:
 
     def _decode_state(self, payload: bytes) -> codec.State | None:
         """Validated state addressed to this robot, or None (rejected and counted)."""
-        try:
-            st = codec.decode_state(payload, self.rh, self.cfg.robots, spec=self.wire)
-        except codec.MessageRejected as exc:
-            self.intake.reject(exc.reason)
-            return None
-        if st.sender != self.me:
-            self.intake.reject("sender_mismatch")
-            return None
-        # Episodes only move forward and steps stay inside the run: anything else is not our server.
-        if not (max(self.episode, 0) <= st.episode < self.cfg.episodes and -1 <= st.step < self.cfg.steps):
-            self.intake.reject("out_of_range")
-            return None
-        # The server sends each (episode, step) once, in order, so an older or repeated one is a
-        # replay: stepping the GRU on it would corrupt this robot's memory and predictions.
-        if (st.episode, st.step) <= self.last_state_at:
-            self.intake.reject("stale_state")
-            return None
-        self.last_state_at = (st.episode, st.step)
-        self.last_server, self.heard_server = time.monotonic(), True
-        self.states += 1
-        if st.step < 0:
-            self.pre_episode_states += 1
+        st = self.state_intake.admit(payload, self.episode)
+        if st is not None:
+            self.last_server, self.heard_server = time.monotonic(), True
         return st
 
     def _act(self, st: codec.State) -> None:
@@ -402,10 +376,11 @@ class RobotNode:
         lat = np.asarray(latencies_us, dtype=np.int64)
         stats = {
             "robot": self.me, "pid": os.getpid(), "sent": self.sent, "model_steps": self.model_steps,
-            "states": self.states, "pre_episode_states": self.pre_episode_states,
+            "states": self.state_intake.taken, "pre_episode_states": self.state_intake.pre_episode,
             # Every state of a model step ends in an agent step or a counted skip, unless the robot
             # was stopped while its agent steps lagged behind its commands (the summary reports it).
-            "unfinished_steps": self.states - self.pre_episode_states - self.model_steps - self.skipped,
+            "unfinished_steps": (self.state_intake.taken - self.state_intake.pre_episode
+                                 - self.model_steps - self.skipped),
             "skipped": self.skipped, "wait_timeouts": self.wait_timeouts, "rejected": rejected,
             "links": {str(j): v for j, v in sorted(link_totals.items())},
             "latency_us": lat.tolist()[-5000:],
@@ -413,30 +388,3 @@ class RobotNode:
         if self.planned:
             stats.update(self.controller.timing())
         atomic_write_json(self.out_dir / "robots" / f"{self.me}.json", stats)
-
-
-def run_robot(me: int, cfg: RunConfig, port: int, agent, out_dir: str, planner=None) -> None:
-    """Process body of robot ``me`` (called in a freshly forked child); ``planner``: the
-    ``planner_models.RunPlanner`` of a planning controller (loaded before the fork, like ``agent``)."""
-    import torch
-
-    torch.set_num_threads(1)
-    os.environ["OMP_NUM_THREADS"] = "1"
-    # Small Zenoh runtime per robot (read when this child opens its first Zenoh session): one worker
-    # thread, the other pools hand over to it; a robot moves a few hundred small messages a second.
-    os.environ.setdefault("ZENOH_RUNTIME", ZENOH_ROBOT_RUNTIME)
-    signal.signal(signal.SIGINT, signal.default_int_handler)
-    signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
-    with profiled(Path(out_dir) / "robots" / f"{me}.prof", me == 0):
-        try:
-            os.setpgid(0, 0)  # own process group: a terminal Ctrl-C reaches only the launcher
-            unblock_stop_signals()  # blocked by the launcher while it forked
-            watch_launcher()
-            node = RobotNode(me, cfg, port, agent, Path(out_dir), planner)
-            node.run()
-        except (KeyboardInterrupt, OSError):  # stopped; no router (ConnectionError); or a stats file
-            pass  # that could not be written (a full disk), which the summary reports
-        finally:
-            # The launcher's SIGTERM may follow its SIGINT while this process is already on its way
-            # out; raised during interpreter teardown it only printed a traceback.
-            ignore_stop_signals()

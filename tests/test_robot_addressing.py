@@ -39,7 +39,7 @@ def test_a_state_addressed_to_another_robot_is_rejected(tmp_path):
     for_robot_1 = codec.encode_state(node.rh, 1, 0, 0, np.ones(WIRE.obs_width, dtype=np.float32), [],
                                      empty, empty, empty, [], False, spec=WIRE)
     assert node._decode_state(for_robot_1) is None
-    assert node.intake.rejected == {"sender_mismatch": 1} and node.states == 0
+    assert node.intake.rejected == {"sender_mismatch": 1} and node.state_intake.taken == 0
 
 
 def _state_payload(node: RobotNode, episode: int, step: int) -> bytes:
@@ -54,7 +54,7 @@ def test_a_replayed_or_reordered_state_is_rejected_and_does_not_step_the_memory(
     order = [(0, -1), (0, 0), (0, 1), (0, 2), (0, 1), (0, 2), (0, 3), (1, -1), (0, 4), (1, 0)]
     accepted = [node._decode_state(_state_payload(node, e, s)) is not None for e, s in order]
     assert accepted == [True, True, True, True, False, False, True, True, False, True]
-    assert node.intake.rejected == {"stale_state": 3} and node.states == 7
+    assert node.intake.rejected == {"stale_state": 3} and node.state_intake.taken == 7
 
 
 @pytest.mark.parametrize("tail, index", [("3", 3), ("0", 0), ("12", 12), ("03", None), ("00", None),

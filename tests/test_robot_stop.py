@@ -143,7 +143,7 @@ def test_a_robot_resuming_after_a_stall_takes_the_queued_state_before_judging_th
     node._on_control(_stop(node))
     with pytest.raises(_Stop):
         node._loop()
-    assert node.states == 1 and node.model_steps == 1  # the state was taken; the stop ended the loop
+    assert node.state_intake.taken == 1 and node.model_steps == 1  # the state was taken; the stop ended the loop
 
 
 @pytest.mark.parametrize("deadline", [0.5, 2.0, 5.0, 30.0])
