@@ -20,3 +20,6 @@ run D "${slow[@]}" --pointmass layout_spacing=0.07 --pointmass task_switch_prob=
 run E --pointmass layout_spacing=0.12
 run F
 run G --pointmass layout_spacing=0.12 --pointmass 'layout_weights=[0.25,0.25,0.25,0.25]'
+run H --pointmass 'layout_weights=[0.1,0.1,0.1,0.7]'
+run I --pointmass 'regime_switches=[6,9]'
+run J --pointmass 'regime_switches=[8,12]' --pointmass regime_min_gap=10
