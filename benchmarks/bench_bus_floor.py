@@ -47,7 +47,7 @@ import zenoh
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_runtime import cpu_seconds, proc_stat_fields, run_swarm  # noqa: E402  (a sibling script)
+from swarm_run_measure import cpu_seconds, proc_stat_fields, run_swarm  # noqa: E402  (a sibling module)
 from physics_server.observation import ACTIVE_CHANNEL  # noqa: E402
 from swarm_runtime import codec  # noqa: E402
 from swarm_runtime.bus import Keys, closing, declare_data_publisher, free_port, open_client  # noqa: E402

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_runtime import run_swarm  # noqa: E402  (a sibling script, not a package)
+from swarm_run_measure import run_swarm  # noqa: E402  (a sibling module, not a package)
 
 ROBOTS = 16
 

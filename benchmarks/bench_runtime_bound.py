@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_runtime import SWARM_RUN, run_swarm  # noqa: E402  (a sibling script, not a package)
+from swarm_run_measure import SWARM_RUN, run_swarm  # noqa: E402  (a sibling module, not a package)
 
 AGENT_FREE = (str(Path(__file__).resolve().parent / "agent_free_swarm_run.py"),)
 VARIANTS = {"with agent": SWARM_RUN, "agent-free": AGENT_FREE}
