@@ -1,9 +1,10 @@
 """One robot process: sense (state/<me>), remember (mem/*), predict (pred/<me>), act (cmd/<me>).
 
 ``RobotNode`` runs in a process forked by the launcher (``robot_process.run_robot``) after it built
-the agent and before any Zenoh session existed; it opens its own client session, declares its liveliness token
-and then reacts to the server's state messages, one per 0.1 s model step (the 40 Hz position /
-velocity PID runs inside the physics server, which holds this robot's command for the step):
+the agent and before any Zenoh session existed; it opens its own client session, declares its
+liveliness token and then reacts to the server's state messages, one per 0.1 s model step (the
+40 Hz position / velocity PID runs inside the physics server, which holds this robot's command for
+the step):
 
 - its controller (``--controller``; by default the nominal flocking law on the locally sensed
   neighbour offsets) -> acceleration command, published first (a controller reads the state
